@@ -1,0 +1,120 @@
+"""The contract between the env core (`envs_mjx/env.py`) and a task family.
+
+A task family is one small module in `envs_mjx/tasks/` that defines a `TaskFamily`
+subclass and registers it with `@register`. The env core owns the Panda, the table, the
+cameras, the controller and rendering; a family adds its objects to the scene and defines
+the layout sampler, the per-step scripted dynamics (e.g. a block sliding at constant
+speed), the success predicate, the privileged state and the scripted expert.
+
+Colours are not baked into the MJCF: every object a family adds has a neutral rgba, and
+`sample` returns per-episode colour assignments that the env turns into a per-env
+`geom_rgba` array passed to the renderer. One compiled env therefore serves every colour
+combination of a family, and mixed-colour batches run under one `jax.vmap`.
+
+Task strings: "family" or "family/colour" or "family/colour/colour" (e.g.
+"pick_place/red/green"); `TaskFamily.parse` turns the colour words into `TaskArgs`
+(integer colour indices into `COLOURS`); missing colours are drawn per episode.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+
+# The colour vocabulary the instructions use. Index = colour id.
+COLOURS: dict[str, tuple[float, float, float]] = {
+    "red": (0.85, 0.12, 0.10),
+    "green": (0.15, 0.70, 0.20),
+    "blue": (0.15, 0.30, 0.90),
+    "yellow": (0.95, 0.85, 0.10),
+    "purple": (0.60, 0.20, 0.75),
+    "orange": (0.98, 0.55, 0.10),
+}
+COLOUR_NAMES = tuple(COLOURS)
+
+SPLITS = ("seen", "unseen-scene", "unseen-combo")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskArgs:
+    """Static arguments parsed from a task string (colour ids; -1 = drawn per episode)."""
+    family: str
+    colours: tuple[int, ...] = ()
+
+    @property
+    def name(self) -> str:
+        return "/".join([self.family, *(COLOUR_NAMES[c] for c in self.colours if c >= 0)])
+
+
+class TaskFamily:
+    """Base class of a task family. Subclasses override the hooks below.
+
+    All hooks except `scene_xml`, `instruction` and `parse` are pure JAX functions of one
+    env (no batch axis) and must be vmappable and jittable.
+    """
+
+    name: ClassVar[str]
+    n_colour_args: ClassVar[int] = 1          # how many colour words the task string takes
+    episode_length: ClassVar[int] = 100       # control steps
+    instruction_templates: ClassVar[tuple[str, ...]] = ()
+
+    def scene_xml(self) -> str:
+        """MJCF fragment (children of <worldbody>) with this family's objects."""
+        raise NotImplementedError
+
+    def sample(self, key: jax.Array, args: TaskArgs, split: str, mj_model: Any) -> dict:
+        """Draw a layout: returns a dict of arrays (the task's `info` pytree), including
+        `qpos_objects` (values for this family's joints) and `colour_ids` per object."""
+        raise NotImplementedError
+
+    def pre_step(self, data: Any, info: dict, t: jax.Array) -> Any:
+        """Scripted world dynamics applied before each control step (default: none)."""
+        return data
+
+    def success(self, data: Any, info: dict) -> jax.Array:
+        raise NotImplementedError
+
+    def privileged_state(self, data: Any, info: dict) -> dict:
+        """Dict of float32 arrays for the expert (never seen by the learned policy)."""
+        raise NotImplementedError
+
+    def expert_init(self) -> Any:
+        return jnp.zeros((), jnp.int32)
+
+    def expert(self, state: dict, expert_state: Any) -> tuple[jax.Array, Any]:
+        """(privileged state, expert state) -> (action float32 [4], expert state)."""
+        raise NotImplementedError
+
+    def instruction(self, info_host: dict, rng) -> str:
+        """Host-side: plain-text instruction for one episode (rng: numpy Generator)."""
+        raise NotImplementedError
+
+
+FAMILIES: dict[str, type[TaskFamily]] = {}
+
+
+def register(cls: type[TaskFamily]) -> type[TaskFamily]:
+    FAMILIES[cls.name] = cls
+    return cls
+
+
+def parse_task(task: str) -> TaskArgs:
+    """'pick_place/red/green' -> TaskArgs; clear one-line errors on bad input."""
+    parts = task.strip().split("/")
+    family = parts[0]
+    if family not in FAMILIES:
+        raise ValueError(f"unknown task family {family!r}; known: {', '.join(sorted(FAMILIES))} "
+                         "(run `python -m envs_mjx.tasks list`)")
+    n = FAMILIES[family].n_colour_args
+    words = parts[1:]
+    if len(words) > n:
+        raise ValueError(f"task {task!r}: family {family!r} takes at most {n} colour word(s)")
+    ids = []
+    for w in words:
+        if w not in COLOURS:
+            raise ValueError(f"task {task!r}: unknown colour {w!r}; known: {', '.join(COLOUR_NAMES)}")
+        ids.append(COLOUR_NAMES.index(w))
+    ids += [-1] * (n - len(ids))
+    return TaskArgs(family, tuple(ids))

@@ -69,6 +69,15 @@ class TaskFamily:
         `qpos_objects` (values for this family's joints) and `colour_ids` per object."""
         raise NotImplementedError
 
+    def bind(self, mj_model: Any) -> None:
+        """Called once by the env after compiling the scene, before any other hook: resolve
+        joint/body/mocap names to indices here (host-side; default: nothing)."""
+
+    def reset_data(self, data: Any, info: dict) -> Any:
+        """Applied by the env at reset after `qpos_objects` are written and before the first
+        forward/observation: place mocap bodies etc. from `info` (default: none)."""
+        return data
+
     def pre_step(self, data: Any, info: dict, t: jax.Array) -> Any:
         """Scripted world dynamics applied before each control step (default: none)."""
         return data

@@ -59,6 +59,10 @@ class TaskFamily:
     n_colour_args: ClassVar[int] = 1          # how many colour words the task string takes
     episode_length: ClassVar[int] = 100       # control steps
     instruction_templates: ClassVar[tuple[str, ...]] = ()
+    # Geom names coloured by `info["colour_ids"]`: entry i (a name, or a tuple of names for a
+    # multi-geom object) gets COLOURS[colour_ids[i]]. Empty: the env uses the named geoms of
+    # `scene_xml()` in document order, one per colour id.
+    coloured_geoms: ClassVar[tuple] = ()
 
     def scene_xml(self) -> str:
         """MJCF fragment (children of <worldbody>) with this family's objects."""
@@ -77,6 +81,10 @@ class TaskFamily:
         """Applied by the env at reset after `qpos_objects` are written and before the first
         forward/observation: place mocap bodies etc. from `info` (default: none)."""
         return data
+
+    def reward(self, data: Any, info: dict, success: jax.Array) -> jax.Array:
+        """Scalar float32 reward (default: 1 on success, else 0)."""
+        return success.astype(jnp.float32)
 
     def pre_step(self, data: Any, info: dict, t: jax.Array) -> Any:
         """Scripted world dynamics applied before each control step (default: none)."""

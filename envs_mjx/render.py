@@ -1,0 +1,437 @@
+"""Pure-JAX ray-cast camera renderer for MJX scenes.
+
+    renderer = make_renderer(mj_model, camera_names=("front", "wrist"), height=64, width=64)
+    rgb, depth = renderer.render(data)            # one env: uint8 [C,H,W,3], float32 [C,H,W]
+    rgb, depth = jax.vmap(renderer.render)(batched_data, batched_rgba)   # many envs
+
+Everything that depends only on the model (camera rays in the camera frame, which geoms are
+drawn, geom types/sizes, lights) is computed once in numpy by `make_renderer`; `render` is a
+pure function of `mjx.Data` (and an optional per-geom colour override), so it works under
+jit, vmap and lax.scan, on CPU and GPU.
+
+Formulation (what XLA fuses well): geoms are grouped by type at build time. For each type the
+intersection of every (camera, pixel ray, geom) triple is one broadcasted elementwise
+expression in the geom's local frame, immediately min-reduced over that type's geoms (XLA fuses
+producer + reduction, so the [C, R, G] distances are never materialised). The per-type winners
+are then combined, and only the winning geom is shaded (normal, colour, lights) per pixel.
+
+Conventions / choices:
+- Camera: MuJoCo convention, looks along -z of cam_xmat, +y up, vertical field of view
+  `cam_fovy`, square pixels, pixel centres at (i + 0.5, j + 0.5). Row 0 is the top row.
+- depth: Euclidean distance from the camera centre along the pixel ray (metres), `inf` where
+  the ray hits nothing.
+- Geoms drawn: model rgba alpha > 0 (material rgba if the geom uses a material and has the
+  default rgba), geom group < 3 (MuJoCo's default visible groups 0, 1, 2), and a supported type.
+  With `geom_rgba` given, geoms whose override alpha is 0 are skipped as well.
+- Planes match `mujoco.mj_ray`: one-sided (visible only from their +z side) and finite when
+  size x / y > 0 (|x| <= size_x, |y| <= size_y), infinite along an axis whose size is 0.
+  They get a checkerboard of cell size `size[2]` (MuJoCo's grid spacing) if > 0.
+- Meshes are drawn as their bounding box (`geom_aabb`); height fields and SDFs are not drawn.
+- Lighting: ambient + Lambert diffuse, per MuJoCo light (directional, point and spot with
+  cutoff/exponent, attenuation) plus the model's headlight (directional along the view
+  direction, no shadow). Lights attached to moving bodies follow their body (light_mode
+  tracking variants are treated as fixed to the body). Specular, emission, textures,
+  reflections and transparency are ignored. Back faces are lit like front faces.
+- shadows=True: one hard shadow ray per pixel per light with castshadow, against all drawn
+  geoms.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+_SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+_CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+_ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
+_CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+_BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+_MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
+_DRAWN_TYPES = (_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX)
+
+_LIGHT_SPOT = int(mujoco.mjtLightType.mjLIGHT_SPOT)
+_LIGHT_DIRECTIONAL = int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+
+BACKGROUND_RGB = (0.12, 0.12, 0.14)
+_VISIBLE_GROUPS = 3          # MuJoCo's default mjvOption shows geom groups 0, 1, 2
+_SHADOW_EPS = 1e-4           # shadow ray origin offset along the normal (metres)
+_INF = np.float32(np.inf)
+
+
+# ----------------------------------------------------------------------------------------
+# Ray / primitive intersections in the geom's local frame.
+# o, d: [..., 3] broadcastable (d unit length, so t is the world distance), size: [..., 3].
+# Each returns t [...] (nearest hit with t >= 0, inf on a miss).
+# ----------------------------------------------------------------------------------------
+
+def _nearest_root(a, b, c):
+  """Smallest root >= 0 of a t^2 + 2 b t + c = 0 (inf if none)."""
+  disc = b * b - a * c
+  sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+  t0 = (-b - sq) / a
+  t1 = (-b + sq) / a
+  t = jnp.where(t0 >= 0, t0, jnp.where(t1 >= 0, t1, _INF))
+  return jnp.where(disc >= 0, t, _INF)
+
+
+def _hit_plane(o, d, size):
+  t = -o[..., 2] / jnp.where(d[..., 2] < 0, d[..., 2], -1.0)
+  x = o[..., 0] + t * d[..., 0]
+  y = o[..., 1] + t * d[..., 1]
+  inside = ((size[..., 0] <= 0) | (jnp.abs(x) <= size[..., 0])) & (
+      (size[..., 1] <= 0) | (jnp.abs(y) <= size[..., 1]))
+  return jnp.where((d[..., 2] < 0) & (t >= 0) & inside, t, _INF)
+
+
+def _hit_sphere(o, d, size):
+  b = jnp.sum(o * d, -1)
+  c = jnp.sum(o * o, -1) - size[..., 0] ** 2
+  return _nearest_root(1.0, b, c)
+
+
+def _hit_ellipsoid(o, d, size):
+  inv = 1.0 / size
+  os_, ds = o * inv, d * inv
+  return _nearest_root(jnp.sum(ds * ds, -1), jnp.sum(os_ * ds, -1), jnp.sum(os_ * os_, -1) - 1.0)
+
+
+def _hit_side(o, d, r, h):
+  """Lateral surface of the z-aligned cylinder of radius r, half-height h."""
+  a = d[..., 0] ** 2 + d[..., 1] ** 2
+  b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
+  c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
+  a_safe = jnp.maximum(a, 1e-12)
+  disc = b * b - a_safe * c
+  sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+  t0 = (-b - sq) / a_safe
+  t1 = (-b + sq) / a_safe
+  ok0 = (t0 >= 0) & (jnp.abs(o[..., 2] + t0 * d[..., 2]) <= h)
+  ok1 = (t1 >= 0) & (jnp.abs(o[..., 2] + t1 * d[..., 2]) <= h)
+  t = jnp.where(ok0, t0, jnp.where(ok1, t1, _INF))
+  return jnp.where((disc >= 0) & (a > 1e-12), t, _INF)
+
+
+def _hit_capsule(o, d, size):
+  r, h = size[..., 0], size[..., 1]
+  t = _hit_side(o, d, r, h)
+  b0 = jnp.sum(o * d, -1)
+  oo = jnp.sum(o * o, -1) - r * r + h * h
+  for sgn in (1.0, -1.0):   # end spheres centred at z = +-h
+    b = b0 - sgn * h * d[..., 2]
+    c = oo - 2.0 * sgn * h * o[..., 2]
+    t = jnp.minimum(t, _nearest_root(1.0, b, c))
+  return t
+
+
+def _hit_cylinder(o, d, size):
+  r, h = size[..., 0], size[..., 1]
+  t = _hit_side(o, d, r, h)
+  dz = jnp.where(jnp.abs(d[..., 2]) > 1e-12, d[..., 2], 1e-12)
+  for sgn in (1.0, -1.0):   # end caps at z = +-h
+    tc = (sgn * h - o[..., 2]) / dz
+    x = o[..., 0] + tc * d[..., 0]
+    y = o[..., 1] + tc * d[..., 1]
+    ok = (tc >= 0) & (x * x + y * y <= r * r)
+    t = jnp.minimum(t, jnp.where(ok, tc, _INF))
+  return t
+
+
+def _hit_box(o, d, size):
+  d = jnp.where(jnp.abs(d) > 1e-12, d, 1e-12)
+  inv = 1.0 / d
+  ta = (-size - o) * inv
+  tb = (size - o) * inv
+  tmin = jnp.max(jnp.minimum(ta, tb), -1)
+  tmax = jnp.min(jnp.maximum(ta, tb), -1)
+  t = jnp.where(tmin >= 0, tmin, tmax)
+  return jnp.where((tmax >= tmin) & (tmax >= 0), t, _INF)
+
+
+_HIT = {_PLANE: _hit_plane, _SPHERE: _hit_sphere, _CAPSULE: _hit_capsule,
+        _ELLIPSOID: _hit_ellipsoid, _CYLINDER: _hit_cylinder, _BOX: _hit_box}
+
+
+def _local_normal(gtype, p, size):
+  """Outward normal at local hit point p [..., 3] of a geom of type gtype [...]."""
+  px, py, pz = p[..., 0], p[..., 1], p[..., 2]
+  zeros, ones = jnp.zeros_like(px), jnp.ones_like(px)
+  n_plane = jnp.stack([zeros, zeros, ones], -1)
+  n_sphere = p
+  n_ellipsoid = p / (size * size)
+  h = size[..., 1]
+  n_capsule = jnp.stack([px, py, pz - jnp.clip(pz, -h, h)], -1)
+  rxy = jnp.sqrt(px * px + py * py)
+  cap = jnp.abs(jnp.abs(pz) - h) < jnp.abs(rxy - size[..., 0])
+  n_cylinder = jnp.where(cap[..., None], jnp.stack([zeros, zeros, jnp.sign(pz)], -1),
+                         jnp.stack([px, py, zeros], -1))
+  q = jnp.abs(p) / size
+  axis = jnp.argmax(q, -1)
+  n_box = jax.nn.one_hot(axis, 3, dtype=p.dtype) * jnp.sign(p)
+  n = jnp.select(
+      [gtype[..., None] == _PLANE, gtype[..., None] == _SPHERE,
+       gtype[..., None] == _ELLIPSOID, gtype[..., None] == _CAPSULE,
+       gtype[..., None] == _CYLINDER],
+      [n_plane, n_sphere, n_ellipsoid, n_capsule, n_cylinder], n_box)
+  return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+# ----------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Renderer:
+  """Static, model-derived data; `render` is a pure jittable function of mjx.Data.
+
+  All fields are numpy arrays / Python scalars (no pytree leaves), so a Renderer can be closed
+  over or passed as a static argument.
+  """
+  camera_names: tuple[str, ...]
+  height: int
+  width: int
+  shadows: bool
+  cam_ids: np.ndarray        # int32 [C]
+  rays_cam: np.ndarray       # float32 [H*W, 3] unit ray directions in the camera frame
+  geom_ids: np.ndarray       # int32 [Gd] drawn geoms, grouped by type (order of `groups`)
+  groups: tuple[tuple[int, int, int], ...]   # (geom type, start, stop) into geom_ids
+  geom_type: np.ndarray      # int32 [Gd]
+  geom_size: np.ndarray      # float32 [Gd, 3] (meshes: aabb half sizes)
+  geom_offset: np.ndarray    # float32 [Gd, 3] local centre offset (meshes: aabb centre)
+  geom_rgba: np.ndarray      # float32 [ngeom, 4] model colours (material-resolved)
+  checker: np.ndarray        # float32 [Gd] checker cell size (0 = flat)
+  light_body: np.ndarray     # int32 [L]
+  light_pos: np.ndarray      # float32 [L, 3] in the body frame
+  light_dir: np.ndarray      # float32 [L, 3] in the body frame
+  light_type: np.ndarray     # int32 [L]
+  light_ambient: np.ndarray  # float32 [L, 3]
+  light_diffuse: np.ndarray  # float32 [L, 3]
+  light_atten: np.ndarray    # float32 [L, 3]
+  light_cos_cutoff: np.ndarray   # float32 [L]
+  light_exponent: np.ndarray     # float32 [L]
+  light_shadow: np.ndarray   # bool [L]
+  head_ambient: np.ndarray   # float32 [3] (zeros if the headlight is off)
+  head_diffuse: np.ndarray   # float32 [3]
+
+  # -- geometry --------------------------------------------------------------------------
+
+  def _geom_frames(self, data):
+    """World pose of drawn geoms: centre [Gd, 3] (with local offset), rotation [Gd, 3, 3]."""
+    pos = data.geom_xpos[self.geom_ids]
+    mat = data.geom_xmat[self.geom_ids].reshape(-1, 3, 3)
+    pos = pos + jnp.einsum("gij,gj->gi", mat, self.geom_offset)
+    return pos, mat
+
+  def _trace(self, origin, dirs, pos, mat, alive, any_hit_within=None):
+    """Nearest hit of rays against all drawn geoms.
+
+    origin: [..., 1 or R, 3] world ray origins; dirs: [..., R, 3] unit world directions;
+    pos [Gd, 3], mat [Gd, 3, 3]; alive bool [Gd] (dynamic visibility mask).
+    Returns (t [..., R], index into geom_ids [..., R] int32), or, with any_hit_within [..., R]
+    given, bool [..., R]: some geom is hit at 0 <= t < any_hit_within.
+    """
+    best_t, best_i = None, None
+    for gtype, start, stop in self.groups:
+      gpos, gmat = pos[start:stop], mat[start:stop]
+      rel = origin[..., None, :] - gpos                                  # [..., R|1, G, 3]
+      # local = mat^T @ world, written elementwise so XLA fuses it with the intersection
+      o = jnp.sum(rel[..., :, None] * gmat, axis=-2)                     # [..., R|1, G, 3]
+      d = jnp.sum(dirs[..., None, :, None] * gmat, axis=-2)              # [..., R, G, 3]
+      t = _HIT[gtype](o, d, self.geom_size[start:stop])
+      t = jnp.where(alive[start:stop], t, _INF)
+      if any_hit_within is not None:
+        hit = jnp.any(t < any_hit_within[..., None], axis=-1)
+        best_t = hit if best_t is None else best_t | hit
+        continue
+      tmin = jnp.min(t, -1)
+      imin = jnp.argmin(t, -1).astype(jnp.int32) + start
+      if best_t is None:
+        best_t, best_i = tmin, imin
+      else:
+        better = tmin < best_t
+        best_t = jnp.where(better, tmin, best_t)
+        best_i = jnp.where(better, imin, best_i)
+    return best_t if any_hit_within is not None else (best_t, best_i)
+
+  # -- public ------------------------------------------------------------------------------
+
+  def render(self, data, geom_rgba: jax.Array | None = None):
+    """Render all cameras of ONE env.
+
+    data: mjx.Data (needs cam_xpos, cam_xmat, geom_xpos, geom_xmat, xpos, xmat: run
+      mjx.forward / kinematics first). geom_rgba: optional float32 [ngeom, 4] colour override.
+    Returns rgb uint8 [C, H, W, 3], depth float32 [C, H, W] (inf = background).
+    """
+    C, H, W = len(self.cam_ids), self.height, self.width
+    rgba = jnp.asarray(self.geom_rgba if geom_rgba is None else geom_rgba, jnp.float32)
+    drawn_rgba = rgba[self.geom_ids]                                      # [Gd, 4]
+    alive = drawn_rgba[:, 3] > 0
+    if geom_rgba is None:
+      alive = jnp.ones_like(alive)   # static mask already applied in make_renderer
+
+    cam_pos = data.cam_xpos[self.cam_ids].astype(jnp.float32)             # [C, 3]
+    cam_mat = data.cam_xmat[self.cam_ids].reshape(C, 3, 3).astype(jnp.float32)
+    dirs = jnp.einsum("cij,rj->cri", cam_mat, self.rays_cam)              # [C, R, 3]
+    pos, mat = self._geom_frames(data)
+    pos, mat = pos.astype(jnp.float32), mat.astype(jnp.float32)
+
+    if len(self.geom_ids) == 0:
+      t = jnp.full((C, H * W), _INF)
+      idx = jnp.zeros((C, H * W), jnp.int32)
+    else:
+      t, idx = self._trace(cam_pos[:, None, :], dirs, pos, mat, alive)    # [C, R]
+    hit = jnp.isfinite(t)
+    t_safe = jnp.where(hit, t, 0.0)
+
+    # shade only the winner
+    if len(self.geom_ids) == 0:
+      color = jnp.broadcast_to(jnp.asarray(BACKGROUND_RGB, jnp.float32), (C, H * W, 3))
+    else:
+      gtype = jnp.asarray(self.geom_type)[idx]                            # [C, R]
+      gpos, gmat = pos[idx], mat[idx]                                     # [C, R, 3(, 3)]
+      gsize = jnp.asarray(self.geom_size)[idx]
+      p_world = cam_pos[:, None, :] + t_safe[..., None] * dirs            # [C, R, 3]
+      p_local = jnp.einsum("crji,crj->cri", gmat, p_world - gpos)
+      n = jnp.einsum("crij,crj->cri", gmat, _local_normal(gtype, p_local, gsize))
+      n = jnp.where(jnp.sum(n * dirs, -1, keepdims=True) > 0, -n, n)     # two-sided
+      base = drawn_rgba[idx, :3]
+      cell = jnp.asarray(self.checker)[idx]
+      parity = (jnp.floor(p_local[..., 0] / jnp.where(cell > 0, cell, 1.0))
+                + jnp.floor(p_local[..., 1] / jnp.where(cell > 0, cell, 1.0)))
+      odd = (cell > 0) & (jnp.mod(parity, 2.0) > 0.5)
+      base = base * jnp.where(odd, 0.8, 1.0)[..., None]
+      light = self._lighting(data, p_world, n, dirs, cam_mat, pos, mat, alive)
+      color = jnp.where(hit[..., None], base * light,
+                        jnp.asarray(BACKGROUND_RGB, jnp.float32))
+    rgb = jnp.floor(jnp.clip(color, 0.0, 1.0) * 255.0 + 0.5).astype(jnp.uint8)
+    depth = jnp.where(hit, t, _INF)
+    return rgb.reshape(C, H, W, 3), depth.reshape(C, H, W)
+
+  def _lighting(self, data, p, n, dirs, cam_mat, pos, mat, alive):
+    """Light factor [C, R, 3] for hit points p [C, R, 3] with normals n (facing the camera)."""
+    # headlight: directional along the camera's -z
+    head_dir = -cam_mat[:, :, 2]                                          # [C, 3]
+    lam = jnp.maximum(-jnp.sum(n * head_dir[:, None, :], -1), 0.0)
+    total = self.head_ambient + lam[..., None] * self.head_diffuse
+    if len(self.light_body) == 0:
+      return total
+    bx = data.xpos[self.light_body].astype(jnp.float32)                   # [L, 3]
+    bm = data.xmat[self.light_body].reshape(-1, 3, 3).astype(jnp.float32)
+    lpos = bx + jnp.einsum("lij,lj->li", bm, self.light_pos)
+    ldir = jnp.einsum("lij,lj->li", bm, self.light_dir)
+    ldir = ldir / jnp.maximum(jnp.linalg.norm(ldir, axis=-1, keepdims=True), 1e-12)
+    for li in range(len(self.light_body)):
+      if self.light_type[li] == _LIGHT_DIRECTIONAL:
+        to_light = jnp.broadcast_to(-ldir[li], p.shape)
+        dist = jnp.full(p.shape[:-1], _INF)
+        atten = 1.0
+      else:
+        v = lpos[li] - p
+        dist = jnp.linalg.norm(v, axis=-1)
+        to_light = v / jnp.maximum(dist, 1e-12)[..., None]
+        a = self.light_atten[li]
+        atten = 1.0 / jnp.maximum(a[0] + a[1] * dist + a[2] * dist * dist, 1e-6)
+        if self.light_type[li] == _LIGHT_SPOT:
+          cosang = -jnp.sum(to_light * ldir[li], -1)
+          spot = jnp.where(cosang >= self.light_cos_cutoff[li],
+                           jnp.maximum(cosang, 0.0) ** self.light_exponent[li], 0.0)
+          atten = atten * spot
+      lam = jnp.maximum(jnp.sum(n * to_light, -1), 0.0) * atten
+      if self.shadows and self.light_shadow[li] and len(self.geom_ids):
+        origin = p + _SHADOW_EPS * n
+        blocked = self._trace(origin, to_light, pos, mat, alive,
+                              any_hit_within=dist - 2 * _SHADOW_EPS)
+        lam = jnp.where(blocked, 0.0, lam)
+      total = total + self.light_ambient[li] + lam[..., None] * self.light_diffuse[li]
+    return total
+
+
+def camera_rays(fovy_deg: float, height: int, width: int) -> np.ndarray:
+  """Unit ray directions in the MuJoCo camera frame (-z forward, +y up): float32 [H*W, 3]."""
+  half_h = math.tan(math.radians(fovy_deg) / 2.0)
+  half_w = half_h * width / height
+  x = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * half_w
+  y = (1.0 - (np.arange(height) + 0.5) / height * 2.0) * half_h
+  xx, yy = np.meshgrid(x, y)                                              # [H, W]
+  d = np.stack([xx, yy, -np.ones_like(xx)], -1).reshape(-1, 3)
+  return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def model_geom_rgba(mj_model: mujoco.MjModel) -> np.ndarray:
+  """Per-geom colour as MuJoCo draws it (material rgba when the geom rgba is the default)."""
+  rgba = np.array(mj_model.geom_rgba, np.float32).copy()
+  default = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
+  for g in range(mj_model.ngeom):
+    mat = mj_model.geom_matid[g]
+    if mat >= 0 and np.allclose(rgba[g], default):
+      rgba[g] = mj_model.mat_rgba[mat]
+  return rgba
+
+
+def drawn_geoms(mj_model: mujoco.MjModel) -> np.ndarray:
+  """bool [ngeom]: geoms the renderer draws (alpha > 0, group < 3, supported type)."""
+  rgba = model_geom_rgba(mj_model)
+  types = np.asarray(mj_model.geom_type)
+  ok_type = np.isin(types, _DRAWN_TYPES + (_MESH,))
+  return (rgba[:, 3] > 0) & (np.asarray(mj_model.geom_group) < _VISIBLE_GROUPS) & ok_type
+
+
+def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("front", "wrist"),
+                  height: int = 64, width: int = 64, shadows: bool = False) -> Renderer:
+  """Precompute everything model-dependent. All cameras must share the same cam_fovy."""
+  cam_ids = []
+  for name in camera_names:
+    cid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+    if cid < 0:
+      raise ValueError(f"camera {name!r} not in model")
+    cam_ids.append(cid)
+  fovys = {float(mj_model.cam_fovy[c]) for c in cam_ids}
+  if len(fovys) > 1:
+    raise ValueError(f"cameras {camera_names} have different fovy {sorted(fovys)}")
+  rays = camera_rays(fovys.pop(), height, width)
+
+  drawn = drawn_geoms(mj_model)
+  types = np.asarray(mj_model.geom_type).copy()
+  size = np.array(mj_model.geom_size, np.float32).copy()
+  offset = np.zeros((mj_model.ngeom, 3), np.float32)
+  aabb = np.array(mj_model.geom_aabb, np.float32).reshape(-1, 6)
+  mesh = types == _MESH
+  types[mesh] = _BOX
+  offset[mesh] = aabb[mesh, :3]
+  size[mesh] = aabb[mesh, 3:]
+
+  ids, groups = [], []
+  for gtype in _DRAWN_TYPES:
+    sel = np.nonzero(drawn & (types == gtype))[0]
+    if len(sel):
+      groups.append((gtype, len(ids), len(ids) + len(sel)))
+      ids.extend(sel.tolist())
+  ids = np.asarray(ids, np.int32)
+  checker = np.where(types[ids] == _PLANE, size[ids, 2], 0.0).astype(np.float32)
+
+  vis = mj_model.vis.headlight
+  head_on = bool(vis.active)
+  nl = mj_model.nlight
+  active = np.asarray(mj_model.light_active, bool).reshape(nl)
+  li = np.nonzero(active)[0]
+  f32 = lambda a: np.asarray(a, np.float32)
+  return Renderer(
+      camera_names=tuple(camera_names), height=height, width=width, shadows=bool(shadows),
+      cam_ids=np.asarray(cam_ids, np.int32), rays_cam=rays,
+      geom_ids=ids, groups=tuple(groups), geom_type=types[ids].astype(np.int32),
+      geom_size=size[ids], geom_offset=offset[ids], geom_rgba=model_geom_rgba(mj_model),
+      checker=checker,
+      light_body=np.asarray(mj_model.light_bodyid, np.int32)[li],
+      light_pos=f32(mj_model.light_pos)[li], light_dir=f32(mj_model.light_dir)[li],
+      light_type=np.asarray(mj_model.light_type, np.int32)[li],
+      light_ambient=f32(mj_model.light_ambient)[li],
+      light_diffuse=f32(mj_model.light_diffuse)[li],
+      light_atten=f32(mj_model.light_attenuation)[li],
+      light_cos_cutoff=np.cos(np.radians(f32(mj_model.light_cutoff)[li])).astype(np.float32),
+      light_exponent=f32(mj_model.light_exponent)[li],
+      light_shadow=np.asarray(mj_model.light_castshadow, bool)[li],
+      head_ambient=f32(vis.ambient) * head_on, head_diffuse=f32(vis.diffuse) * head_on,
+  )

@@ -1,0 +1,342 @@
+"""Training windows from recorded demos: validation, episode split, pure (seed, step) sampling.
+
+A training sample is built around a target step `t` of one episode:
+- `frames`     uint8 [T, H, W, 3]  wrist images of steps t-T+1 .. t (T = cfg.context_len);
+                                   steps before the episode start repeat the first frame
+- `frame_mask` bool  [T]           False on those padded slots
+- `image`      uint8 [H, W, 3]     the VLM's front image at step `vlm_t`
+- `tokens`     int32 [L]           the episode's instruction tokens
+- `action`     float32 [4]         the demo action at t (dx, dy, dz, grip), *unnormalised*
+Asynchronous sampling (paper, "Asynchronous Operation and Sampling"): `vlm_t` is drawn
+uniformly from the valid part of the window, max(t-T+1, 0) .. t; with
+`async_sampling=False` (variant hirt-as) `vlm_t = t`.
+
+Sampling is a pure function of (key, step): `sample_indices(fold_in(key, step), ...)` gives
+the same windows whether the data lives on the device (gathered with `jnp.take` inside the
+jitted train step) or on the host (`HostLoader`, numpy gather in a prefetch thread), and
+whether a run is uninterrupted or resumed.
+
+The module reads the demo container of docs/ARCHITECTURE.md through duck typing (any
+object with the fields `front, wrist, action, ep_offset, ep_length, ep_task,
+ep_instruction, meta`), so it works on `envs_mjx.dataset.Demos` and on `synthetic_demos`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+from typing import Any, Callable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+REQUIRED_FIELDS = ("front", "wrist", "action", "ep_offset", "ep_length", "ep_instruction")
+
+
+class DataError(ValueError):
+    """A dataset that cannot be trained on; the message is one line."""
+
+
+# ----------------------------------------------------------------------------- demos
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticDemos:
+    """Same fields as `envs_mjx.dataset.Demos` (random content), for tests and benches."""
+    front: np.ndarray            # uint8 [N, H, W, 3]
+    wrist: np.ndarray            # uint8 [N, H, W, 3]
+    action: np.ndarray           # float32 [N, 4]
+    state: np.ndarray            # float32 [N, S]
+    ep_offset: np.ndarray        # int64 [E]
+    ep_length: np.ndarray        # int64 [E]
+    ep_seed: np.ndarray          # int64 [E]
+    ep_task: np.ndarray          # str [E]
+    ep_instruction: np.ndarray   # str [E]
+    meta: dict
+
+
+def synthetic_demos(n_episodes: int = 6, length: int | tuple[int, int] = 12, image_size: int = 16,
+                    seed: int = 0, tasks: tuple[str, ...] = ("reach/red", "press/blue")) -> SyntheticDemos:
+    """Random demos with the container's fields. The action is a simple function of the
+    wrist image (mean colour of channel 0 / 1 / 2 and a brightness threshold for grip) so a
+    policy can actually learn it."""
+    rng = np.random.default_rng(seed)
+    if isinstance(length, int):
+        lengths = np.full(n_episodes, length)
+    else:
+        lengths = rng.integers(length[0], length[1] + 1, n_episodes)
+    n = int(lengths.sum())
+    hw = (image_size, image_size, 3)
+    wrist = rng.integers(0, 256, (n, *hw), dtype=np.uint8)
+    front = rng.integers(0, 256, (n, *hw), dtype=np.uint8)
+    m = wrist.reshape(n, -1, 3).mean(1) / 255.0
+    action = np.concatenate([(m - 0.5) * 0.02, (m[:, :1] > 0.5)], 1).astype(np.float32)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    ep_task = np.array([tasks[i % len(tasks)] for i in range(n_episodes)], dtype=object)
+    ep_instr = np.array([f"{t.split('/')[0]} the {t.split('/')[-1]} thing" for t in ep_task], dtype=object)
+    meta = {"format_version": 1, "env_config": {"image_size": image_size}, "tasks": list(tasks),
+            "split": "seen", "synthetic": True}
+    return SyntheticDemos(front, wrist, action, np.zeros((n, 1), np.float32), offsets,
+                          lengths.astype(np.int64), np.arange(n_episodes, dtype=np.int64),
+                          ep_task, ep_instr, meta)
+
+
+def demos_image_size(demos: Any) -> int:
+    return int(np.shape(demos.wrist)[1])
+
+
+def validate_demos(demos: Any, image_size: int | None = None, context_len: int | None = None) -> None:
+    """Raise DataError (one line) unless `demos` is a consistent, non-empty container whose
+    images match `image_size`."""
+    for f in REQUIRED_FIELDS:
+        if not hasattr(demos, f):
+            raise DataError(f"demos lack the field {f!r}")
+    front, wrist, action = demos.front, demos.wrist, demos.action
+    n = len(action)
+    if n == 0 or len(demos.ep_offset) == 0:
+        raise DataError("demos hold no episodes")
+    for name, a in (("front", front), ("wrist", wrist)):
+        if a.dtype != np.uint8 or a.ndim != 4 or a.shape[-1] != 3 or a.shape[1] != a.shape[2]:
+            raise DataError(f"demos field {name!r} must be uint8 [N,H,W,3] square images, got "
+                            f"{a.dtype} {tuple(a.shape)}")
+        if a.shape[0] != n:
+            raise DataError(f"demos field {name!r} has {a.shape[0]} steps but action has {n}")
+    if action.ndim != 2 or action.shape[1] != 4:
+        raise DataError(f"demos action must be [N, 4], got {tuple(action.shape)}")
+    if not np.all(np.isfinite(np.asarray(action))):
+        raise DataError("demos action contains non-finite values")
+    off, ln = np.asarray(demos.ep_offset, np.int64), np.asarray(demos.ep_length, np.int64)
+    if off.shape != ln.shape or len(demos.ep_instruction) != len(off):
+        raise DataError("demos episode tables (ep_offset, ep_length, ep_instruction) differ in length")
+    if np.any(ln <= 0) or np.any(off < 0) or np.any(off + ln > n):
+        raise DataError("demos episode table points outside the step arrays (truncated dataset?)")
+    if image_size is not None and front.shape[1] != image_size:
+        raise DataError(f"image size {image_size} of the config disagrees with the data's "
+                        f"{front.shape[1]}x{front.shape[2]} (record at that size or --set image_size="
+                        f"{front.shape[1]})")
+
+
+def split_episodes(n_episodes: int, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic held-out split: (train episode ids, val episode ids), both sorted.
+    At least one training episode; at least one val episode when val_fraction > 0 and E >= 2."""
+    perm = np.random.default_rng(seed).permutation(n_episodes)
+    n_val = int(round(val_fraction * n_episodes))
+    if val_fraction > 0 and n_episodes >= 2:
+        n_val = max(1, n_val)
+    n_val = min(n_val, n_episodes - 1)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+# ----------------------------------------------------------------------------- index tables
+
+
+@dataclasses.dataclass(frozen=True)
+class Tables:
+    """Host-side index tables (numpy)."""
+    ep_start: np.ndarray      # int32 [N]  global index of the first step of the step's episode
+    step_ep: np.ndarray       # int32 [N]  episode id of each step
+    train_steps: np.ndarray   # int32 [Ntr] global step ids usable as targets (training episodes)
+    val_steps: np.ndarray     # int32 [Nv]
+    train_eps: np.ndarray     # int [Etr]
+    val_eps: np.ndarray       # int [Ev]
+
+
+def build_tables(demos: Any, val_fraction: float, split_seed: int = 0) -> Tables:
+    off, ln = np.asarray(demos.ep_offset, np.int64), np.asarray(demos.ep_length, np.int64)
+    n = len(demos.action)
+    ep_start = np.zeros(n, np.int32)
+    step_ep = np.full(n, -1, np.int32)
+    for e, (o, l) in enumerate(zip(off, ln)):
+        ep_start[o:o + l] = o
+        step_ep[o:o + l] = e
+    tr, va = split_episodes(len(off), val_fraction, split_seed)
+
+    def steps_of(eps):
+        if len(eps) == 0:
+            return np.zeros(0, np.int32)
+        return np.concatenate([np.arange(off[e], off[e] + ln[e]) for e in eps]).astype(np.int32)
+
+    return Tables(ep_start, step_ep, steps_of(tr), steps_of(va), tr, va)
+
+
+def norm_stats(demos: Any, steps: np.ndarray) -> dict:
+    """Mean / std of Δxyz over the given (training) steps: {'mean': [3], 'std': [3]} lists."""
+    a = np.asarray(demos.action, np.float64)[steps, :3]
+    mean, std = a.mean(0), a.std(0)
+    std = np.maximum(std, 1e-6)
+    return {"mean": mean.astype(np.float32).tolist(), "std": std.astype(np.float32).tolist()}
+
+
+def normalise_action(action: jax.Array, stats: dict) -> jax.Array:
+    """[..., 4] raw -> [..., 3] normalised Δxyz."""
+    return (action[..., :3] - jnp.asarray(stats["mean"], jnp.float32)) / jnp.asarray(stats["std"], jnp.float32)
+
+
+def denormalise_dxyz(dxyz: jax.Array, stats: dict) -> jax.Array:
+    """[..., 3] normalised -> metres."""
+    return dxyz * jnp.asarray(stats["std"], jnp.float32) + jnp.asarray(stats["mean"], jnp.float32)
+
+
+# ----------------------------------------------------------------------------- sampling (pure)
+
+
+def window_indices(t_global: jax.Array, ep_start: jax.Array, u: jax.Array, context_len: int,
+                   async_sampling: bool) -> dict:
+    """Index arithmetic for a batch of targets.
+
+    t_global: int32 [B] global step ids; ep_start: int32 [B] their episodes' first step;
+    u: float32 [B] uniform in [0, 1) (draws the VLM step). Returns
+    frame_idx int32 [B, T], frame_mask bool [B, T], vlm_idx int32 [B] (global ids)."""
+    T = context_len
+    rel = jnp.arange(T, dtype=jnp.int32) - (T - 1)              # [T]: -(T-1) .. 0
+    want = t_global[:, None] + rel[None, :]                      # [B, T]
+    frame_mask = want >= ep_start[:, None]
+    frame_idx = jnp.maximum(want, ep_start[:, None])
+    if async_sampling:
+        lo = jnp.maximum(t_global - (T - 1), ep_start)           # first valid step of the window
+        n_valid = t_global - lo + 1
+        k = jnp.minimum(jnp.floor(u * n_valid).astype(jnp.int32), n_valid - 1)
+        vlm_idx = lo + k
+    else:
+        vlm_idx = t_global
+    return {"frame_idx": frame_idx.astype(jnp.int32), "frame_mask": frame_mask,
+            "vlm_idx": vlm_idx.astype(jnp.int32)}
+
+
+def sample_indices(key: jax.Array, target_steps: jax.Array, ep_start: jax.Array, step_ep: jax.Array,
+                   batch_size: int, context_len: int, async_sampling: bool) -> dict:
+    """Draw `batch_size` windows uniformly over `target_steps` (with replacement).
+
+    key: PRNG key for this step (fold_in(run key, step)); target_steps int32 [M];
+    ep_start, step_ep int32 [N]. Returns window_indices(...) plus step_idx int32 [B] and
+    ep int32 [B]."""
+    k1, k2 = jax.random.split(key)
+    j = jax.random.randint(k1, (batch_size,), 0, target_steps.shape[0])
+    t = jnp.take(target_steps, j)
+    start = jnp.take(ep_start, t)
+    u = jax.random.uniform(k2, (batch_size,))
+    out = window_indices(t, start, u, context_len, async_sampling)
+    out["step_idx"] = t
+    out["ep"] = jnp.take(step_ep, t)
+    return out
+
+
+def gather(arrays: dict, idx: dict, xp=jnp) -> dict:
+    """Gather a batch. arrays: wrist/front uint8 [N,H,W,3], action f32 [N,4], tokens i32 [E,L]
+    (jnp arrays inside jit, or numpy with xp=np). Returns frames [B,T,H,W,3], frame_mask [B,T],
+    image [B,H,W,3], tokens [B,L], action [B,4]."""
+    take = (lambda a, i: xp.take(a, i, axis=0))
+    return {"frames": take(arrays["wrist"], idx["frame_idx"]),
+            "frame_mask": idx["frame_mask"],
+            "image": take(arrays["front"], idx["vlm_idx"]),
+            "tokens": take(arrays["tokens"], idx["ep"]),
+            "action": take(arrays["action"], idx["step_idx"])}
+
+
+# ----------------------------------------------------------------------------- augmentation
+
+
+def augment(key: jax.Array, batch: dict, shift: int, jitter: float) -> dict:
+    """Random shift (pad `shift` px by edge replication, crop back; DrQ-style) and colour
+    jitter (per-sample brightness / contrast / per-channel gain of strength `jitter`). One
+    draw per sample, shared by its T wrist frames and its front image. uint8 in, uint8 out.
+    shift = 0 and jitter = 0 return the batch unchanged."""
+    if shift <= 0 and jitter <= 0:
+        return batch
+    frames, image = batch["frames"], batch["image"]
+    B, T, H, W, C = frames.shape
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    out = dict(batch)
+    if shift > 0:
+        off = jax.random.randint(k1, (B, 2), 0, 2 * shift + 1)
+
+        def crop(img, o):  # img [..., H, W, 3]
+            pad = [(0, 0)] * (img.ndim - 3) + [(shift, shift), (shift, shift), (0, 0)]
+            p = jnp.pad(img, pad, mode="edge")
+            start = (0,) * (img.ndim - 3) + (o[0], o[1], 0)
+            return jax.lax.dynamic_slice(p, start, img.shape)
+
+        frames = jax.vmap(crop)(frames, off)
+        image = jax.vmap(crop)(image, off)
+    if jitter > 0:
+        b = jax.random.uniform(k2, (B, 1, 1, 1), minval=-jitter, maxval=jitter)
+        c = jax.random.uniform(k3, (B, 1, 1, 1), minval=1 - jitter, maxval=1 + jitter)
+        g = jax.random.uniform(k4, (B, 1, 1, 3), minval=1 - jitter / 2, maxval=1 + jitter / 2)
+
+        def jit_col(img, extra):  # img uint8 [B, ..., H, W, 3]
+            x = img.astype(jnp.float32) / 255.0
+            sh = (B,) + (1,) * extra + (1, 1, 1)
+            mean = x.mean(axis=(-3, -2, -1), keepdims=True)
+            x = (x - mean) * c.reshape(sh) + mean + b.reshape(sh)
+            x = x * g.reshape((B,) + (1,) * extra + (1, 1, 3))
+            return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)
+
+        frames, image = jit_col(frames, 1), jit_col(image, 0)
+    out["frames"], out["image"] = frames, image
+    return out
+
+
+# ----------------------------------------------------------------------------- host loader
+
+
+class HostLoader:
+    """Host-side batches with a background prefetch thread, for datasets that do not fit on
+    the device. Batch `step` is a pure function of (key, step) (same windows as the device
+    path). `put` places a numpy batch on the device(s) (e.g. sharded along "data")."""
+
+    def __init__(self, arrays: dict, tables_dev: dict, key: jax.Array, batch_size: int,
+                 context_len: int, async_sampling: bool, start_step: int,
+                 put: Callable[[dict], dict], prefetch: int = 2):
+        self.arrays = arrays              # numpy arrays
+        cpu = jax.devices("cpu")[0]
+        self._tables = {k: jax.device_put(v, cpu) for k, v in tables_dev.items()}
+        self._key = jax.device_put(key, cpu)
+        self._sample = jax.jit(lambda k, s, tab: sample_indices(
+            jax.random.fold_in(k, s), tab["targets"], tab["ep_start"], tab["step_ep"],
+            batch_size, context_len, async_sampling))
+        self.put = put
+        self.step = start_step
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
+        self._stop = threading.Event()
+        self._err: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def host_batch(self, step: int) -> dict:
+        idx = jax.device_get(self._sample(self._key, step, self._tables))
+        return gather(self.arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
+
+    def _run(self):
+        s = self.step
+        try:
+            while not self._stop.is_set():
+                b = self.put(self.host_batch(s))
+                while not self._stop.is_set():
+                    try:
+                        self._q.put((s, b), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                s += 1
+        except BaseException as e:  # surfaced in __next__
+            self._err = e
+            self._q.put((None, None))
+
+    def __iter__(self) -> Iterator[tuple[int, dict]]:
+        return self
+
+    def __next__(self) -> tuple[int, dict]:
+        s, b = self._q.get()
+        if s is None:
+            raise RuntimeError(f"host loader failed: {self._err!r}") from self._err
+        return s, b
+
+    def close(self):
+        self._stop.set()
+        try:
+            while True:
+                self._q.get_nowait()
+        except queue.Empty:
+            pass
+        self._thread.join(timeout=5)

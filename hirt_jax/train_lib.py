@@ -1,0 +1,527 @@
+"""Training library: config, loss, data-parallel jitted step, the training loop.
+
+    api = model_api("hirt_jax.models")            # or "toy" (tiny stand-in, tests/benches)
+    mcfg, tcfg = make_configs(api, "tiny", "hirt", steps=..., sets=["lr_policy=1e-3"])
+    result = train(run_dir, api, mcfg, tcfg, demos, resume=False)
+
+Loss (paper, "Training Objective"): mean over the batch of ||â_pos − a_pos||² (on Δxyz
+normalised with the training set's mean / std) + BCE(grip logit, grip) with
+`optax.sigmoid_binary_cross_entropy`.
+
+Determinism: all randomness of step s comes from fold_in(PRNGKey(seed), s) (windows,
+VLM frame, augmentation), so a resumed run reproduces an uninterrupted one exactly and the
+device-resident and host-loader paths draw the same windows.
+
+Data parallel: Mesh over all devices with one axis "data"; the batch is sharded on it,
+params / optimiser state / device-resident dataset are replicated. Works on one device.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib
+import json
+import math
+import os
+import time
+import types
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from hirt_jax import data as D
+from hirt_jax import optim
+
+
+class TrainError(RuntimeError):
+    """A configuration / input problem (message is one line)."""
+
+
+class NonFiniteLoss(TrainError):
+    """Training hit a non-finite loss; the last good checkpoint is kept."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000               # train (micro-)steps
+    batch_size: int = 32            # global batch, divisible by the device count
+    lr_policy: float = 3e-4
+    lr_vlm: float = 1e-4            # LoRA / heads of the VLM
+    warmup_steps: int = 100
+    end_lr_frac: float = 0.1
+    weight_decay: float = 1e-4
+    clip_norm: float = 1.0
+    grad_accum: int = 1             # optax.MultiSteps(k) when > 1
+    seed: int = 0
+    val_fraction: float = 0.1       # held-out episodes
+    val_batches: int = 2            # fixed validation windows = val_batches * batch_size
+    val_every: int = 250            # validation + checkpoint every M steps (and at the end)
+    log_every: int = 25
+    keep_last: int = 3              # checkpoints kept besides the best-by-val
+    aug_shift: int = 0              # random shift in pixels (0 = off)
+    aug_jitter: float = 0.0         # colour jitter strength (0 = off)
+    data_on_device: str = "auto"    # auto | device | host
+    device_data_max_frac: float = 0.5   # 'auto' keeps data on device if it uses < this share
+    prefetch: int = 2               # host loader queue depth
+    image_size: int = 0             # expected demo image size (0 = take the data's)
+    compute_dtype: str = ""         # "" = the model config's compute_dtype
+
+    def validate(self) -> "TrainConfig":
+        if self.steps < 1 or self.batch_size < 1:
+            raise TrainError(f"steps ({self.steps}) and batch_size ({self.batch_size}) must be >= 1")
+        if self.data_on_device not in ("auto", "device", "host"):
+            raise TrainError(f"data_on_device={self.data_on_device!r}; choose auto, device or host")
+        if self.grad_accum < 1:
+            raise TrainError("grad_accum must be >= 1")
+        if self.compute_dtype not in ("", "float32", "bfloat16", "float16"):
+            raise TrainError(f"compute_dtype={self.compute_dtype!r}; choose float32, bfloat16 or float16")
+        return self
+
+
+# Train fields that may change between a run and its --resume.
+RESUME_MAY_CHANGE = ("steps", "log_every", "data_on_device", "prefetch", "device_data_max_frac",
+                     "val_every", "keep_last")
+
+
+# ----------------------------------------------------------------------------- model API
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyConfig:
+    """Config of the toy model: the fields the pipeline reads from a HiRTConfig."""
+    preset: str = "toy"
+    variant: str = "hirt"
+    context_len: int = 3
+    async_sampling: bool = True
+    latent_dim: int = 16
+    hidden: int = 64
+    max_text_len: int = 16
+    compute_dtype: str = "float32"
+
+
+def _toy_init(cfg: ToyConfig, key):
+    k = jax.random.split(key, 6)
+    n = lambda kk, s, sc=0.3: sc * jax.random.normal(kk, s, jnp.float32)  # noqa: E731
+    feat = 4 * 4 * 3
+    return {"vlm": {"base": {"tok": n(k[0], (259, 8))},
+                    "head": {"w": n(k[1], (feat + 8, cfg.latent_dim)), "b": jnp.zeros(cfg.latent_dim)}},
+            "policy": {"w1": n(k[2], (feat + cfg.latent_dim, cfg.hidden)), "b1": jnp.zeros(cfg.hidden),
+                       "w2": n(k[3], (cfg.hidden, 4), 0.1), "b2": jnp.zeros(4)}}
+
+
+def _pool(img):  # uint8 [..., H, W, 3] -> f32 [..., 48]
+    x = img.astype(jnp.float32) / 255.0
+    H, W = x.shape[-3], x.shape[-2]
+    x = x.reshape(*x.shape[:-3], 4, H // 4, 4, W // 4, 3).mean((-4, -2))
+    return x.reshape(*x.shape[:-3], 48)
+
+
+def _toy_vlm_latent(cfg, params, image, tokens):
+    p = params["vlm"]
+    emb = jnp.take(p["base"]["tok"], tokens, axis=0)
+    m = (tokens != 0)[..., None].astype(emb.dtype)
+    txt = (emb * m).sum(1) / jnp.maximum(m.sum(1), 1)
+    h = jnp.concatenate([_pool(image).astype(emb.dtype), txt], -1)
+    return jnp.tanh(h @ p["head"]["w"] + p["head"]["b"])
+
+
+def _toy_policy_action(cfg, params, frames, frame_mask, latent):
+    p = params["policy"]
+    f = _pool(frames).astype(p["w1"].dtype)                       # [B, T, 48]
+    m = frame_mask[..., None].astype(f.dtype)
+    f = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
+    h = jax.nn.gelu(jnp.concatenate([f, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])
+    out = h @ p["w2"] + p["b2"]
+    return out[:, :3], out[:, 3]
+
+
+def _toy_trainable(cfg, params):
+    t = jax.tree_util.tree_map(lambda _: True, params)
+    t["vlm"]["base"] = jax.tree_util.tree_map(lambda _: False, params["vlm"]["base"])
+    return t
+
+
+def _toy_get_config(preset="toy", variant="hirt", **overrides):
+    cfg = ToyConfig(variant=variant, async_sampling=variant != "hirt-as",
+                    context_len=1 if variant in ("hirt-ic", "vanilla-vla") else 3)
+    return dataclasses.replace(cfg, **overrides)
+
+
+def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
+    """The Models API of docs/ARCHITECTURE.md as a namespace: name, get_config(preset,
+    variant, **overrides), config_from_dict(d), init_params, vlm_latent, policy_action,
+    trainable_mask, tokenize. "toy" is a tiny pure-jnp stand-in with the same contract."""
+    from hirt_jax.text import tokenize
+    if name == "toy":
+        return types.SimpleNamespace(
+            name="toy", get_config=_toy_get_config, config_from_dict=lambda d: ToyConfig(**d),
+            init_params=_toy_init, vlm_latent=_toy_vlm_latent, policy_action=_toy_policy_action,
+            trainable_mask=_toy_trainable, tokenize=tokenize)
+    m = importlib.import_module(name)
+
+    def from_dict(d):
+        d = dict(d)
+        return m.get_config(d.pop("preset"), d.pop("variant"), **d)
+
+    return types.SimpleNamespace(
+        name=name, get_config=m.get_config, config_from_dict=from_dict, init_params=m.init_params,
+        vlm_latent=m.vlm_latent, policy_action=m.policy_action, trainable_mask=m.trainable_mask,
+        tokenize=tokenize)
+
+
+def config_to_dict(cfg) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _parse_value(s: str):
+    try:
+        return json.loads(s)
+    except ValueError:
+        low = s.lower()
+        if low in ("true", "false"):
+            return low == "true"
+        return s
+
+
+def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_kwargs):
+    """Build (model cfg, TrainConfig). `sets`: "key=value" strings; a key naming a
+    TrainConfig field sets it, otherwise it goes to the model config ("latent_dim=32",
+    "policy.context_len=3" or "policy__context_len=3"). Values are parsed as JSON when
+    possible ("1e-3", "true", "[1, 2]"), else taken as strings. Raises TrainError."""
+    tnames = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    tupd, mupd = dict(train_kwargs), {}
+    for s in sets:
+        if "=" not in s:
+            raise TrainError(f"--set {s!r}: want key=value")
+        k, v = s.split("=", 1)
+        k, val = k.strip(), _parse_value(v.strip())
+        if k in tnames:
+            cur = getattr(TrainConfig(), k)
+            if isinstance(cur, float) and isinstance(val, int) and not isinstance(val, bool):
+                val = float(val)
+            if isinstance(cur, str) and not isinstance(val, str):
+                val = str(v.strip())
+            if type(val) is not type(cur):
+                raise TrainError(f"--set {k}: want {type(cur).__name__}, got {v.strip()!r}")
+            tupd[k] = val
+        else:
+            mupd[k.replace(".", "__")] = val
+    try:
+        mcfg = api.get_config(preset, variant, **mupd)
+    except (ValueError, TypeError) as e:
+        raise TrainError(str(e).splitlines()[0]) from None
+    tcfg = dataclasses.replace(TrainConfig(), **tupd).validate()
+    return mcfg, tcfg
+
+
+# ----------------------------------------------------------------------------- loss / step
+
+
+def compute_dtype(mcfg, tcfg) -> str:
+    return tcfg.compute_dtype or getattr(mcfg, "compute_dtype", "float32") or "float32"
+
+
+def cast_floating(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict):
+    """Returns (loss scalar f32, {'mse', 'bce'}). batch: frames uint8 [B,T,H,W,3],
+    frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32 [B,4]."""
+    p = params if dtype == "float32" else cast_floating(params, jnp.dtype(dtype))
+    latent = api.vlm_latent(mcfg, p, batch["image"], batch["tokens"])
+    dxyz, logit = api.policy_action(mcfg, p, batch["frames"], batch["frame_mask"], latent)
+    target = D.normalise_action(batch["action"], stats)
+    mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
+    grip = (batch["action"][:, 3] > 0.5).astype(jnp.float32)
+    bce = optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip)
+    return jnp.mean(mse + bce), {"mse": jnp.mean(mse), "bce": jnp.mean(bce)}
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything a run needs, built by `build`."""
+    api: Any
+    mcfg: Any
+    tcfg: TrainConfig
+    mesh: Mesh
+    tables: D.Tables
+    stats: dict
+    on_device: bool
+    arrays_host: dict            # numpy: wrist, front, action, tokens
+    arrays_dev: dict | None      # replicated device arrays (+ index tables) when on_device
+    tx: optax.GradientTransformation
+    step_fn: Any                 # (state, data_or_batch, step) -> (state, metrics)
+    eval_fn: Any                 # (params, batch) -> (loss, aux)
+    val_batches: list
+    key: jax.Array               # PRNGKey(seed), uint32 [2]
+    data_bytes: int
+
+
+def make_mesh() -> Mesh:
+    return Mesh(np.array(jax.devices()), ("data",))
+
+
+def _put_global(x: np.ndarray, sharding) -> jax.Array:
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def device_fits(nbytes: int, frac: float) -> bool:
+    try:
+        stats = jax.local_devices()[0].memory_stats() or {}
+    except Exception:  # noqa: BLE001
+        stats = {}
+    limit = stats.get("bytes_limit")
+    if limit is None:  # CPU: "device" memory is host memory; be modest
+        limit = 8 * 2 ** 30
+    return nbytes < frac * limit
+
+
+def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
+    L = int(getattr(mcfg, "max_text_len", 32))
+    return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], L), np.int32)
+
+
+def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Setup:
+    """Validate the demos against the config, compute tables / normalisation, place data,
+    build the optimiser and the jitted steps. Raises TrainError / D.DataError."""
+    tcfg = tcfg.validate()
+    n_dev = jax.device_count()
+    if tcfg.batch_size % n_dev:
+        raise TrainError(f"batch size {tcfg.batch_size} is not divisible by the {n_dev} devices "
+                         f"(use a multiple of {n_dev})")
+    D.validate_demos(demos, tcfg.image_size or None)
+    tables = D.build_tables(demos, tcfg.val_fraction, tcfg.seed)
+    stats = stats or D.norm_stats(demos, tables.train_steps)
+    T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
+    mesh = make_mesh()
+    repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    arrays = {"wrist": np.asarray(demos.wrist), "front": np.asarray(demos.front),
+              "action": np.asarray(demos.action, np.float32), "tokens": tokenize_episodes(api, mcfg, demos)}
+    tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
+    nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
+    if tcfg.data_on_device == "auto":
+        on_device = device_fits(nbytes, tcfg.device_data_max_frac)
+    else:
+        on_device = tcfg.data_on_device == "device"
+    arrays_dev = None
+    if on_device:
+        arrays_dev = {k: _put_global(v, repl) for k, v in {**arrays, **tab}.items()}
+
+    trainable = api.trainable_mask(mcfg, jax.eval_shape(functools.partial(api.init_params, mcfg),
+                                                        jax.random.PRNGKey(0)))
+    abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
+    tx = optim.make_optimizer(abstract, trainable, lr_policy=tcfg.lr_policy, lr_vlm=tcfg.lr_vlm,
+                              warmup_steps=tcfg.warmup_steps, total_steps=tcfg.steps,
+                              weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm,
+                              end_lr_frac=tcfg.end_lr_frac, grad_accum=tcfg.grad_accum)
+    dtype = compute_dtype(mcfg, tcfg)
+    lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
+    key = jax.random.PRNGKey(tcfg.seed)
+    B = tcfg.batch_size
+
+    def step_fn(state, data, step):
+        skey = jax.random.fold_in(key, step)
+        if on_device:
+            idx = D.sample_indices(jax.random.fold_in(skey, 0), data["targets"], data["ep_start"],
+                                   data["step_ep"], B, T, asyn)
+            batch = D.gather(data, idx)
+        else:
+            batch = data
+        batch = jax.lax.with_sharding_constraint(batch, shard)
+        batch = D.augment(jax.random.fold_in(skey, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
+        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        ok = jnp.isfinite(loss)
+        new = {"params": params, "opt_state": opt_state}
+        # A non-finite loss leaves the state untouched (the loop then stops).
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **aux}
+        return new, metrics
+
+    state_sh = repl
+    step_jit = jax.jit(step_fn, donate_argnums=(0,), out_shardings=(state_sh, repl))
+    eval_jit = jax.jit(lambda params, batch: lf(params, batch), out_shardings=repl)
+
+    # Fixed validation windows (no augmentation), built once on the host.
+    val_batches = []
+    if len(tables.val_steps):
+        vkey = jax.random.fold_in(jax.random.PRNGKey(tcfg.seed), 2 ** 31 - 1)
+        for i in range(max(tcfg.val_batches, 1)):
+            idx = jax.device_get(D.sample_indices(jax.random.fold_in(vkey, i), tables.val_steps,
+                                                  tables.ep_start, tables.step_ep, B, T, asyn))
+            hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
+            val_batches.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
+    return Setup(api, mcfg, tcfg, mesh, tables, stats, on_device, arrays, arrays_dev, tx, step_jit,
+                 eval_jit, val_batches, key, nbytes)
+
+
+def init_state(setup: Setup) -> dict:
+    """{'params', 'opt_state'} replicated over the mesh (params from PRNGKey(seed) folded)."""
+    repl = NamedSharding(setup.mesh, P())
+    pkey = jax.random.fold_in(setup.key, 2 ** 31 - 2)
+    params = jax.jit(functools.partial(setup.api.init_params, setup.mcfg), out_shardings=repl)(pkey)
+    opt_state = jax.jit(setup.tx.init, out_shardings=repl)(params)
+    return {"params": params, "opt_state": opt_state}
+
+
+def abstract_state(setup: Setup) -> dict:
+    repl = NamedSharding(setup.mesh, P())
+    params = jax.eval_shape(functools.partial(setup.api.init_params, setup.mcfg), jax.random.PRNGKey(0))
+    opt = jax.eval_shape(setup.tx.init, params)
+    f = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl)  # noqa: E731
+    return {"params": jax.tree_util.tree_map(f, params), "opt_state": jax.tree_util.tree_map(f, opt)}
+
+
+def host_loader(setup: Setup, start_step: int) -> D.HostLoader:
+    shard = NamedSharding(setup.mesh, P("data"))
+    tab = {"targets": setup.tables.train_steps, "ep_start": setup.tables.ep_start,
+           "step_ep": setup.tables.step_ep}
+    return D.HostLoader(setup.arrays_host, tab, setup.key, setup.tcfg.batch_size,
+                        int(setup.mcfg.context_len), bool(setup.mcfg.async_sampling), start_step,
+                        put=lambda b: jax.tree_util.tree_map(lambda x: _put_global(x, shard), b),
+                        prefetch=setup.tcfg.prefetch)
+
+
+def validate(setup: Setup, params) -> float | None:
+    if not setup.val_batches:
+        return None
+    losses = [float(setup.eval_fn(params, b)[0]) for b in setup.val_batches]
+    return float(np.mean(losses))
+
+
+# ----------------------------------------------------------------------------- loop
+
+
+def run_meta(setup: Setup, demos, extra: dict | None = None) -> dict:
+    dm = dict(getattr(demos, "meta", {}) or {})
+    tasks = dm.get("tasks") or sorted({str(t) for t in demos.ep_task})
+    meta = {"model_api": setup.api.name, "preset": setup.mcfg.preset, "variant": setup.mcfg.variant,
+            "tasks": list(tasks), "env_config": dm.get("env_config", {}),
+            "image_size": D.demos_image_size(demos), "split": dm.get("split"),
+            "data_config_hash": dm.get("config_hash"),
+            "n_episodes": int(len(demos.ep_offset)), "train_episodes": setup.tables.train_eps.tolist(),
+            "val_episodes": setup.tables.val_eps.tolist(), "jax_version": jax.__version__,
+            "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}"}
+    meta.update(extra or {})
+    return meta
+
+
+def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = False,
+          stop_after: int | None = None, meta_extra: dict | None = None, progress: bool = True,
+          log=print) -> dict:
+    """Train (or resume) into run_dir. `stop_after` ends this invocation after that global
+    step (a simulated kill; the last step is checkpointed). Returns {'params', 'step',
+    'val_loss', 'history', 'setup'}. Raises TrainError (incl. NonFiniteLoss) / D.DataError."""
+    from hirt_jax import checkpoint as C
+
+    ckpt = C.RunCheckpointer(run_dir, keep_last=tcfg.keep_last)
+    latest = ckpt.latest_step()
+    config = {"model": config_to_dict(mcfg), "train": config_to_dict(tcfg), "model_api": api.name}
+    stats = None
+    if latest is not None and not resume:
+        ckpt.close()
+        raise TrainError(f"{run_dir} already holds checkpoints (step {latest}); pass --resume to "
+                         "continue it or choose another --out")
+    if latest is not None:
+        saved = ckpt.restore_json(latest)
+        C.check_compatible(saved["config"], config, saved["meta"], demos)
+        stats = saved["norm_stats"]
+    setup = build(api, mcfg, tcfg, demos, stats)
+    meta = run_meta(setup, demos, meta_extra)
+    if latest is not None:
+        restored = ckpt.restore_train(latest, abstract_state(setup))
+        state, step = restored["state"], restored["step"]
+        log(f"resumed {run_dir} at step {step}")
+    else:
+        state, step = init_state(setup), 0
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(config, f, indent=1)
+
+    from tensorboardX import SummaryWriter
+    tb = SummaryWriter(os.path.join(run_dir, "tb"))
+    mfile = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+    end = tcfg.steps if stop_after is None else min(tcfg.steps, stop_after)
+    loader = None if setup.on_device or step >= end else host_loader(setup, step)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=tcfg.steps, initial=step, desc="train", dynamic_ncols=True, leave=True)
+    history, val_loss, pending = [], None, []
+    last_t, last_s = time.perf_counter(), step
+    best = ckpt.best_val()
+
+    def save(s, params_state, v):
+        ckpt.save(s, params_state, rng=np.asarray(jax.device_get(setup.key)), config=config,
+                  norm_stats=setup.stats, meta={**meta, "step": s, "val_loss": v,
+                                                "sampler": {"seed": tcfg.seed, "step": s}},
+                  val_loss=v)
+
+    def emit(rec):
+        mfile.write(json.dumps(rec) + "\n")
+        mfile.flush()
+        for k, v in rec.items():
+            if k != "step" and v is not None:
+                tb.add_scalar(f"train/{k}" if k != "val_loss" else "val/loss", v, rec["step"])
+
+    try:
+        while step < end:
+            if setup.on_device:
+                new_state, m = setup.step_fn(state, setup.arrays_dev, jnp.int32(step))
+            else:
+                s_loader, batch = next(loader)
+                assert s_loader == step, (s_loader, step)
+                new_state, m = setup.step_fn(state, batch, jnp.int32(step))
+            state = new_state
+            step += 1
+            pending.append((step, m))
+            boundary = step % tcfg.val_every == 0 or step == end
+            if step % tcfg.log_every == 0 or boundary:
+                recs = jax.device_get(pending)
+                pending = []
+                for s, mm in recs:
+                    mm = {k: float(v) for k, v in mm.items()}
+                    if not math.isfinite(mm["loss"]):
+                        last = ckpt.latest_step()
+                        raise NonFiniteLoss(
+                            f"non-finite loss ({mm['loss']}) at step {s}; training stopped, last good "
+                            f"checkpoint: {'step ' + str(last) if last is not None else 'none'} in "
+                            f"{ckpt.directory} (lower the learning rate or check the data)")
+                    history.append((s, mm["loss"]))
+                now = time.perf_counter()
+                sps = (step - last_s) * tcfg.batch_size / max(now - last_t, 1e-9)
+                last_t, last_s = now, step
+                rec = {"step": step, **mm, "samples_per_s": sps,
+                       "lr_policy": float(optim.schedule(tcfg.lr_policy, tcfg.warmup_steps // tcfg.grad_accum,
+                                                         max(tcfg.steps // tcfg.grad_accum, 1),
+                                                         tcfg.end_lr_frac)(step // tcfg.grad_accum))}
+                if boundary:
+                    val_loss = validate(setup, state["params"])
+                    rec["val_loss"] = val_loss
+                    save(step, state, val_loss)
+                    if val_loss is not None:
+                        best = val_loss if best is None else min(best, val_loss)
+                emit(rec)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{mm['loss']:.4f}", sps=f"{sps:.0f}",
+                                    **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        if loader is not None:
+            loader.close()
+        ckpt.close()
+        mfile.close()
+        tb.close()
+    return {"params": state["params"], "state": state, "step": step, "val_loss": val_loss,
+            "best_val_loss": best, "history": history, "setup": setup}

@@ -1,0 +1,395 @@
+"""Batched closed-loop rollouts: whole episodes of B envs with a hierarchical policy in one jit.
+
+The rollout joins an env and a model only through two pure functions:
+
+    vlm_fn(image uint8 [B,H,W,3], tokens int32 [B,L]) -> latent float32 [B,D]
+    policy_fn(frames uint8 [B,T,H,W,3], frame_mask bool [B,T], latent [B,D]) -> action f32 [B,4]
+
+(or a stateful `Policy`, used for the scripted experts). `env` is anything with the Env API of
+docs/ARCHITECTURE.md: `reset(key) -> State`, `step(State, action[4]) -> State` for ONE env
+(the rollout vmaps them), `State.obs["front"|"wrist"]` uint8 [H,W,3], `State.success`,
+`State.done`.
+
+Semantics (exact; tested in tests/test_rollout.py)
+--------------------------------------------------
+Time is counted in control ticks s = 0 .. N-1 (N = episode length, ctrl_dt each). o_s is the
+observation before action s is applied; tick s applies one action and steps the env once.
+
+* The policy makes *calls*; call n starts at tick S_n, reads the frame history
+  o_{S_n-T+1..S_n} (wrist camera; before the episode start the first frame is repeated and
+  `frame_mask` is False there, exactly as `hirt_jax.data` builds training windows) and the
+  newest *delivered* latent, and takes c_n >= 1 ticks: S_{n+1} = S_n + c_n. Its action is
+  applied from tick S_n + c_n - 1 (one tick of compute is what the ideal simulation setting
+  already grants: act on o_s during tick s) until the next call's action replaces it.
+* The VLM is *launched* at policy calls n with n mod k == 0 (k = refresh interval) on the
+  front image o_{S_n} and the instruction; its latent is *delivered* d ticks later (latency
+  d): calls starting at a tick >= S_n + d use it, earlier calls keep the previous latent.
+  With one policy call per tick (the default) this is exactly: the VLM runs at t ≡ 0 (mod k),
+  and a latent computed at t_k is used from t_k + d on. d >= k means several latents are in
+  flight at once (a pipelined VLM); the rollout keeps them in a small ring buffer.
+* Episode start (a choice, documented here): the world waits for the first latent and the
+  first action. Launch 0 (t = 0) is delivered at tick 0 whatever d is, and the action of
+  call 0 is applied from tick 0 whatever c_0 is. Staleness applies from then on.
+* Non-due compute never runs: the VLM and the policy sit in `lax.cond`s whose predicates
+  are *unbatched scalars* from a static, host-computed `Schedule` (scanned as xs), so they
+  stay real conditionals (the batch lives inside the functions, nothing vmaps the cond).
+  The VLM's cost per tick therefore scales as 1/k (bench/vlm_interval_cost.py shows it).
+* Ideal mode (`Schedule.ideal(N, k, d)`): one policy call per tick, VLM launches at
+  t ≡ 0 (mod k), delivered d ticks later. This is the paper's simulation setting for d = 0.
+* Latency-aware mode (`Schedule.latency_aware(...)`): measured or given per-module compute
+  times (scaled by a simulated hardware factor) become ticks: the world keeps moving while
+  the models compute.
+  - "parallel": the VLM runs beside the policy (HiRT's asynchronous mode): d = ceil(T_vlm /
+    ctrl_dt) ticks of staleness; each policy call takes h = max(1, ceil(T_policy / ctrl_dt))
+    ticks, and the previous action is held meanwhile.
+  - "in-turn": one device runs the VLM, then the policy, in the same call: a VLM call's
+    latent is used at once (d = 0) but that call takes ceil((T_vlm + T_policy) / ctrl_dt)
+    ticks, stalling the policy; other calls take ceil(T_policy / ctrl_dt).
+  A VLM-every-step policy (k = 1) thus acts every few ticks on the moving-target tasks.
+* Termination: per env, the episode stops counting at its first success or when the env says
+  done (limit, NaN); later ticks still run (the batch moves in lock-step) but change nothing
+  in the results. `steps` = ticks until success (1-based) or the number of ticks counted.
+
+Batches are sharded over all local devices along the env axis (`jax.sharding.Mesh`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+VlmFn = Callable[[jax.Array, jax.Array], jax.Array]
+PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+LATENCY_MODES = ("none", "parallel", "in-turn")
+
+
+# ----------------------------------------------------------------------------------------
+# Schedule (host side, static)
+# ----------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """Static per-tick schedule of one episode (numpy, length N each). Build it with
+    `Schedule.ideal` or `Schedule.latency_aware`; all envs of a batch share it.
+
+    vlm_launch  bool  [N]  launch the VLM on o_s this tick (before the policy call)
+    vlm_slot    int32 [N]  ring slot the launched latent is written to
+    policy_call bool  [N]  a policy call starts this tick (reads o_s frames)
+    read_slot   int32 [N]  ring slot of the newest delivered latent (read by the call)
+    release     bool  [N]  the newest call's action becomes the applied action this tick
+    n_slots     int        ring size (latents in flight + the one in use)
+    """
+    vlm_launch: np.ndarray
+    vlm_slot: np.ndarray
+    policy_call: np.ndarray
+    read_slot: np.ndarray
+    release: np.ndarray
+    n_slots: int
+    interval: int
+    vlm_delay: int
+    mode: str = "none"
+    call_ticks: tuple[int, ...] = ()     # ticks per policy call (diagnostics)
+
+    def __post_init__(self):
+        n = len(self.vlm_launch)
+        for f in ("vlm_slot", "policy_call", "read_slot", "release"):
+            if len(getattr(self, f)) != n:
+                raise ValueError(f"Schedule.{f} has length {len(getattr(self, f))}, expected {n}")
+
+    def __hash__(self):  # usable as a static jit argument
+        return hash((self.length, self.interval, self.vlm_delay, self.mode, self.n_slots,
+                     self.vlm_launch.tobytes(), self.policy_call.tobytes(),
+                     self.read_slot.tobytes(), self.release.tobytes()))
+
+    def __eq__(self, other):
+        return isinstance(other, Schedule) and hash(self) == hash(other)
+
+    @property
+    def length(self) -> int:
+        return len(self.vlm_launch)
+
+    @property
+    def n_vlm_calls(self) -> int:
+        return int(self.vlm_launch.sum())
+
+    @property
+    def n_policy_calls(self) -> int:
+        return int(self.policy_call.sum())
+
+    def xs(self) -> dict:
+        """The per-tick arrays as jnp (the scan's xs)."""
+        return {"t": jnp.arange(self.length, dtype=jnp.int32),
+                "vlm_launch": jnp.asarray(self.vlm_launch, bool),
+                "vlm_slot": jnp.asarray(self.vlm_slot, jnp.int32),
+                "policy_call": jnp.asarray(self.policy_call, bool),
+                "read_slot": jnp.asarray(self.read_slot, jnp.int32),
+                "release": jnp.asarray(self.release, bool)}
+
+    # -- constructors --------------------------------------------------------------------
+    @staticmethod
+    def from_calls(length: int, call_ticks, interval: int, vlm_delay: int,
+                   mode: str = "none") -> "Schedule":
+        """Builds the tick arrays from per-call durations (see the module doc).
+
+        call_ticks: callable n -> ticks of policy call n (>= 1); interval k >= 1; vlm_delay
+        d >= 0 ticks (delivery of launch j >= 1 at its launch tick + d; launch 0 at tick 0).
+        """
+        _check_interval(interval)
+        if vlm_delay < 0:
+            raise ValueError(f"latency must be >= 0 control steps, got {vlm_delay}")
+        if length < 1:
+            raise ValueError(f"episode length must be >= 1, got {length}")
+        starts, durs = [], []
+        s, n = 0, 0
+        while s < length:
+            c = int(call_ticks(n))
+            if c < 1:
+                raise ValueError(f"policy call {n} takes {c} ticks; must be >= 1")
+            starts.append(s), durs.append(c)
+            s, n = s + c, n + 1
+        launch_ticks = [st for i, st in enumerate(starts) if i % interval == 0]
+        deliver = [0] + [lt + vlm_delay for lt in launch_ticks[1:]]
+        policy_call = np.zeros(length, bool)
+        release = np.zeros(length, bool)
+        vlm_launch = np.zeros(length, bool)
+        launch_idx = np.full(length, -1, np.int64)
+        for i, lt in enumerate(launch_ticks):
+            vlm_launch[lt] = True
+            launch_idx[lt] = i
+        read_idx = np.zeros(length, np.int64)        # newest launch delivered by tick s
+        j = 0
+        for t in range(length):
+            while j + 1 < len(deliver) and deliver[j + 1] <= t:
+                j += 1
+            read_idx[t] = j
+        for i, (st, c) in enumerate(zip(starts, durs)):
+            policy_call[st] = True
+            r = st if i == 0 else st + c - 1
+            if r < length:
+                release[r] = True
+        # Ring size: launches live from their launch until the next one is delivered.
+        latest = np.maximum.accumulate(np.where(launch_idx >= 0, launch_idx, 0))
+        n_slots = int((latest - read_idx).max()) + 1
+        vlm_slot = np.where(launch_idx >= 0, launch_idx % n_slots, 0).astype(np.int32)
+        return Schedule(vlm_launch, vlm_slot, policy_call, (read_idx % n_slots).astype(np.int32),
+                        release, n_slots, interval, vlm_delay, mode, tuple(durs))
+
+    @staticmethod
+    def ideal(length: int, interval: int = 1, latency: int = 0) -> "Schedule":
+        """One policy call per tick; VLM at t ≡ 0 (mod k), its latent used from t + d."""
+        return Schedule.from_calls(length, lambda n: 1, interval, latency, "none")
+
+    @staticmethod
+    def latency_aware(length: int, interval: int, t_vlm_s: float, t_policy_s: float,
+                      ctrl_dt: float = 0.05, mode: str = "in-turn",
+                      time_scale: float = 1.0) -> "Schedule":
+        """Compute times (seconds, at batch 1; multiplied by `time_scale`, e.g. 4.0 for
+        hardware 4x slower than the one measured) turned into ticks of ctrl_dt."""
+        if mode not in ("parallel", "in-turn"):
+            raise ValueError(f"latency mode must be 'parallel' or 'in-turn', got {mode!r}")
+        if min(t_vlm_s, t_policy_s) < 0 or time_scale <= 0 or ctrl_dt <= 0:
+            raise ValueError("compute times must be >= 0, time_scale and ctrl_dt > 0")
+        tv, tp = t_vlm_s * time_scale, t_policy_s * time_scale
+        ticks = lambda sec: max(1, math.ceil(sec / ctrl_dt - 1e-9))  # noqa: E731
+        _check_interval(interval)
+        if mode == "parallel":
+            d = math.ceil(tv / ctrl_dt - 1e-9)
+            h = ticks(tp)
+            return Schedule.from_calls(length, lambda n: h, interval, d, mode)
+        return Schedule.from_calls(
+            length, lambda n: ticks(tv + tp) if n % interval == 0 else ticks(tp),
+            interval, 0, mode)
+
+
+def _check_interval(k) -> None:
+    if not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 1:
+        raise ValueError(f"VLM refresh interval must be an integer >= 1, got {k!r}")
+
+
+# ----------------------------------------------------------------------------------------
+# Policies
+# ----------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A (possibly stateful) policy for the rollout.
+
+    init(state: batched env State) -> carry pytree (leading axis B)
+    act(carry, state, frames [B,T,H,W,3], frame_mask [B,T], latent [B,D]) -> (action [B,4], carry)
+    """
+    init: Callable[[Any], Any]
+    act: Callable[..., tuple[jax.Array, Any]]
+
+
+def from_policy_fn(policy_fn: PolicyFn) -> Policy:
+    """Wraps a stateless learned policy (frames, frame_mask, latent) -> action [B,4]."""
+    return Policy(init=lambda state: jnp.zeros((), jnp.int32),
+                  act=lambda carry, state, frames, mask, latent: (
+                      policy_fn(frames, mask, latent).astype(jnp.float32), carry))
+
+
+def expert_policy(env) -> Policy:
+    """The env's scripted expert as a Policy (uses privileged `obs["state"]`, ignores the
+    latent and frames), so `--expert` runs through the same rollout code path."""
+    def init(state):
+        b = state.success.shape[0]
+        e0 = env.expert_init() if hasattr(env, "expert_init") else jnp.zeros((), jnp.int32)
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), e0)
+
+    def act(carry, state, frames, mask, latent):
+        a, carry = jax.vmap(env.expert)(state.obs["state"], carry)
+        return a.astype(jnp.float32), carry
+
+    return Policy(init, act)
+
+
+def null_vlm(image, tokens):
+    """A VLM stand-in for policies that need no latent (experts): zeros [B, 1]."""
+    return jnp.zeros((image.shape[0], 1), jnp.float32)
+
+
+# ----------------------------------------------------------------------------------------
+# Rollout
+# ----------------------------------------------------------------------------------------
+class RolloutResult(NamedTuple):
+    """success bool [B]; steps int32 [B] (ticks to success, 1-based, else ticks counted);
+    n_vlm int32 [] and n_policy int32 [] (calls executed, counted inside the conds);
+    actions f32 [N,B,4] applied actions (if record_actions); front / wrist uint8
+    [N+1,V,H,W,3] frames of the first V envs (if record_frames=V > 0), o_0 .. o_N."""
+    success: jax.Array
+    steps: jax.Array
+    n_vlm: jax.Array
+    n_policy: jax.Array
+    actions: jax.Array | None = None
+    front: jax.Array | None = None
+    wrist: jax.Array | None = None
+
+
+def _push(frames, mask, new):
+    """frames [B,T,...], mask [B,T], new [B,...] -> history shifted left, newest last."""
+    frames = jnp.concatenate([frames[:, 1:], new[:, None]], axis=1)
+    mask = jnp.concatenate([mask[:, 1:], jnp.ones_like(mask[:, :1])], axis=1)
+    return frames, mask
+
+
+def init_history(wrist0, context: int):
+    """wrist0 uint8 [B,H,W,3] -> frames [B,T,H,W,3] (o_0 repeated), mask [B,T] (last only)."""
+    frames = jnp.repeat(wrist0[:, None], context, axis=1)
+    mask = jnp.zeros(frames.shape[:2], bool).at[:, -1].set(True)
+    return frames, mask
+
+
+def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, schedule: Schedule,
+                       context: int, record_actions: bool = False, record_frames: int = 0):
+    """Runs one episode from a batched initial State (traceable; see `rollout`).
+
+    state0: batched State (leading axis B); tokens int32 [B,L]. Returns RolloutResult.
+    """
+    B = state0.success.shape[0]
+    frames, mask = init_history(state0.obs["wrist"], context)
+    latent_shape = jax.eval_shape(vlm_fn, state0.obs["front"], tokens)
+    ring = jnp.zeros((schedule.n_slots,) + tuple(latent_shape.shape), latent_shape.dtype)
+    pcarry = policy.init(state0)
+    a_shape = jax.eval_shape(lambda c: policy.act(c, state0, frames, mask, ring[0])[0], pcarry)
+    zero_a = jnp.zeros(a_shape.shape, jnp.float32)
+    carry = dict(state=state0, frames=frames, mask=mask, ring=ring, pcarry=pcarry,
+                 pending=zero_a, applied=zero_a, success=jnp.zeros(B, bool),
+                 finished=jnp.zeros(B, bool), steps=jnp.zeros(B, jnp.int32),
+                 n_vlm=jnp.zeros((), jnp.int32), n_policy=jnp.zeros((), jnp.int32))
+    step_env = jax.vmap(env.step)
+
+    def tick(c, x):
+        st = c["state"]
+        # 1. VLM (only when due: a real conditional on an unbatched scalar).
+        ring, n_vlm = jax.lax.cond(
+            x["vlm_launch"],
+            lambda r, n: (r.at[x["vlm_slot"]].set(vlm_fn(st.obs["front"], tokens)
+                                                  .astype(r.dtype)), n + 1),
+            lambda r, n: (r, n), c["ring"], c["n_vlm"])
+        # 2. Policy call (only when due).
+        latent = ring[x["read_slot"]]
+        pending, pcarry, n_pol = jax.lax.cond(
+            x["policy_call"],
+            lambda p, pc, n: (*policy.act(pc, st, c["frames"], c["mask"], latent), n + 1),
+            lambda p, pc, n: (p, pc, n), c["pending"], c["pcarry"], c["n_policy"])
+        applied = jnp.where(x["release"], pending, c["applied"])
+        # 3. World.
+        nst = step_env(st, applied)
+        counting = ~c["finished"]
+        succ_now = counting & nst.success.astype(bool)
+        steps = c["steps"] + counting.astype(jnp.int32)
+        finished = c["finished"] | succ_now | nst.done.astype(bool)
+        frames, fmask = _push(c["frames"], c["mask"], nst.obs["wrist"])
+        out = {}
+        if record_actions:
+            out["actions"] = applied
+        if record_frames:
+            out["front"] = nst.obs["front"][:record_frames]
+            out["wrist"] = nst.obs["wrist"][:record_frames]
+        return dict(state=nst, frames=frames, mask=fmask, ring=ring, pcarry=pcarry,
+                    pending=pending, applied=applied, success=c["success"] | succ_now,
+                    finished=finished, steps=steps, n_vlm=n_vlm, n_policy=n_pol), out
+
+    c, ys = jax.lax.scan(tick, carry, schedule.xs())
+    front = wrist = None
+    if record_frames:
+        front = jnp.concatenate([state0.obs["front"][None, :record_frames], ys["front"]], 0)
+        wrist = jnp.concatenate([state0.obs["wrist"][None, :record_frames], ys["wrist"]], 0)
+    return RolloutResult(c["success"], c["steps"], c["n_vlm"], c["n_policy"],
+                         ys.get("actions"), front, wrist)
+
+
+def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedule,
+                 context: int, record_actions: bool = False, record_frames: int = 0,
+                 shard: bool = True):
+    """Returns a jitted `run(keys [B,2] or [B] key array, tokens int32 [B,L]) -> RolloutResult`
+    that resets B envs and runs one whole episode (`schedule.length` ticks) in one lax.scan.
+
+    With shard=True and several local devices, B is split over a 1-D Mesh ("batch") of all
+    local devices (B must then be a multiple of the device count; `rollout` pads for you).
+    """
+    if context < 1:
+        raise ValueError(f"context (frames) must be >= 1, got {context}")
+    if not isinstance(policy, Policy):
+        policy = from_policy_fn(policy)
+
+    def run(keys, tokens):
+        state0 = jax.vmap(env.reset)(keys)
+        return rollout_from_state(env, vlm_fn, policy, state0, tokens, schedule, context,
+                                  record_actions, record_frames)
+
+    devices = jax.local_devices()
+    if shard and len(devices) > 1:
+        mesh = Mesh(np.array(devices), ("batch",))
+        in_s = NamedSharding(mesh, P("batch"))
+        jitted = jax.jit(run, in_shardings=(in_s, in_s))
+        run_sharded = lambda keys, tokens: jitted(keys, tokens)  # noqa: E731
+        run_sharded.n_devices = len(devices)
+        return run_sharded
+    fn = jax.jit(run)
+    return fn
+
+
+def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, keys, tokens, schedule: Schedule,
+            context: int, record_actions: bool = False, record_frames: int = 0,
+            shard: bool = True) -> RolloutResult:
+    """Convenience: build, pad the batch to a multiple of the local device count, run, and
+    strip the padding. keys: [B] typed key array or uint32 [B,2]; tokens int32 [B,L]."""
+    n_dev = len(jax.local_devices()) if shard else 1
+    B = keys.shape[0]
+    pad = (-B) % n_dev
+    if pad:
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)], 0)
+        tokens = jnp.concatenate([tokens, jnp.repeat(tokens[-1:], pad, 0)], 0)
+    fn = make_rollout(env, vlm_fn, policy, schedule, context, record_actions, record_frames,
+                      shard)
+    res = fn(keys, jnp.asarray(tokens))
+    if pad:
+        res = res._replace(success=res.success[:B], steps=res.steps[:B],
+                           actions=None if res.actions is None else res.actions[:, :B])
+    return res

@@ -1,0 +1,237 @@
+"""Rollout semantics tests, on a tiny pure-JAX stand-in env with the Env API of docs/ARCHITECTURE.md,.
+
+A point mass in 3-D chases a random target. Images are 8x8 and *encode the state*:
+front[..., 0] = step_count, front[..., 1] = quantised pos x, front[..., 2] = a per-seed byte;
+wrist[..., 0] = step_count, wrist[..., 1] = quantised pos y, wrist[..., 2] = quantised pos z.
+"""
+from __future__ import annotations
+
+import hirt_jax  # noqa: F401  (XLA flag before jax)
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+H = 8
+
+
+@struct.dataclass
+class FakeState:
+    pos: jax.Array
+    target: jax.Array
+    obs: dict
+    reward: jax.Array
+    success: jax.Array
+    done: jax.Array
+    step_count: jax.Array
+    info: dict
+
+
+def _q(x):
+    return jnp.clip(jnp.round(x * 100.0 + 128.0), 0, 255).astype(jnp.uint8)
+
+
+class FakeEnv:
+    def __init__(self, episode_length: int = 12, max_delta: float = 0.05, tol: float = 0.03):
+        self.episode_length = episode_length
+        self.max_delta = max_delta
+        self.tol = tol
+
+    def _obs(self, pos, target, t, seed_byte):
+        front = jnp.stack([jnp.full((H, H), t % 256, jnp.uint8), jnp.full((H, H), _q(pos[0])),
+                           jnp.full((H, H), seed_byte)], -1)
+        wrist = jnp.stack([jnp.full((H, H), t % 256, jnp.uint8), jnp.full((H, H), _q(pos[1])),
+                           jnp.full((H, H), _q(pos[2]))], -1)
+        return {"front": front, "wrist": wrist,
+                "state": {"pos": pos, "target": target}}
+
+    def reset(self, key):
+        k1, k2 = jax.random.split(key)
+        target = jax.random.uniform(k1, (3,), minval=-0.3, maxval=0.3)
+        seed_byte = jax.random.randint(k2, (), 0, 256).astype(jnp.uint8)
+        pos = jnp.zeros(3)
+        t = jnp.zeros((), jnp.int32)
+        return FakeState(pos, target, self._obs(pos, target, t, seed_byte), jnp.float32(0.0),
+                         jnp.array(False), jnp.array(False), t, {"seed_byte": seed_byte})
+
+    def step(self, s: FakeState, action):
+        pos = s.pos + jnp.clip(action[:3], -self.max_delta, self.max_delta)
+        t = s.step_count + 1
+        dist = jnp.linalg.norm(pos - s.target)
+        success = dist < self.tol
+        done = success | (t >= self.episode_length)
+        return s.replace(pos=pos, obs=self._obs(pos, s.target, t, s.info["seed_byte"]),
+                         reward=-dist, success=success, done=done, step_count=t)
+
+    def instruction(self, key) -> str:
+        return "reach the target"
+
+    def expert_init(self):
+        return jnp.zeros((), jnp.int32)
+
+    def expert(self, state, es):
+        a = jnp.clip(state["target"] - state["pos"], -self.max_delta, self.max_delta)
+        return jnp.concatenate([a, jnp.ones(1)]), es + 1
+
+
+def probe_vlm(image, tokens):
+    """latent [B,2] = (step encoded in the front image, token sum)."""
+    return jnp.stack([image[:, 0, 0, 0].astype(jnp.float32),
+                      tokens.sum(-1).astype(jnp.float32)], -1)
+
+
+def probe_policy(frames, mask, latent):
+    """action [B,4] = (latent step, newest frame step, #real frames, oldest frame step)."""
+    return jnp.stack([latent[:, 0], frames[:, -1, 0, 0, 0].astype(jnp.float32),
+                      mask.sum(-1).astype(jnp.float32),
+                      frames[:, 0, 0, 0, 0].astype(jnp.float32)], -1)
+
+
+def feedback_vlm(image, tokens):
+    f = image[:, 0, 0].astype(jnp.float32) / 255.0            # [B,3]
+    return jnp.concatenate([f, jnp.sin(f * 3.0)], -1)           # [B,6]
+
+
+def feedback_policy(frames, mask, latent):
+    """A smooth policy whose action depends on the frames, mask and latent (closes the loop)."""
+    f = frames[:, :, 0, 0].astype(jnp.float32) / 255.0          # [B,T,3]
+    f = (f * mask[..., None]).sum(1) / mask.sum(1, keepdims=True)
+    z = jnp.concatenate([f, latent], -1)                        # [B,9]
+    w = jnp.sin(jnp.arange(z.shape[-1] * 4, dtype=jnp.float32).reshape(z.shape[-1], 4))
+    return 0.05 * jnp.tanh(z @ w - 0.3)
+
+
+# ----------------------------------------------------------------------------------------
+import numpy as np
+import pytest
+
+from hirt_jax.rollout import Schedule, expert_policy, from_policy_fn, make_rollout, null_vlm, rollout
+
+T_CTX = 3
+B = 4
+
+
+def _keys(seeds):
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
+
+
+def _tokens(b):
+    return jnp.tile(jnp.arange(1, 6, dtype=jnp.int32)[None], (b, 1))
+
+
+def reference_loop(env, vlm_fn, policy_fn, keys, tokens, length, k, d, context):
+    """Plain Python, straight from the rule: VLM at t % k == 0 on o_t; at tick t the policy
+    uses the newest latent launched at t_k with t_k + d <= t (or t_k = 0)."""
+    step = jax.jit(jax.vmap(env.step))
+    state = jax.vmap(env.reset)(keys)
+    wr = [state.obs["wrist"]]
+    latents, actions = {}, []
+    success = np.zeros(keys.shape[0], bool)
+    finished = np.zeros(keys.shape[0], bool)
+    steps = np.zeros(keys.shape[0], np.int32)
+    for t in range(length):
+        if t % k == 0:
+            latents[t] = vlm_fn(state.obs["front"], tokens)
+        use = max(tk for tk in latents if tk == 0 or tk + d <= t)
+        hist = [wr[max(0, t - context + 1 + i)] for i in range(context)]
+        mask = jnp.asarray([[t - context + 1 + i >= 0 for i in range(context)]] * keys.shape[0])
+        a = policy_fn(jnp.stack(hist, 1), mask, latents[use])
+        actions.append(np.asarray(a))
+        state = step(state, a)
+        wr.append(state.obs["wrist"])
+        counting = ~finished
+        s_now = counting & np.asarray(state.success)
+        steps += counting
+        success |= s_now
+        finished |= s_now | np.asarray(state.done)
+    return success, steps, np.stack(actions)
+
+
+@pytest.mark.parametrize("k,d", [(1, 0), (2, 0), (3, 1), (4, 2), (2, 3), (1, 2)])
+def test_latent_changes_exactly_at_scheduled_steps(k, d):
+    n = 12
+    env = FakeEnv(episode_length=100)
+    sch = Schedule.ideal(n, k, d)
+    res = rollout(env, probe_vlm, probe_policy, _keys(range(B)), _tokens(B), sch, T_CTX,
+                  record_actions=True)
+    a = np.asarray(res.actions)                                   # [N,B,4]
+    expect = [max(tk for tk in range(0, t + 1, k) if tk == 0 or tk + d <= t) for t in range(n)]
+    np.testing.assert_array_equal(a[:, 0, 0], expect)
+    np.testing.assert_array_equal(a[:, :, 1], np.arange(n)[:, None].repeat(B, 1))  # newest = o_t
+    np.testing.assert_array_equal(a[:, 0, 2], np.minimum(np.arange(n) + 1, T_CTX))  # mask
+    np.testing.assert_array_equal(a[:, 0, 3], np.maximum(np.arange(n) - T_CTX + 1, 0))  # pad rep
+    assert int(res.n_vlm) == len(range(0, n, k)) and int(res.n_policy) == n
+
+
+@pytest.mark.parametrize("k,d", [(1, 0), (3, 2), (2, 5)])
+def test_scan_equals_python_loop(k, d):
+    env = FakeEnv(episode_length=10, tol=0.12)
+    keys, toks = _keys([3, 7, 11, 19]), _tokens(4)
+    res = rollout(env, feedback_vlm, feedback_policy, keys, toks, Schedule.ideal(10, k, d), T_CTX,
+                  record_actions=True)
+    succ, steps, acts = reference_loop(env, feedback_vlm, feedback_policy, keys, toks, 10, k, d, T_CTX)
+    np.testing.assert_allclose(np.asarray(res.actions), acts, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(res.success), succ)
+    np.testing.assert_array_equal(np.asarray(res.steps), steps)
+
+
+def test_envs_in_batch_are_independent():
+    env = FakeEnv(episode_length=10, tol=0.12)
+    sch = Schedule.ideal(10, 2, 1)
+    run = make_rollout(env, feedback_vlm, feedback_policy, sch, T_CTX, record_actions=True)
+    r1 = run(_keys([1, 2, 3, 4]), _tokens(4))
+    r2 = run(_keys([1, 2, 99, 4]), _tokens(4))
+    a1, a2 = np.asarray(r1.actions), np.asarray(r2.actions)
+    keep = [0, 1, 3]
+    np.testing.assert_array_equal(a1[:, keep], a2[:, keep])
+    np.testing.assert_array_equal(np.asarray(r1.steps)[keep], np.asarray(r2.steps)[keep])
+    assert not np.array_equal(a1[:, 2], a2[:, 2])
+
+
+def test_expert_through_same_path_and_success_stops_counting():
+    env = FakeEnv(episode_length=30, tol=0.03)
+    res = rollout(env, null_vlm, expert_policy(env), _keys(range(6)), _tokens(6),
+                  Schedule.ideal(30, 4), T_CTX, record_frames=2)
+    assert bool(res.success.all())
+    # target within 0.3 per axis, 0.05 per step -> at most 6 ticks
+    assert int(res.steps.max()) <= 7 and int(res.steps.min()) >= 1
+    assert res.front.shape == (31, 2, H, H, 3)
+    np.testing.assert_array_equal(np.asarray(res.front[:, 0, 0, 0, 0]), np.arange(31))
+
+
+def test_latency_aware_in_turn_schedule():
+    # T_vlm 0.12 s + T_pol 0.01 s -> a VLM call takes 3 ticks, a policy-only call 1 tick.
+    s = Schedule.latency_aware(12, 2, 0.12, 0.01, ctrl_dt=0.05, mode="in-turn")
+    assert s.call_ticks[:4] == (3, 1, 3, 1)
+    np.testing.assert_array_equal(np.flatnonzero(s.policy_call), [0, 3, 4, 7, 8, 11])
+    np.testing.assert_array_equal(np.flatnonzero(s.vlm_launch), [0, 4, 8])
+    np.testing.assert_array_equal(np.flatnonzero(s.release), [0, 3, 6, 7, 10, 11])
+    # run it: the applied action is held between releases
+    env = FakeEnv(episode_length=100)
+    res = rollout(env, probe_vlm, probe_policy, _keys(range(2)), _tokens(2), s, T_CTX,
+                  record_actions=True)
+    a = np.asarray(res.actions)[:, 0]
+    np.testing.assert_array_equal(a[:, 1], [0, 0, 0, 3, 3, 3, 4, 7, 7, 7, 8, 11])  # obs tick
+    np.testing.assert_array_equal(a[:, 0], [0, 0, 0, 0, 0, 0, 4, 4, 4, 4, 8, 8])  # latent
+    assert int(res.n_vlm) == 3 and int(res.n_policy) == 6
+
+
+def test_latency_aware_parallel_schedule_and_time_scale():
+    # VLM 0.12 s -> d = 3; policy 0.07 s -> every 2 ticks; k = 2 policy calls
+    s = Schedule.latency_aware(12, 2, 0.12, 0.07, ctrl_dt=0.05, mode="parallel")
+    assert s.vlm_delay == 3 and set(s.call_ticks) == {2}
+    np.testing.assert_array_equal(np.flatnonzero(s.vlm_launch), [0, 4, 8])
+    np.testing.assert_array_equal(np.flatnonzero(s.release), [0, 3, 5, 7, 9, 11])
+    s2 = Schedule.latency_aware(12, 1, 0.03, 0.01, ctrl_dt=0.05, mode="parallel", time_scale=4.0)
+    assert s2.vlm_delay == 3 and set(s2.call_ticks) == {1}
+    fast = Schedule.latency_aware(12, 1, 0.0, 0.01, mode="in-turn")
+    assert fast == Schedule.ideal(12, 1, 0).__class__.from_calls(12, lambda n: 1, 1, 0, "in-turn")
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_bad_interval_is_a_clear_error(bad):
+    with pytest.raises(ValueError, match="interval"):
+        Schedule.ideal(10, bad)
+    with pytest.raises(ValueError, match="latency"):
+        Schedule.ideal(10, 1, -1)
+    with pytest.raises(ValueError, match="latency mode"):
+        Schedule.latency_aware(10, 1, 0.1, 0.01, mode="sideways")

@@ -1,0 +1,290 @@
+"""Batched MJX Panda env core: functional reset/step (see docs/ARCHITECTURE.md).
+
+    env = make_env("reach/red", split="seen", cfg=EnvConfig())
+    state = jax.vmap(env.reset)(keys)                      # batch with vmap
+    state = jax.vmap(env.step)(state, actions)             # actions float32 [B, 4]
+
+One control step (ctrl_dt = 0.05 s) = task `pre_step` -> EE target update + one DLS IK step
+(controller.py) -> `n_substeps` MJX physics steps of ctrl_dt / n_substeps (10 × 5 ms) ->
+kinematics -> success / reward / done -> render. Episodes end at success, at
+`episode_length` control steps, or on a physics NaN; once `done` the state is frozen (later
+steps return it unchanged), so `success`/`done` are sticky and whole episodes run in one
+`lax.scan`.
+
+`State.info` holds: "task" (the family's `sample` dict), "geom_rgba" float32 [ngeom, 4]
+(per-episode colours for the renderer), "ee_target" float32 [3], "grip" float32,
+"nan" bool (physics went non-finite; the step was rolled back and the episode ended),
+"nan_action" bool (the last action had a NaN; it was replaced by zeros).
+"""
+from __future__ import annotations
+
+import dataclasses
+import xml.etree.ElementTree as ET
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs_mjx import controller as ctl
+from envs_mjx import panda
+from envs_mjx.tasks import COLOUR_NAMES, FAMILIES, SPLITS, TaskFamily, parse_task
+from envs_mjx.tasks.base import COLOURS
+
+# Scene colours (table, floor, backdrop) per split. `unseen-scene` draws from palettes that
+# never appear in `seen`; none is close to an instruction colour.
+SEEN_SCENE = np.array([[0.62, 0.48, 0.34, 1], [0.30, 0.32, 0.36, 1], [0.78, 0.80, 0.84, 1]], np.float32)
+UNSEEN_SCENES = np.array([
+    [[0.36, 0.40, 0.46, 1], [0.55, 0.50, 0.42, 1], [0.92, 0.90, 0.80, 1]],   # slate table, sand floor
+    [[0.85, 0.85, 0.82, 1], [0.20, 0.22, 0.18, 1], [0.55, 0.62, 0.68, 1]],   # white table, dark floor
+    [[0.42, 0.30, 0.24, 1], [0.62, 0.64, 0.60, 1], [0.40, 0.36, 0.44, 1]],   # dark wood, grey-violet wall
+    [[0.50, 0.56, 0.48, 1], [0.40, 0.28, 0.22, 1], [0.95, 0.95, 0.95, 1]],   # sage table, brown floor
+], np.float32)
+
+# EE start box at reset (m), unless the family's sample() returns "ee_start" [3].
+EE_START_LO = (0.36, -0.15, 0.20)
+EE_START_HI = (0.56, 0.15, 0.32)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    image_size: int = 64                          # H = W of every camera
+    ctrl_dt: float = 0.05                         # s per control step
+    n_substeps: int = 10                          # physics steps per control step (timestep = ctrl_dt / n_substeps)
+    max_delta: float = 0.02                       # m per axis per control step
+    render: bool = True                           # False: images are zeros (physics-only runs)
+    cameras: tuple[str, ...] = ("front", "wrist")
+    episode_length: int = 0                       # 0: the task family's default
+    shadows: bool = False
+    solver_iterations: int = 4
+    ls_iterations: int = 6
+
+    def __post_init__(self):
+        if not (isinstance(self.image_size, int) and 8 <= self.image_size <= 1024):
+            raise ValueError(f"EnvConfig.image_size={self.image_size!r} must be an int in [8, 1024]")
+        if not (isinstance(self.n_substeps, int) and self.n_substeps >= 1):
+            raise ValueError(f"EnvConfig.n_substeps={self.n_substeps!r} must be an int >= 1")
+        if not 0.001 <= self.ctrl_dt / self.n_substeps <= 0.02:
+            raise ValueError(f"EnvConfig: physics timestep ctrl_dt/n_substeps = {self.ctrl_dt / self.n_substeps:.4g} s "
+                             "must be in [0.001, 0.02] s (default 0.05 s / 10)")
+        if not 0 < self.max_delta <= 0.1:
+            raise ValueError(f"EnvConfig.max_delta={self.max_delta} must be in (0, 0.1] m")
+        if isinstance(self.cameras, str) or not self.cameras:
+            raise ValueError(f"EnvConfig.cameras={self.cameras!r} must be a non-empty tuple of camera names")
+        if self.episode_length < 0:
+            raise ValueError("EnvConfig.episode_length must be >= 0 (0 = task default)")
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: dict            # {camera: uint8 [H, W, 3], ..., "state": {name: float32 [...]}}
+    reward: jax.Array    # float32 []
+    success: jax.Array   # bool []
+    done: jax.Array      # bool []
+    step_count: jax.Array  # int32 []
+    info: dict
+
+
+def _zero_renderer(n_cams: int, size: int):
+    def render(data, geom_rgba=None):
+        return (jnp.zeros((n_cams, size, size, 3), jnp.uint8), jnp.zeros((n_cams, size, size), jnp.float32))
+    return render
+
+
+class Env:
+    """One task family + split on the Panda scene. `reset`/`step` are pure (jit/vmap them)."""
+
+    def __init__(self, task: str, split: str, cfg: EnvConfig):
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
+        if not isinstance(cfg, EnvConfig):
+            raise TypeError(f"cfg must be an EnvConfig, got {type(cfg).__name__}")
+        self.args = parse_task(task)
+        self.task_name, self.split, self.cfg = task, split, cfg
+        self.family: TaskFamily = FAMILIES[self.args.family]()
+        self.episode_length = int(cfg.episode_length or self.family.episode_length)
+
+        self.xml = panda.build_scene_xml(self.family.scene_xml())
+        m = mujoco.MjModel.from_xml_string(self.xml)
+        m.opt.timestep = cfg.ctrl_dt / cfg.n_substeps
+        m.opt.iterations = cfg.solver_iterations
+        m.opt.ls_iterations = cfg.ls_iterations
+        self.mj_model = m
+        self.family.bind(m)
+        self.mx = mjx.put_model(m)
+        self.idx = panda.robot_index(m)
+        self.ctrl_cfg = ctl.ControllerConfig(max_delta=cfg.max_delta)
+        self._n_obj_qpos = m.nq - panda.N_ROBOT_QPOS
+
+        for cam in cfg.cameras:
+            if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam) < 0:
+                raise ValueError(f"EnvConfig.cameras: no camera {cam!r} in the scene (have: front, wrist)")
+        self.render_fn: Callable = _zero_renderer(len(cfg.cameras), cfg.image_size)
+        self.renderer = None
+        if cfg.render:
+            from envs_mjx import render as _render
+            self.renderer = _render.make_renderer(m, camera_names=cfg.cameras, height=cfg.image_size,
+                                                  width=cfg.image_size, shadows=cfg.shadows)
+            self.render_fn = self.renderer.render
+
+        self._base_rgba = np.array(m.geom_rgba, np.float32)
+        self._scene_gids = np.array([panda.geom_id(m, g) for g in panda.SCENE_GEOMS], np.int32)
+        self._colour_gids = self._resolve_coloured_geoms()
+        self._colour_table = np.array([[*COLOURS[c], 1.0] for c in COLOUR_NAMES], np.float32)
+
+    # -- setup helpers -----------------------------------------------------------------------
+
+    def _resolve_coloured_geoms(self) -> list[np.ndarray]:
+        names = tuple(self.family.coloured_geoms)
+        if not names:
+            root = ET.fromstring(f"<worldbody>{self.family.scene_xml()}</worldbody>")
+            names = tuple(g.get("name") for g in root.iter("geom") if g.get("name"))
+        out = []
+        for entry in names:
+            group = (entry,) if isinstance(entry, str) else tuple(entry)
+            out.append(np.array([panda.geom_id(self.mj_model, g) for g in group], np.int32))
+        return out
+
+    def _geom_rgba(self, key: jax.Array, colour_ids: jax.Array) -> jax.Array:
+        """float32 [ngeom, 4]: model colours, split scene colours, task colours."""
+        rgba = jnp.asarray(self._base_rgba)
+        if self.split == "unseen-scene":
+            scene = jnp.asarray(UNSEEN_SCENES)[jax.random.randint(key, (), 0, len(UNSEEN_SCENES))]
+        else:
+            scene = jnp.asarray(SEEN_SCENE)
+        rgba = rgba.at[self._scene_gids].set(scene)
+        n = colour_ids.shape[0]
+        if n != len(self._colour_gids):
+            raise ValueError(f"task {self.args.family!r}: sample() gives {n} colour_ids but "
+                             f"{len(self._colour_gids)} coloured geoms (set TaskFamily.coloured_geoms)")
+        table = jnp.asarray(self._colour_table)
+        for i, gids in enumerate(self._colour_gids):
+            rgba = rgba.at[gids].set(table[colour_ids[i]])
+        return rgba
+
+    # -- pure functions ----------------------------------------------------------------------
+
+    def _fwd(self, d: mjx.Data) -> mjx.Data:
+        """Positions-only update so observations, IK and rendering see the current qpos."""
+        return mjx.camlight(self.mx, mjx.com_pos(self.mx, mjx.kinematics(self.mx, d)))
+
+    def _observe(self, d: mjx.Data, info: dict) -> dict:
+        rgb, _ = self.render_fn(d, info["geom_rgba"])
+        obs = {cam: rgb[i] for i, cam in enumerate(self.cfg.cameras)}
+        r = self.idx
+        st = {"ee_pos": d.site_xpos[r.ee_site].astype(jnp.float32),
+              "ee_target": info["ee_target"].astype(jnp.float32),
+              "finger_width": jnp.sum(d.qpos[r.finger_qpos], keepdims=True).astype(jnp.float32),
+              "qpos_arm": d.qpos[r.arm_qpos].astype(jnp.float32)}
+        st.update(self.family.privileged_state(d, info["task"]))
+        obs["state"] = st
+        return obs
+
+    def reset(self, key: jax.Array) -> State:
+        """key: PRNG key (one env) -> State."""
+        k_task, k_ee, k_scene = jax.random.split(key, 3)
+        tinfo = self.family.sample(k_task, self.args, self.split, self.mj_model)
+        if "qpos_objects" not in tinfo or "colour_ids" not in tinfo:
+            raise ValueError(f"task {self.args.family!r}: sample() must return 'qpos_objects' and 'colour_ids'")
+        qobj = jnp.asarray(tinfo["qpos_objects"], jnp.float32).reshape(-1)
+        if qobj.shape[0] != self._n_obj_qpos:
+            raise ValueError(f"task {self.args.family!r}: qpos_objects has {qobj.shape[0]} values, the scene "
+                             f"has {self._n_obj_qpos} task qpos")
+        d = mjx.make_data(self.mx)
+        qpos = jnp.concatenate([jnp.asarray(panda.HOME_QPOS), qobj]).astype(d.qpos.dtype)
+        d = d.replace(qpos=qpos)
+        d = self.family.reset_data(d, tinfo)
+        ee_start = tinfo.get("ee_start")
+        if ee_start is None:
+            ee_start = jax.random.uniform(k_ee, (3,), minval=jnp.asarray(EE_START_LO), maxval=jnp.asarray(EE_START_HI))
+        ee_start = ctl.update_target(jnp.asarray(ee_start, jnp.float32), jnp.zeros(3), self.ctrl_cfg)
+        d = ctl.solve_ik(self.mx, d, ee_start, self.idx, self.ctrl_cfg)
+        ctrl = jnp.zeros((self.mx.nu,), d.ctrl.dtype).at[:7].set(d.qpos[self.idx.arm_qpos]).at[7].set(panda.FINGER_OPEN)
+        d = self._fwd(d.replace(ctrl=ctrl))
+        info = {"task": tinfo,
+                "geom_rgba": self._geom_rgba(k_scene, jnp.asarray(tinfo["colour_ids"])),
+                "ee_target": d.site_xpos[self.idx.ee_site].astype(jnp.float32),
+                "grip": jnp.zeros((), jnp.float32),
+                "nan": jnp.zeros((), bool), "nan_action": jnp.zeros((), bool)}
+        success = jnp.asarray(self.family.success(d, tinfo), bool)
+        return State(data=d, obs=self._observe(d, info), reward=jnp.zeros((), jnp.float32),
+                     success=success, done=success, step_count=jnp.zeros((), jnp.int32), info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """state (one env), action float32 [4] = (dx, dy, dz, grip) -> State."""
+        action = jnp.asarray(action)
+        if action.shape != (4,):
+            raise ValueError(f"action must have shape (4,) = (dx, dy, dz, grip) per env, got {action.shape} "
+                             "(batch envs with jax.vmap(env.step))")
+        if not jnp.issubdtype(action.dtype, jnp.floating):
+            raise TypeError(f"action must be floating point, got {action.dtype}")
+        action = action.astype(jnp.float32)
+        nan_action = ~jnp.all(jnp.isfinite(action))
+        action = jnp.where(nan_action, jnp.zeros_like(action), action)
+
+        d0, info0 = state.data, state.info
+        tinfo = info0["task"]
+        d = self.family.pre_step(d0, tinfo, state.step_count)
+        ee_target = ctl.update_target(info0["ee_target"], action[:3], self.ctrl_cfg)
+        ctrl = ctl.compute_ctrl(self.mx, d, ee_target, action[3], self.idx, self.ctrl_cfg)
+        d = d.replace(ctrl=ctrl.astype(d.ctrl.dtype))
+        d = jax.lax.fori_loop(0, self.cfg.n_substeps, lambda _, x: mjx.step(self.mx, x), d)
+        d = self._fwd(d)
+        nan = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
+        d = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), d0, d)
+
+        info = {**info0, "ee_target": ee_target, "grip": action[3], "nan": nan, "nan_action": nan_action}
+        success = jnp.asarray(self.family.success(d, tinfo), bool) & ~nan
+        reward = jnp.asarray(self.family.reward(d, tinfo, success), jnp.float32)
+        step_count = state.step_count + 1
+        done = success | nan | (step_count >= self.episode_length)
+        new = State(data=d, obs=self._observe(d, info), reward=reward, success=success, done=done,
+                    step_count=step_count, info=info)
+        return jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+
+    # -- host-side / expert --------------------------------------------------------------------
+
+    def instruction(self, info_host: dict, rng: Any = 0) -> str:
+        """Plain-text instruction for one episode. info_host: State.info (or its "task" dict)
+        as numpy for ONE env; rng: numpy Generator or int seed (picks the template)."""
+        tinfo = info_host.get("task", info_host)
+        if not isinstance(rng, np.random.Generator):
+            rng = np.random.default_rng(int(np.asarray(rng).reshape(-1)[0]) if np.ndim(rng) else int(rng))
+        return self.family.instruction(jax.tree_util.tree_map(np.asarray, tinfo), rng)
+
+    @property
+    def expert(self) -> Callable:
+        """(obs["state"], expert_state) -> (action float32 [4], expert_state); vmappable."""
+        return self.family.expert
+
+    def expert_init(self) -> Any:
+        return self.family.expert_init()
+
+    def rollout(self, key: jax.Array, policy: Callable | None = None, n_steps: int | None = None):
+        """One whole episode with the scripted expert (or `policy(obs, t) -> action`) in one
+        lax.scan. Returns (final State, per-step (obs, action, reward, done)). vmap over keys."""
+        n = int(n_steps or self.episode_length)
+        s0 = self.reset(key)
+
+        def body(carry, t):
+            s, es = carry
+            if policy is None:
+                a, es = self.expert(s.obs["state"], es)
+            else:
+                a = policy(s.obs, t)
+            s2 = self.step(s, a)
+            return (s2, es), (s.obs, a, s2.reward, s2.done)
+
+        (s, _), traj = jax.lax.scan(body, (s0, self.expert_init()), jnp.arange(n))
+        return s, traj
+
+
+def make_env(task: str, split: str = "seen", cfg: EnvConfig | None = None) -> Env:
+    """task: "family" or "family/colour[/colour]" (see `python -m envs_mjx.tasks list`)."""
+    if not isinstance(task, str) or not task:
+        raise ValueError(f"task must be a non-empty string like 'reach/red', got {task!r}")
+    return Env(task, split, cfg or EnvConfig())

@@ -62,8 +62,8 @@ class FakeEnv:
         return s.replace(pos=pos, obs=self._obs(pos, s.target, t, s.info["seed_byte"]),
                          reward=-dist, success=success, done=done, step_count=t)
 
-    def instruction(self, key) -> str:
-        return "reach the target"
+    def instruction(self, info_host, rng=0) -> str:
+        return ["reach the target", "go to the target"][int(rng) % 2]
 
     def expert_init(self):
         return jnp.zeros((), jnp.int32)

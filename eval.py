@@ -1,0 +1,70 @@
+"""Evaluate trained HiRT checkpoints in batched MJX envs.
+
+    python eval.py --ckpt RUN_DIR [RUN_DIR2 ...] --intervals 1 2 4 6 8 --latency 0 \
+        --split seen --episodes 50 --out EVAL_DIR [--tasks reach/red ...] [--seed 0] \
+        [--latency-mode none|parallel|in-turn] [--time-scale 1.0] [--videos 2] [--expert]
+
+Writes EVAL_DIR/results.json, results.csv, success_vs_hz.png and videos/*.gif; prints a
+table (success with 95% Wilson intervals per task and interval, and the average).
+"""
+from __future__ import annotations
+
+import hirt_jax  # noqa: F401  (sets the XLA flag before jax initialises)
+
+import argparse
+import sys
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", nargs="+", default=[], help="run dir(s), checkpoints dir or step dir")
+    p.add_argument("--which", default="best", choices=("best", "latest"))
+    p.add_argument("--tasks", nargs="+", default=None, help="default: the checkpoint's training tasks")
+    p.add_argument("--intervals", nargs="+", type=int, default=[1])
+    p.add_argument("--latency", type=int, default=0, help="VLM latency d in control steps (mode none)")
+    p.add_argument("--latency-mode", default="none", choices=("none", "parallel", "in-turn"))
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="multiply measured compute times (simulated slower/faster hardware)")
+    p.add_argument("--vlm-ms", type=float, default=None, help="use this VLM latency instead of measuring")
+    p.add_argument("--policy-ms", type=float, default=None, help="use this policy latency instead of measuring")
+    p.add_argument("--split", default="seen")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--videos", type=int, default=0, help="GIFs of the first N episodes per setting")
+    p.add_argument("--expert", action="store_true", help="also evaluate the scripted experts")
+    p.add_argument("--speed-calls", type=int, default=100)
+    p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    from hirt_jax import evaluate as E
+    if not a.ckpt and not a.expert:
+        print("eval.py: error: give --ckpt RUN_DIR (or --expert --tasks ...)", file=sys.stderr)
+        return 2
+    timings = {k: v for k, v in (("vlm_ms", a.vlm_ms), ("policy_ms", a.policy_ms)) if v is not None}
+    common = dict(intervals=a.intervals, episodes=a.episodes, split=a.split, latency=a.latency,
+                  latency_mode=a.latency_mode, seed=a.seed, videos=a.videos, out_dir=a.out,
+                  time_scale=a.time_scale, batch_size=a.batch_size, speed_calls=a.speed_calls,
+                  timings_ms=timings or None)
+    records = []
+    try:
+        for ck in a.ckpt:
+            records += E.evaluate(ck, tasks=a.tasks, which=a.which, **common)
+        if a.expert:
+            records += E.evaluate(a.ckpt[0] if a.ckpt else None, tasks=a.tasks, expert=True,
+                                  **{**common, "timings_ms": None})
+    except E.EvalError as e:
+        print(f"eval.py: error: {e}", file=sys.stderr)
+        return 2
+    print(E.format_table(records))
+    if a.out:
+        paths = E.write_outputs(records, a.out)
+        print("wrote " + ", ".join(paths.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

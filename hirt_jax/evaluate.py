@@ -1,0 +1,417 @@
+"""Closed-loop evaluation of trained checkpoints (and of the scripted experts).
+
+    records = evaluate("runs/x", tasks=None, intervals=(1, 2, 4), episodes=50, split="seen")
+
+One record per task x interval x latency x split: successes, episodes, rate, 95% Wilson CI,
+mean steps to success, the measured per-module latencies (ms, batch 1) and effective control
+rates (Hz), VLM / policy calls per episode and the rollout's env-steps/s. `eval.py` is the CLI.
+
+Seeds: episode i uses `jax.random.PRNGKey(EVAL_SEED_BASE + SEED_STRIDE * seed + i)` (the
+instruction template too), never a demo seed (demos use DEMO_SEED_BASE + i < EVAL_SEED_BASE).
+The same episodes are used for every interval and every checkpoint (paired comparisons).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hirt_jax import rollout as R
+from hirt_jax import speed
+
+SEED_STRIDE = 100_000
+SPLITS = ("seen", "unseen-scene", "unseen-combo")
+EVAL_SEED_BASE = 1_000_000  # mirrors envs_mjx.dataset.EVAL_SEED_BASE (checked at run time)
+
+
+class EvalError(ValueError):
+    """Bad evaluation input (one-line message)."""
+
+
+# ----------------------------------------------------------------------------- statistics
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (z = 1.96); (0, 1) for n = 0."""
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes={successes} not in [0, {n}]")
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# ----------------------------------------------------------------------------- inputs
+def check_intervals(intervals) -> tuple[int, ...]:
+    out = []
+    for k in intervals:
+        if isinstance(k, bool) or not float(k).is_integer() or int(k) < 1:
+            raise EvalError(f"VLM interval must be an integer >= 1, got {k!r}")
+        out.append(int(k))
+    if not out:
+        raise EvalError("give at least one VLM interval")
+    return tuple(dict.fromkeys(out))
+
+
+def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
+    if episodes < 1:
+        raise EvalError(f"episodes must be >= 1, got {episodes}")
+    if episodes > SEED_STRIDE:
+        raise EvalError(f"at most {SEED_STRIDE} episodes per setting, got {episodes}")
+    if seed < 0:
+        raise EvalError(f"seed must be >= 0, got {seed}")
+    return EVAL_SEED_BASE + SEED_STRIDE * seed + np.arange(episodes, dtype=np.int64)
+
+
+def _default_env_factory(env_config: dict | None):
+    from envs_mjx import env as E
+    from envs_mjx.dataset import EVAL_SEED_BASE as base
+    if base != EVAL_SEED_BASE:
+        raise RuntimeError(f"EVAL_SEED_BASE mismatch: envs_mjx.dataset has {base}")
+    fields = {f.name for f in dataclasses.fields(E.EnvConfig)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (env_config or {}).items()
+          if k in fields}
+    cfg = E.EnvConfig(**kw)
+
+    def factory(task: str, split: str):
+        from envs_mjx.tasks import parse_task
+        try:
+            parse_task(task)
+        except ValueError as e:
+            raise EvalError(str(e)) from None
+        return E.make_env(task, split, cfg)
+
+    factory.ctrl_dt = cfg.ctrl_dt
+    return factory
+
+
+# ----------------------------------------------------------------------------- agents
+@dataclasses.dataclass
+class Agent:
+    """What the rollout needs from a checkpoint (or the expert)."""
+    name: str
+    vlm_fn: Callable
+    policy: Callable | R.Policy | None     # None: expert (built per env)
+    context: int
+    max_text_len: int
+    tokenize: Callable
+    tasks: tuple[str, ...]
+    env_config: dict
+    vlm_every_step: bool = False
+    meta: dict = dataclasses.field(default_factory=dict)
+
+
+def load_agent(ckpt_path: str, which: str = "best") -> Agent:
+    """Checkpoint -> Agent with vlm_fn / policy_fn closed over params (policy de-normalises:
+    Δxyz = out * std + mean, grip = 1 if logit > 0 else 0)."""
+    from hirt_jax import checkpoint, train_lib
+    if not os.path.exists(ckpt_path):
+        raise EvalError(f"no checkpoint at {ckpt_path!r}")
+    try:
+        cfg, params, stats, meta = checkpoint.load_policy(ckpt_path, which=which)
+    except checkpoint.CheckpointError as e:
+        raise EvalError(str(e)) from None
+    api = train_lib.model_api(meta.get("model_api", "hirt_jax.models"))
+    mean = jnp.asarray(stats["mean"], jnp.float32)
+    std = jnp.asarray(stats["std"], jnp.float32)
+
+    def vlm_fn(image, tokens):
+        return api.vlm_latent(cfg, params, image, tokens).astype(jnp.float32)
+
+    def policy_fn(frames, mask, latent):
+        dxyz, logit = api.policy_action(cfg, params, frames, mask, latent)
+        grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
+        return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[:, None]], -1)
+
+    name = f"{meta.get('variant', 'hirt')}"
+    return Agent(name=name, vlm_fn=vlm_fn, policy=policy_fn, context=int(cfg.context_len),
+                 max_text_len=int(cfg.max_text_len), tokenize=api.tokenize,
+                 tasks=tuple(meta.get("tasks") or ()), env_config=dict(meta.get("env_config") or {}),
+                 vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
+                 meta={**meta, "ckpt": os.path.abspath(ckpt_path)})
+
+
+def expert_agent(tasks, env_config=None) -> Agent:
+    from hirt_jax.text import tokenize
+    return Agent(name="expert", vlm_fn=R.null_vlm, policy=None, context=1, max_text_len=8,
+                 tokenize=tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
+                 meta={"ckpt": "expert"})
+
+
+# ----------------------------------------------------------------------------- running
+def _instructions(env, keys, seeds) -> list[str]:
+    st = jax.jit(jax.vmap(env.reset))(keys)
+    info = jax.tree_util.tree_map(np.asarray, st.info)
+    out = []
+    for i, s in enumerate(seeds):
+        out.append(env.instruction(jax.tree_util.tree_map(lambda x: x[i], info), int(s)))
+    return out
+
+
+def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: int, fps: int = 10):
+    import imageio.v2 as imageio
+    frames = front[: steps + 1]
+    if wrist is not None:
+        frames = np.concatenate([frames, wrist[: steps + 1]], axis=2)
+    if frames.shape[1] < 128:  # upscale tiny renders for viewing
+        r = max(1, 128 // frames.shape[1])
+        frames = frames.repeat(r, 1).repeat(r, 2)
+    imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
+
+
+def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
+             episodes: int = 50, split: str = "seen", latency: int = 0,
+             latency_mode: str = "none", seed: int = 0, videos: int = 0,
+             out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
+             timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
+             env_factory: Callable | None = None, which: str = "best",
+             log: Callable = print) -> list[dict]:
+    """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts).
+
+    tasks: default = the checkpoint's training tasks. intervals: VLM refresh intervals k >= 1.
+    latency: d control steps of VLM staleness (latency_mode "none"). latency_mode "parallel" /
+    "in-turn": d and the policy's hold come from the measured (or `timings_ms` =
+    {'vlm_ms', 'policy_ms'}) batch-1 latencies x time_scale, see hirt_jax.rollout.
+    videos: GIFs of the first N episodes per setting under out_dir/videos.
+    env_factory(task, split) -> env (tests); default: envs_mjx.env.make_env with the
+    checkpoint's env config. Returns a list of records (dicts, JSON-ready).
+    """
+    intervals = check_intervals(intervals)
+    if split not in SPLITS:
+        raise EvalError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    if latency_mode not in R.LATENCY_MODES:
+        raise EvalError(f"unknown latency mode {latency_mode!r}; choose one of {R.LATENCY_MODES}")
+    if not isinstance(latency, int) or latency < 0:
+        raise EvalError(f"latency must be an integer >= 0 control steps, got {latency!r}")
+    if time_scale <= 0:
+        raise EvalError(f"time scale must be > 0, got {time_scale}")
+    seeds = episode_seeds(episodes, seed)
+    if expert or ckpt_path is None:
+        env_cfg = {}
+        if ckpt_path is not None:
+            a = load_agent(ckpt_path, which)
+            tasks, env_cfg = tasks or a.tasks, a.env_config
+        if not tasks:
+            raise EvalError("--expert needs --tasks (or a checkpoint to take them from)")
+        agent = expert_agent(tasks, env_cfg)
+    else:
+        agent = load_agent(ckpt_path, which)
+    tasks = tuple(tasks or agent.tasks)
+    if not tasks:
+        raise EvalError("no tasks given and the checkpoint names none")
+    if env_factory is None:
+        env_factory = _default_env_factory(agent.env_config)
+    ctrl_dt = getattr(env_factory, "ctrl_dt", 0.05)
+    if agent.vlm_every_step and intervals != (1,):
+        log(f"[eval] {agent.name}: the VLM drives every action; evaluating interval 1 only")
+        intervals = (1,)
+    if agent.policy is None:
+        intervals = (1,)
+
+    envs = {}
+    for task in tasks:   # build every env first: unknown tasks fail before any long run
+        try:
+            envs[task] = env_factory(task, split)
+        except EvalError:
+            raise
+        except ValueError as e:
+            raise EvalError(str(e)) from None
+
+    # Speed protocol at batch 1 on this hardware (the expert costs nothing by definition).
+    first = envs[tasks[0]]
+    st0 = jax.vmap(first.reset)(jax.random.split(jax.random.PRNGKey(0), 1))
+    H, W = st0.obs["wrist"].shape[1:3]
+    if agent.policy is None:
+        sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info()}
+    else:
+        sp = speed.measure_modules(agent.vlm_fn, agent.policy, (H, W), agent.context,
+                                   agent.max_text_len, n=speed_calls)
+    if timings_ms:
+        sp = {**sp, **{k: float(v) for k, v in timings_ms.items()}, "timings_given": True}
+    log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
+        f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})")
+
+    vid_dir = None
+    if videos and out_dir:
+        vid_dir = os.path.join(out_dir, "videos")
+        os.makedirs(vid_dir, exist_ok=True)
+
+    records = []
+    for task in tasks:
+        env = envs[task]
+        n_steps = int(env.episode_length)
+        keys_all = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2 ** 32), jnp.uint32))
+        texts = _instructions(env, keys_all, seeds)
+        tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
+        policy = R.expert_policy(env) if agent.policy is None else agent.policy
+        for k in intervals:
+            if latency_mode == "none":
+                sch = R.Schedule.ideal(n_steps, k, latency)
+            else:
+                sch = R.Schedule.latency_aware(n_steps, k, sp["vlm_ms"] / 1e3, sp["policy_ms"] / 1e3,
+                                               ctrl_dt=ctrl_dt, mode=latency_mode,
+                                               time_scale=time_scale)
+            succ, steps = [], []
+            n_vlm = n_pol = 0
+            n_dev = len(jax.local_devices())
+            bsz = -(-min(batch_size, episodes) // n_dev) * n_dev
+            nv_first = min(videos, bsz) if vid_dir else 0
+            run_v = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
+                                   record_frames=nv_first) if nv_first else None
+            run = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context)
+            t0 = time.perf_counter()
+            compile_s = 0.0
+            for c0 in range(0, episodes, bsz):
+                idx = np.minimum(np.arange(c0, c0 + bsz), episodes - 1)  # pad the last chunk
+                n_real = min(bsz, episodes - c0)
+                fn = run_v if (c0 == 0 and run_v is not None) else run
+                tc = time.perf_counter()
+                res = jax.device_get(fn(keys_all[idx], jnp.asarray(tokens_all[idx])))
+                if c0 == 0:
+                    compile_s = time.perf_counter() - tc  # first chunk includes compilation
+                succ.append(np.asarray(res.success)[:n_real])
+                steps.append(np.asarray(res.steps)[:n_real])
+                n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
+                if fn is run_v:
+                    for i in range(min(nv_first, n_real)):
+                        st = int(res.steps[i])
+                        name = (f"{agent.name}_{task.replace('/', '-')}_{split}_k{k}_"
+                                f"d{sch.vlm_delay}_{latency_mode}_ep{i}.gif")
+                        _write_gif(os.path.join(vid_dir, name), np.asarray(res.front[:, i]),
+                                   np.asarray(res.wrist[:, i]), st)
+            wall = time.perf_counter() - t0
+            succ, steps = np.concatenate(succ), np.concatenate(steps)
+            s = int(succ.sum())
+            lo, hi = wilson_interval(s, episodes)
+            rec = {"variant": agent.name, "ckpt": agent.meta.get("ckpt"),
+                   "ckpt_step": agent.meta.get("step"), "task": task, "split": split,
+                   "interval": int(k), "latency": int(sch.vlm_delay), "latency_mode": latency_mode,
+                   "time_scale": float(time_scale), "episodes": int(episodes), "successes": s,
+                   "rate": s / episodes, "ci_low": lo, "ci_high": hi,
+                   "mean_steps": float(steps[succ].mean()) if s else None,
+                   "mean_steps_all": float(steps.mean()), "episode_length": n_steps,
+                   "vlm_calls_per_episode": n_vlm, "policy_calls_per_episode": n_pol,
+                   "vlm_ms": sp["vlm_ms"], "policy_ms": sp["policy_ms"], "step_ms": sp["step_ms"],
+                   "hz_in_turn": speed.effective_hz(sp["policy_ms"], sp["vlm_ms"], k, "in-turn"),
+                   "hz_parallel": speed.effective_hz(sp["policy_ms"], sp["vlm_ms"], k, "parallel"),
+                   "device_kind": sp["device_kind"], "cpu": sp["cpu"], "seed": int(seed),
+                   "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s_incl_compile": compile_s,
+                   "env_steps_per_s": episodes * n_steps / wall}
+            records.append(rec)
+            log(f"[eval] {agent.name} {task} {split} k={k} d={sch.vlm_delay} "
+                f"{latency_mode}: {s}/{episodes} = {rec['rate']:.2f} "
+                f"[{lo:.2f}, {hi:.2f}] ({wall:.1f}s)")
+    return records
+
+
+# ----------------------------------------------------------------------------- reporting
+def average_records(records: list[dict]) -> list[dict]:
+    """Per (variant, split, interval, latency, latency_mode): mean rate over tasks, with a
+    Wilson CI on the pooled episodes."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["variant"], r["ckpt"], r["split"], r["interval"], r["latency"],
+                           r["latency_mode"]), []).append(r)
+    out = []
+    for (v, ck, sp, k, d, m), rs in groups.items():
+        s, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
+        lo, hi = wilson_interval(s, n)
+        out.append({**{kk: rs[0][kk] for kk in ("vlm_ms", "policy_ms", "step_ms", "hz_in_turn",
+                                                 "hz_parallel", "device_kind")},
+                    "variant": v, "ckpt": ck, "task": "average", "split": sp, "interval": k,
+                    "latency": d, "latency_mode": m, "episodes": n, "successes": s,
+                    "rate": float(np.mean([r["rate"] for r in rs])), "ci_low": lo, "ci_high": hi})
+    return out
+
+
+def format_table(records: list[dict]) -> str:
+    rows = records + average_records(records)
+    head = f"{'variant':12s} {'task':22s} {'split':12s} {'k':>3s} {'d':>3s} {'mode':8s} " \
+           f"{'success':>9s} {'95% CI':>14s} {'steps':>6s} {'Hz(turn)':>9s} {'Hz(par)':>8s}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        ms = r.get("mean_steps")
+        lines.append(f"{r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} "
+                     f"{r['interval']:3d} {r['latency']:3d} {r['latency_mode']:8s} "
+                     f"{r['successes']:4d}/{r['episodes']:<4d} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] "
+                     f"{(f'{ms:.1f}' if ms is not None else '-'):>6s} "
+                     f"{_hz(r['hz_in_turn']):>9s} {_hz(r['hz_parallel']):>8s}")
+    return "\n".join(lines)
+
+
+def _hz(x):
+    return "inf" if x == float("inf") else f"{x:.1f}"
+
+
+CSV_FIELDS = ("variant", "ckpt", "task", "split", "interval", "latency", "latency_mode", "time_scale",
+              "episodes", "successes", "rate", "ci_low", "ci_high", "mean_steps", "vlm_ms",
+              "policy_ms", "step_ms", "hz_in_turn", "hz_parallel", "device_kind", "cpu",
+              "env_steps_per_s", "seed_first")
+
+
+def write_outputs(records: list[dict], out_dir: str, plot: bool = True) -> dict:
+    """results.json, results.csv and success_vs_hz.png under out_dir; returns their paths."""
+    import csv
+    import json
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {"json": os.path.join(out_dir, "results.json"),
+             "csv": os.path.join(out_dir, "results.csv")}
+    with open(paths["json"] + ".tmp", "w") as f:
+        json.dump({"records": records, "average": average_records(records),
+                   "hardware": speed.hardware_info()}, f, indent=1)
+    os.replace(paths["json"] + ".tmp", paths["json"])
+    with open(paths["csv"], "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in records + average_records(records):
+            w.writerow(r)
+    if plot:
+        paths["png"] = os.path.join(out_dir, "success_vs_hz.png")
+        plot_success_vs_hz(records, paths["png"])
+    return paths
+
+
+def plot_success_vs_hz(records: list[dict], path: str) -> None:
+    """Average success against effective control rate (in-turn Hz) across intervals, one
+    curve per (variant, checkpoint, latency setting), like the paper's Figure 3."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    avg = average_records(records)
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    curves: dict[tuple, list[dict]] = {}
+    for r in avg:
+        curves.setdefault((r["variant"], r["ckpt"], r["split"], r["latency_mode"]), []).append(r)
+    finite = [r["hz_in_turn"] for r in avg if math.isfinite(r["hz_in_turn"])]
+    cap = (max(finite) * 1.15) if finite else 1.0
+    for (v, ck, sp, m), rs in curves.items():
+        rs = sorted(rs, key=lambda r: r["interval"])
+        if v == "expert":  # no models, no compute time: the upper bound as a line
+            ax.axhline(100 * rs[0]["rate"], ls="--", color="k", lw=1, label=f"expert ({sp})")
+            continue
+        x = [min(r["hz_in_turn"], cap) for r in rs]
+        y = [100 * r["rate"] for r in rs]
+        err = [[max(0.0, 100 * (r["rate"] - r["ci_low"])) for r in rs],
+               [max(0.0, 100 * (r["ci_high"] - r["rate"])) for r in rs]]
+        run = os.path.basename(os.path.dirname(ck.rstrip("/"))) if ck and "/checkpoints/" in ck \
+            else os.path.basename(str(ck).rstrip("/"))
+        label = f"{v} [{run}] ({sp}{'' if m == 'none' else ', ' + m})"
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
+        for xi, yi, r in zip(x, y, rs):
+            ax.annotate(f"k={r['interval']}", (xi, yi), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7)
+    ax.set_xlabel("effective control rate, run in turn (Hz)")
+    ax.set_ylabel("average success rate (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

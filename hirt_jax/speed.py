@@ -1,0 +1,113 @@
+"""The speed protocol (used by eval.py and bench/).
+
+* Per-module latency at batch 1: the VLM (`vlm_fn`), the policy (`policy_fn`), and a whole
+  control step without physics and rendering (frame-history update + VLM + policy, i.e. the
+  k = 1 agent step), each jitted, after warm-up, median of >= 100 calls (`block_until_ready`
+  on every call), on named hardware (`hardware_info`: jax device kind and the CPU model).
+* Effective control rate for VLM interval k:
+    run in turn:  1 / (T_policy + T_vlm / k)
+    in parallel:  1 / max(T_policy, T_vlm / k)
+* Batched rollout throughput (env steps per second with the models in the loop) is measured
+  separately by bench/rollout_throughput.py.
+"""
+from __future__ import annotations
+
+import platform
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MIN_CALLS = 100
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def hardware_info() -> dict:
+    """{'device_kind', 'platform', 'n_devices', 'cpu', 'jax'} of this process."""
+    d = jax.devices()[0]
+    return {"device_kind": d.device_kind, "platform": d.platform, "n_devices": jax.device_count(),
+            "cpu": cpu_model(), "jax": jax.__version__}
+
+
+def time_calls(fn: Callable, *args, n: int = MIN_CALLS, warmup: int = 3) -> dict:
+    """Median / p10 / p90 wall time (ms) of `fn(*args)` (already jitted or not), each call
+    blocked until ready, after `warmup` calls (the first compiles)."""
+    if n < 1:
+        raise ValueError("n must be >= 1")
+    for _ in range(max(1, warmup)):
+        jax.block_until_ready(fn(*args))
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts[i] = time.perf_counter() - t0
+    ms = ts * 1e3
+    return {"median_ms": float(np.median(ms)), "p10_ms": float(np.percentile(ms, 10)),
+            "p90_ms": float(np.percentile(ms, 90)), "n": n}
+
+
+def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-turn") -> float:
+    """Control rate (Hz) for VLM interval k from per-call latencies in ms."""
+    if k < 1:
+        raise ValueError(f"interval must be >= 1, got {k}")
+    if mode == "in-turn":
+        t = t_policy_ms + t_vlm_ms / k
+    elif mode == "parallel":
+        t = max(t_policy_ms, t_vlm_ms / k)
+    else:
+        raise ValueError(f"mode must be 'in-turn' or 'parallel', got {mode!r}")
+    return float("inf") if t <= 0 else 1e3 / t
+
+
+def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
+                    context: int, token_len: int, n: int = MIN_CALLS, key: Any = None) -> dict:
+    """Latency (ms) at batch 1 of the VLM, the policy and the whole agent step (no physics,
+    no rendering). vlm_fn(image [1,H,W,3] u8, tokens [1,L]) -> latent [1,D];
+    policy_fn(frames [1,T,H,W,3] u8, mask [1,T], latent [1,D]) -> action [1,4].
+    Returns {'vlm_ms', 'policy_ms', 'step_ms', '*_p10_ms', '*_p90_ms', 'n', **hardware_info()}.
+    """
+    H, W = image_hw
+    key = jax.random.PRNGKey(0) if key is None else key
+    k1, k2 = jax.random.split(key)
+    image = jax.random.randint(k1, (1, H, W, 3), 0, 256).astype(jnp.uint8)
+    frames = jax.random.randint(k2, (1, context, H, W, 3), 0, 256).astype(jnp.uint8)
+    mask = jnp.ones((1, context), bool)
+    tokens = jnp.ones((1, token_len), jnp.int32)
+    vlm = jax.jit(vlm_fn)
+    pol = jax.jit(policy_fn)
+    latent = vlm(image, tokens)
+
+    @jax.jit
+    def agent_step(frames, mask, image, wrist, tokens):
+        z = vlm_fn(image, tokens)
+        frames = jnp.concatenate([frames[:, 1:], wrist[:, None]], 1)
+        mask = jnp.concatenate([mask[:, 1:], jnp.ones_like(mask[:, :1])], 1)
+        return policy_fn(frames, mask, z), frames, mask
+
+    out = {"n": n}
+    for name, fn, args in (("vlm", vlm, (image, tokens)), ("policy", pol, (frames, mask, latent)),
+                           ("step", agent_step, (frames, mask, image, image, tokens))):
+        r = time_calls(fn, *args, n=n)
+        out[f"{name}_ms"] = r["median_ms"]
+        out[f"{name}_p10_ms"] = r["p10_ms"]
+        out[f"{name}_p90_ms"] = r["p90_ms"]
+    out.update(hardware_info())
+    return out
+
+
+def hz_table(t_policy_ms: float, t_vlm_ms: float, intervals) -> list[dict]:
+    """[{'interval', 'hz_in_turn', 'hz_parallel'}] for each k."""
+    return [{"interval": int(k), "hz_in_turn": effective_hz(t_policy_ms, t_vlm_ms, k, "in-turn"),
+             "hz_parallel": effective_hz(t_policy_ms, t_vlm_ms, k, "parallel")} for k in intervals]

@@ -1,0 +1,117 @@
+"""Evaluation: Wilson intervals, the evaluate() library function and the eval.py CLI end to
+end on a tiny (toy-model) checkpoint built here with the checkpoint module, in the fake env."""
+import hirt_jax  # noqa: F401
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from hirt_jax import evaluate as E
+from test_rollout import FakeEnv
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def test_wilson_known_values():
+    # Reference values (Wilson 1927 / statsmodels proportion_confint(method="wilson")).
+    lo, hi = E.wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4901625, abs=1e-6) and hi == pytest.approx(0.9433178, abs=1e-6)
+    lo, hi = E.wilson_interval(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(0.1611252, abs=1e-6)
+    lo, hi = E.wilson_interval(50, 50)
+    assert lo == pytest.approx(0.9286524, abs=1e-6) and hi == 1.0
+    lo, hi = E.wilson_interval(1, 2)
+    assert lo == pytest.approx(0.0945312, abs=1e-6) and hi == pytest.approx(0.9054688, abs=1e-6)
+    assert E.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_eval_seeds_never_overlap_demo_seeds():
+    from envs_mjx.dataset import DEMO_SEED_BASE, EVAL_SEED_BASE
+    assert E.EVAL_SEED_BASE == EVAL_SEED_BASE
+    s = E.episode_seeds(50, seed=3)
+    assert s.min() >= EVAL_SEED_BASE > DEMO_SEED_BASE
+    assert set(E.episode_seeds(50, 0)).isdisjoint(E.episode_seeds(50, 1))
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    from hirt_jax import checkpoint, train_lib
+    api = train_lib.model_api("toy")
+    cfg = api.get_config("toy", "hirt")
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    run = str(tmp_path_factory.mktemp("run"))
+    ck = checkpoint.RunCheckpointer(run)
+    ck.save(1, {"params": params, "opt_state": {"mu": np.zeros(1, np.float32)}},
+            rng=np.zeros(2, np.uint32),
+            config={"model": train_lib.config_to_dict(cfg), "train": {}, "model_api": "toy"},
+            norm_stats={"mean": [0.0, 0.0, 0.0], "std": [0.05, 0.05, 0.05]},
+            meta={"model_api": "toy", "preset": "toy", "variant": "hirt", "tasks": ["fake"],
+                  "env_config": {}, "image_size": 8}, val_loss=1.0)
+    ck.close()
+    return run
+
+
+def fake_factory(task, split):
+    if task not in ("fake", "fake2"):
+        raise ValueError(f"unknown task family {task!r}")
+    return FakeEnv(episode_length=8, tol=0.15 if task == "fake" else 0.01)
+
+
+def test_evaluate_library(tiny_ckpt, tmp_path):
+    recs = E.evaluate(tiny_ckpt, intervals=(1, 4), episodes=5, env_factory=fake_factory,
+                      speed_calls=5, videos=1, out_dir=str(tmp_path), log=lambda *a: None)
+    assert [(r["task"], r["interval"]) for r in recs] == [("fake", 1), ("fake", 4)]
+    for r in recs:
+        assert r["episodes"] == 5 and 0 <= r["successes"] <= 5
+        assert r["ci_low"] <= r["rate"] <= r["ci_high"]
+        assert r["vlm_ms"] > 0 and r["policy_ms"] > 0 and r["device_kind"]
+    assert recs[0]["vlm_calls_per_episode"] == 8 and recs[1]["vlm_calls_per_episode"] == 2
+    assert len(os.listdir(tmp_path / "videos")) == 2
+    # expert through the same path: the fake expert always succeeds
+    ex = E.evaluate(None, tasks=["fake"], expert=True, episodes=4, env_factory=fake_factory,
+                    log=lambda *a: None)
+    assert ex[0]["variant"] == "expert" and ex[0]["successes"] == 4
+    # latency-aware mode with given timings: VLM 120 ms -> 3 ticks in turn for k = 1
+    la = E.evaluate(tiny_ckpt, intervals=(1,), episodes=2, env_factory=fake_factory,
+                    latency_mode="in-turn", timings_ms={"vlm_ms": 120.0, "policy_ms": 10.0},
+                    speed_calls=3, log=lambda *a: None)
+    assert la[0]["policy_calls_per_episode"] == 3 and la[0]["hz_in_turn"] == pytest.approx(1e3 / 130)
+
+
+def test_eval_cli_end_to_end(tiny_ckpt, tmp_path, monkeypatch, capsys):
+    import eval as cli
+    monkeypatch.setattr(E, "_default_env_factory", lambda env_config: fake_factory)
+    out = str(tmp_path / "ev")
+    rc = cli.main(["--ckpt", tiny_ckpt, tiny_ckpt, "--intervals", "1", "2", "--episodes", "3",
+                   "--tasks", "fake", "--out", out, "--speed-calls", "3", "--expert"])
+    assert rc == 0
+    txt = capsys.readouterr().out
+    assert "average" in txt and "95% CI" in txt
+    res = json.load(open(os.path.join(out, "results.json")))
+    assert len(res["records"]) == 2 * 2 + 1          # ckpts x intervals + expert
+    assert {"successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "vlm_ms",
+            "policy_ms", "hz_in_turn", "hz_parallel", "latency", "split"} <= set(res["records"][0])
+    assert os.path.getsize(os.path.join(out, "success_vs_hz.png")) > 1000
+    assert open(os.path.join(out, "results.csv")).readline().startswith("variant,")
+
+
+@pytest.mark.parametrize("kw,msg", [
+    ({"intervals": (0,)}, "interval"), ({"intervals": (-2,)}, "interval"),
+    ({"split": "nope"}, "split"), ({"tasks": ["nope"]}, "unknown task"),
+    ({"latency_mode": "fast"}, "latency mode"), ({"episodes": 0}, "episodes"),
+])
+def test_bad_input_clear_errors(tiny_ckpt, kw, msg):
+    with pytest.raises(E.EvalError, match=msg):
+        E.evaluate(tiny_ckpt, env_factory=fake_factory, **{"episodes": 2, **kw})
+
+
+def test_missing_checkpoint(tmp_path, capsys):
+    with pytest.raises(E.EvalError, match="no checkpoint"):
+        E.evaluate(str(tmp_path / "nothing"), env_factory=fake_factory)
+    import eval as cli
+    assert cli.main(["--ckpt", str(tmp_path / "nothing"), "--episodes", "2"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert cli.main(["--ckpt", str(tmp_path), "--intervals", "0"]) == 2

@@ -38,6 +38,7 @@ Conventions / choices:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -65,90 +66,97 @@ _INF = np.float32(np.inf)
 
 
 # ----------------------------------------------------------------------------------------
-# Ray / primitive intersections in the geom's local frame.
-# o, d: [..., 3] broadcastable (d unit length, so t is the world distance), size: [..., 3].
-# Each returns t [...] (nearest hit with t >= 0, inf on a miss).
+# Ray / primitive intersections in the geom's local frame, structure-of-arrays:
+# o = (ox, oy, oz), d = (dx, dy, dz), s = (sx, sy, sz): arrays broadcastable to [..., G, R]
+# (rays on the minor axis so XLA vectorises over rays). d need not be unit length: t is in
+# units of |d|. Each returns t [..., G, R]: nearest hit with t >= 0, inf on a miss.
 # ----------------------------------------------------------------------------------------
+
+def _dot(a, b):
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
 
 def _nearest_root(a, b, c):
   """Smallest root >= 0 of a t^2 + 2 b t + c = 0 (inf if none)."""
   disc = b * b - a * c
   sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-  t0 = (-b - sq) / a
-  t1 = (-b + sq) / a
+  inv_a = 1.0 / a
+  t0 = (-b - sq) * inv_a
+  t1 = (-b + sq) * inv_a
   t = jnp.where(t0 >= 0, t0, jnp.where(t1 >= 0, t1, _INF))
   return jnp.where(disc >= 0, t, _INF)
 
 
-def _hit_plane(o, d, size):
-  t = -o[..., 2] / jnp.where(d[..., 2] < 0, d[..., 2], -1.0)
-  x = o[..., 0] + t * d[..., 0]
-  y = o[..., 1] + t * d[..., 1]
-  inside = ((size[..., 0] <= 0) | (jnp.abs(x) <= size[..., 0])) & (
-      (size[..., 1] <= 0) | (jnp.abs(y) <= size[..., 1]))
-  return jnp.where((d[..., 2] < 0) & (t >= 0) & inside, t, _INF)
+def _hit_plane(o, d, s):
+  dz = jnp.where(d[2] < 0, d[2], -1.0)
+  t = -o[2] / dz
+  x = o[0] + t * d[0]
+  y = o[1] + t * d[1]
+  inside = ((s[0] <= 0) | (jnp.abs(x) <= s[0])) & ((s[1] <= 0) | (jnp.abs(y) <= s[1]))
+  return jnp.where((d[2] < 0) & (t >= 0) & inside, t, _INF)
 
 
-def _hit_sphere(o, d, size):
-  b = jnp.sum(o * d, -1)
-  c = jnp.sum(o * o, -1) - size[..., 0] ** 2
-  return _nearest_root(1.0, b, c)
+def _hit_sphere(o, d, s):
+  return _nearest_root(_dot(d, d), _dot(o, d), _dot(o, o) - s[0] * s[0])
 
 
-def _hit_ellipsoid(o, d, size):
-  inv = 1.0 / size
-  os_, ds = o * inv, d * inv
-  return _nearest_root(jnp.sum(ds * ds, -1), jnp.sum(os_ * ds, -1), jnp.sum(os_ * os_, -1) - 1.0)
+def _hit_ellipsoid(o, d, s):
+  inv = [1.0 / s[i] for i in range(3)]
+  os_ = [o[i] * inv[i] for i in range(3)]
+  ds = [d[i] * inv[i] for i in range(3)]
+  return _nearest_root(_dot(ds, ds), _dot(os_, ds), _dot(os_, os_) - 1.0)
 
 
 def _hit_side(o, d, r, h):
   """Lateral surface of the z-aligned cylinder of radius r, half-height h."""
-  a = d[..., 0] ** 2 + d[..., 1] ** 2
-  b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-  c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
+  a = d[0] * d[0] + d[1] * d[1]
+  b = o[0] * d[0] + o[1] * d[1]
+  c = o[0] * o[0] + o[1] * o[1] - r * r
   a_safe = jnp.maximum(a, 1e-12)
   disc = b * b - a_safe * c
   sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-  t0 = (-b - sq) / a_safe
-  t1 = (-b + sq) / a_safe
-  ok0 = (t0 >= 0) & (jnp.abs(o[..., 2] + t0 * d[..., 2]) <= h)
-  ok1 = (t1 >= 0) & (jnp.abs(o[..., 2] + t1 * d[..., 2]) <= h)
+  inv_a = 1.0 / a_safe
+  t0 = (-b - sq) * inv_a
+  t1 = (-b + sq) * inv_a
+  ok0 = (t0 >= 0) & (jnp.abs(o[2] + t0 * d[2]) <= h)
+  ok1 = (t1 >= 0) & (jnp.abs(o[2] + t1 * d[2]) <= h)
   t = jnp.where(ok0, t0, jnp.where(ok1, t1, _INF))
   return jnp.where((disc >= 0) & (a > 1e-12), t, _INF)
 
 
-def _hit_capsule(o, d, size):
-  r, h = size[..., 0], size[..., 1]
+def _hit_capsule(o, d, s):
+  r, h = s[0], s[1]
   t = _hit_side(o, d, r, h)
-  b0 = jnp.sum(o * d, -1)
-  oo = jnp.sum(o * o, -1) - r * r + h * h
+  a = _dot(d, d)
+  b0 = _dot(o, d)
+  c0 = _dot(o, o) - r * r + h * h
   for sgn in (1.0, -1.0):   # end spheres centred at z = +-h
-    b = b0 - sgn * h * d[..., 2]
-    c = oo - 2.0 * sgn * h * o[..., 2]
-    t = jnp.minimum(t, _nearest_root(1.0, b, c))
+    t = jnp.minimum(t, _nearest_root(a, b0 - sgn * h * d[2], c0 - 2.0 * sgn * h * o[2]))
   return t
 
 
-def _hit_cylinder(o, d, size):
-  r, h = size[..., 0], size[..., 1]
+def _hit_cylinder(o, d, s):
+  r, h = s[0], s[1]
   t = _hit_side(o, d, r, h)
-  dz = jnp.where(jnp.abs(d[..., 2]) > 1e-12, d[..., 2], 1e-12)
+  inv_dz = 1.0 / jnp.where(jnp.abs(d[2]) > 1e-12, d[2], 1e-12)
   for sgn in (1.0, -1.0):   # end caps at z = +-h
-    tc = (sgn * h - o[..., 2]) / dz
-    x = o[..., 0] + tc * d[..., 0]
-    y = o[..., 1] + tc * d[..., 1]
+    tc = (sgn * h - o[2]) * inv_dz
+    x = o[0] + tc * d[0]
+    y = o[1] + tc * d[1]
     ok = (tc >= 0) & (x * x + y * y <= r * r)
     t = jnp.minimum(t, jnp.where(ok, tc, _INF))
   return t
 
 
-def _hit_box(o, d, size):
-  d = jnp.where(jnp.abs(d) > 1e-12, d, 1e-12)
-  inv = 1.0 / d
-  ta = (-size - o) * inv
-  tb = (size - o) * inv
-  tmin = jnp.max(jnp.minimum(ta, tb), -1)
-  tmax = jnp.min(jnp.maximum(ta, tb), -1)
+def _hit_box(o, d, s):
+  tmin, tmax = None, None
+  for i in range(3):
+    inv = 1.0 / jnp.where(jnp.abs(d[i]) > 1e-12, d[i], 1e-12)
+    ta = (-s[i] - o[i]) * inv
+    tb = (s[i] - o[i]) * inv
+    lo, hi = jnp.minimum(ta, tb), jnp.maximum(ta, tb)
+    tmin = lo if tmin is None else jnp.maximum(tmin, lo)
+    tmax = hi if tmax is None else jnp.minimum(tmax, hi)
   t = jnp.where(tmin >= 0, tmin, tmax)
   return jnp.where((tmax >= tmin) & (tmax >= 0), t, _INF)
 
@@ -196,6 +204,8 @@ class Renderer:
   shadows: bool
   cam_ids: np.ndarray        # int32 [C]
   rays_cam: np.ndarray       # float32 [H*W, 3] unit ray directions in the camera frame
+  ray_uv: np.ndarray         # float32 [H*W, 2] unnormalised camera ray = (u, v, -1)
+  ray_norm: np.ndarray       # float32 [H*W] |(u, v, -1)|
   geom_ids: np.ndarray       # int32 [Gd] drawn geoms, grouped by type (order of `groups`)
   groups: tuple[tuple[int, int, int], ...]   # (geom type, start, stop) into geom_ids
   geom_type: np.ndarray      # int32 [Gd]
@@ -225,29 +235,26 @@ class Renderer:
     pos = pos + jnp.einsum("gij,gj->gi", mat, self.geom_offset)
     return pos, mat
 
-  def _trace(self, origin, dirs, pos, mat, alive, any_hit_within=None):
+  def _trace(self, local_rays, alive, any_hit_within=None):
     """Nearest hit of rays against all drawn geoms.
 
-    origin: [..., 1 or R, 3] world ray origins; dirs: [..., R, 3] unit world directions;
-    pos [Gd, 3], mat [Gd, 3, 3]; alive bool [Gd] (dynamic visibility mask).
-    Returns (t [..., R], index into geom_ids [..., R] int32), or, with any_hit_within [..., R]
-    given, bool [..., R]: some geom is hit at 0 <= t < any_hit_within.
+    local_rays(start, stop) -> (o, d): component triples broadcastable to [..., G, R], the
+    rays in the local frames of drawn geoms start:stop. alive: bool [Gd] dynamic mask.
+    Returns (t [..., R] in units of |d|, index into geom_ids [..., R] int32), or, with
+    any_hit_within [..., R] given, bool [..., R]: some geom is hit at 0 <= t < any_hit_within.
     """
     best_t, best_i = None, None
     for gtype, start, stop in self.groups:
-      gpos, gmat = pos[start:stop], mat[start:stop]
-      rel = origin[..., None, :] - gpos                                  # [..., R|1, G, 3]
-      # local = mat^T @ world, written elementwise so XLA fuses it with the intersection
-      o = jnp.sum(rel[..., :, None] * gmat, axis=-2)                     # [..., R|1, G, 3]
-      d = jnp.sum(dirs[..., None, :, None] * gmat, axis=-2)              # [..., R, G, 3]
-      t = _HIT[gtype](o, d, self.geom_size[start:stop])
-      t = jnp.where(alive[start:stop], t, _INF)
+      o, d = local_rays(start, stop)
+      size = [self.geom_size[start:stop, i, None] for i in range(3)]       # [G, 1]
+      t = _HIT[gtype](o, d, size)
+      t = jnp.where(alive[start:stop, None], t, _INF)
       if any_hit_within is not None:
-        hit = jnp.any(t < any_hit_within[..., None], axis=-1)
+        hit = jnp.any(t < any_hit_within[..., None, :], axis=-2)
         best_t = hit if best_t is None else best_t | hit
         continue
-      tmin = jnp.min(t, -1)
-      imin = jnp.argmin(t, -1).astype(jnp.int32) + start
+      tmin = jnp.min(t, -2)
+      imin = jnp.argmin(t, -2).astype(jnp.int32) + start
       if best_t is None:
         best_t, best_i = tmin, imin
       else:
@@ -255,6 +262,28 @@ class Renderer:
         best_t = jnp.where(better, tmin, best_t)
         best_i = jnp.where(better, imin, best_i)
     return best_t if any_hit_within is not None else (best_t, best_i)
+
+  def _primary_hits(self, data, pos, mat, alive):
+    """Camera rays: t [C, R] (metres, inf = miss), winner index [C, R], world dirs [C, R, 3]."""
+    C = len(self.cam_ids)
+    cam_pos = data.cam_xpos[self.cam_ids].astype(jnp.float32)             # [C, 3]
+    cam_mat = data.cam_xmat[self.cam_ids].reshape(C, 3, 3).astype(jnp.float32)
+    # camera-frame ray = (u, v, -1) (unnormalised); in geom frame g: u*A + v*B - Z with
+    # A = mat_g^T cam_x etc., so each (ray, geom) costs 2 FMAs per component.
+    basis = jnp.einsum("gji,cjk->cgki", mat, cam_mat)                     # [C, Gd, 3(axis), 3]
+    o_loc = jnp.einsum("gji,cgj->cgi", mat, cam_pos[:, None, :] - pos)    # [C, Gd, 3]
+    u, v = self.ray_uv[:, 0], self.ray_uv[:, 1]                          # [R]
+
+    def local_rays(start, stop):
+      bs, oo = basis[:, start:stop, :, :, None], o_loc[:, start:stop, :, None]
+      o = tuple(oo[:, :, i] for i in range(3))
+      d = tuple(u * bs[:, :, 0, i] + v * bs[:, :, 1, i] - bs[:, :, 2, i] for i in range(3))
+      return o, d
+
+    t, idx = self._trace(local_rays, alive)
+    t = t * self.ray_norm                                                 # -> metres
+    dirs = jnp.einsum("cij,rj->cri", cam_mat, self.rays_cam)              # [C, R, 3] unit
+    return t, idx, dirs, cam_pos, cam_mat
 
   # -- public ------------------------------------------------------------------------------
 
@@ -272,17 +301,14 @@ class Renderer:
     if geom_rgba is None:
       alive = jnp.ones_like(alive)   # static mask already applied in make_renderer
 
-    cam_pos = data.cam_xpos[self.cam_ids].astype(jnp.float32)             # [C, 3]
-    cam_mat = data.cam_xmat[self.cam_ids].reshape(C, 3, 3).astype(jnp.float32)
-    dirs = jnp.einsum("cij,rj->cri", cam_mat, self.rays_cam)              # [C, R, 3]
     pos, mat = self._geom_frames(data)
     pos, mat = pos.astype(jnp.float32), mat.astype(jnp.float32)
-
     if len(self.geom_ids) == 0:
       t = jnp.full((C, H * W), _INF)
       idx = jnp.zeros((C, H * W), jnp.int32)
+      cam_mat = data.cam_xmat[self.cam_ids].reshape(C, 3, 3).astype(jnp.float32)
     else:
-      t, idx = self._trace(cam_pos[:, None, :], dirs, pos, mat, alive)    # [C, R]
+      t, idx, dirs, cam_pos, cam_mat = self._primary_hits(data, pos, mat, alive)
     hit = jnp.isfinite(t)
     t_safe = jnp.where(hit, t, 0.0)
 
@@ -342,11 +368,21 @@ class Renderer:
       lam = jnp.maximum(jnp.sum(n * to_light, -1), 0.0) * atten
       if self.shadows and self.light_shadow[li] and len(self.geom_ids):
         origin = p + _SHADOW_EPS * n
-        blocked = self._trace(origin, to_light, pos, mat, alive,
-                              any_hit_within=dist - 2 * _SHADOW_EPS)
+        blocked = self._trace(functools.partial(_world_to_local, origin, to_light, pos, mat),
+                              alive, any_hit_within=dist - 2 * _SHADOW_EPS)
         lam = jnp.where(blocked, 0.0, lam)
       total = total + self.light_ambient[li] + lam[..., None] * self.light_diffuse[li]
     return total
+
+
+def _world_to_local(origin, dirs, pos, mat, start, stop):
+  """Per-pixel world rays origin/dirs [C, R, 3] -> local component triples [C, G, R]."""
+  rel = [origin[:, None, :, i] - pos[start:stop, i, None] for i in range(3)]   # [C, G, R]
+  dw = [dirs[:, None, :, i] for i in range(3)]
+  m = mat[start:stop, :, :, None]                                               # [G, 3, 3, 1]
+  o = tuple(sum(rel[i] * m[:, i, j] for i in range(3)) for j in range(3))
+  d = tuple(sum(dw[i] * m[:, i, j] for i in range(3)) for j in range(3))
+  return o, d
 
 
 def camera_rays(fovy_deg: float, height: int, width: int) -> np.ndarray:
@@ -391,7 +427,9 @@ def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("fron
   fovys = {float(mj_model.cam_fovy[c]) for c in cam_ids}
   if len(fovys) > 1:
     raise ValueError(f"cameras {camera_names} have different fovy {sorted(fovys)}")
-  rays = camera_rays(fovys.pop(), height, width)
+  fovy = fovys.pop()
+  rays = camera_rays(fovy, height, width)
+  uv = (rays[:, :2] / -rays[:, 2:]).astype(np.float32)
 
   drawn = drawn_geoms(mj_model)
   types = np.asarray(mj_model.geom_type).copy()
@@ -420,7 +458,8 @@ def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("fron
   f32 = lambda a: np.asarray(a, np.float32)
   return Renderer(
       camera_names=tuple(camera_names), height=height, width=width, shadows=bool(shadows),
-      cam_ids=np.asarray(cam_ids, np.int32), rays_cam=rays,
+      cam_ids=np.asarray(cam_ids, np.int32), rays_cam=rays, ray_uv=uv,
+      ray_norm=np.sqrt(1.0 + np.sum(uv.astype(np.float64) ** 2, -1)).astype(np.float32),
       geom_ids=ids, groups=tuple(groups), geom_type=types[ids].astype(np.int32),
       geom_size=size[ids], geom_offset=offset[ids], geom_rgba=model_geom_rgba(mj_model),
       checker=checker,

@@ -96,13 +96,9 @@ def _segmentation(m, d, renderer):
 
   @jax.jit
   def seg(data):
-    C = len(renderer.cam_ids)
-    cam_pos = data.cam_xpos[renderer.cam_ids]
-    cam_mat = data.cam_xmat[renderer.cam_ids].reshape(C, 3, 3)
-    dirs = jnp.einsum("cij,rj->cri", cam_mat, renderer.rays_cam)
     pos, mat = renderer._geom_frames(data)
     alive = jnp.ones(len(renderer.geom_ids), bool)
-    t, idx = renderer._trace(cam_pos[:, None], dirs, pos, mat, alive)
+    t, idx = renderer._primary_hits(data, pos, mat, alive)[:2]
     return jnp.where(jnp.isfinite(t), jnp.asarray(renderer.geom_ids)[idx], -1)
 
   return np.asarray(seg(data))

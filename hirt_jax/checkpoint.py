@@ -39,7 +39,9 @@ def _manager(directory: str, keep_last: int = 3, read_only: bool = False) -> ocp
         cm.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1,
                  keep_checkpoints_without_metrics=False),
     ])
+    # best_fn makes orbax write / read the metrics item; retention is the policy above.
     opts = ocp.CheckpointManagerOptions(preservation_policy=None if read_only else policy,
+                                        best_fn=lambda m: m["val_loss"], best_mode="min",
                                         create=not read_only, read_only=read_only,
                                         enable_async_checkpointing=False)
     return ocp.CheckpointManager(os.path.abspath(directory), item_names=ITEMS, options=opts)

@@ -261,6 +261,7 @@ class Setup:
     val_batches: list
     key: jax.Array               # PRNGKey(seed), uint32 [2]
     data_bytes: int
+    init_fn: Any                 # key -> {'params', 'opt_state'} (jitted, replicated)
 
 
 def make_mesh() -> Mesh:
@@ -286,6 +287,62 @@ def device_fits(nbytes: int, frac: float) -> bool:
 def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
     L = int(getattr(mcfg, "max_text_len", 32))
     return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], L), np.int32)
+
+
+_FN_CACHE: dict = {}
+
+
+def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict:
+    """Optimiser and jitted init / step / eval functions, cached per (model api, configs,
+    data placement, devices) so repeated runs in one process (resume, tests) compile once."""
+    ck = (api.name, mcfg, tcfg, on_device, tuple(d.id for d in mesh.devices.flat))
+    if ck in _FN_CACHE:
+        return _FN_CACHE[ck]
+    repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    T, asyn, B = int(mcfg.context_len), bool(mcfg.async_sampling), tcfg.batch_size
+    abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
+    trainable = api.trainable_mask(mcfg, abstract)
+    tx = optim.make_optimizer(abstract, trainable, lr_policy=tcfg.lr_policy, lr_vlm=tcfg.lr_vlm,
+                              warmup_steps=tcfg.warmup_steps, total_steps=tcfg.steps,
+                              weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm,
+                              end_lr_frac=tcfg.end_lr_frac, grad_accum=tcfg.grad_accum)
+    dtype = compute_dtype(mcfg, tcfg)
+    key = jax.random.PRNGKey(tcfg.seed)
+
+    def step_fn(state, data, step, stats):
+        skey = jax.random.fold_in(key, step)
+        if on_device:
+            idx = D.sample_indices(jax.random.fold_in(skey, 0), data["targets"], data["ep_start"],
+                                   data["step_ep"], B, T, asyn)
+            batch = D.gather(data, idx)
+        else:
+            batch = data
+        batch = jax.lax.with_sharding_constraint(batch, shard)
+        batch = D.augment(jax.random.fold_in(skey, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
+        lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
+        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        ok = jnp.isfinite(loss)
+        new = {"params": params, "opt_state": opt_state}
+        # A non-finite loss leaves the state untouched (the loop then stops).
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
+        return new, metrics
+
+    def init_fn(pkey):
+        params = api.init_params(mcfg, pkey)
+        return {"params": params, "opt_state": tx.init(params)}
+
+    fns = {"tx": tx,
+           "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl)),
+           "eval": jax.jit(lambda params, batch, stats: loss_fn(api, mcfg, dtype, stats, params, batch),
+                           out_shardings=repl),
+           "init": jax.jit(init_fn, out_shardings=repl)}
+    if len(_FN_CACHE) > 8:
+        _FN_CACHE.clear()
+    _FN_CACHE[ck] = fns
+    return fns
 
 
 def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Setup:
@@ -314,41 +371,13 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
     if on_device:
         arrays_dev = {k: _put_global(v, repl) for k, v in {**arrays, **tab}.items()}
 
-    trainable = api.trainable_mask(mcfg, jax.eval_shape(functools.partial(api.init_params, mcfg),
-                                                        jax.random.PRNGKey(0)))
-    abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
-    tx = optim.make_optimizer(abstract, trainable, lr_policy=tcfg.lr_policy, lr_vlm=tcfg.lr_vlm,
-                              warmup_steps=tcfg.warmup_steps, total_steps=tcfg.steps,
-                              weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm,
-                              end_lr_frac=tcfg.end_lr_frac, grad_accum=tcfg.grad_accum)
-    dtype = compute_dtype(mcfg, tcfg)
-    lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
+    fns = _compiled(api, mcfg, tcfg, on_device, mesh)
     key = jax.random.PRNGKey(tcfg.seed)
+    stats_dev = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
+    step_jit, eval_jit = fns["step"], fns["eval"]
+    step_fn = lambda state, data, step: step_jit(state, data, step, stats_dev)  # noqa: E731
+    eval_fn = lambda params, batch: eval_jit(params, batch, stats_dev)  # noqa: E731
     B = tcfg.batch_size
-
-    def step_fn(state, data, step):
-        skey = jax.random.fold_in(key, step)
-        if on_device:
-            idx = D.sample_indices(jax.random.fold_in(skey, 0), data["targets"], data["ep_start"],
-                                   data["step_ep"], B, T, asyn)
-            batch = D.gather(data, idx)
-        else:
-            batch = data
-        batch = jax.lax.with_sharding_constraint(batch, shard)
-        batch = D.augment(jax.random.fold_in(skey, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
-        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
-        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-        params = optax.apply_updates(state["params"], updates)
-        ok = jnp.isfinite(loss)
-        new = {"params": params, "opt_state": opt_state}
-        # A non-finite loss leaves the state untouched (the loop then stops).
-        new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
-        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **aux}
-        return new, metrics
-
-    state_sh = repl
-    step_jit = jax.jit(step_fn, donate_argnums=(0,), out_shardings=(state_sh, repl))
-    eval_jit = jax.jit(lambda params, batch: lf(params, batch), out_shardings=repl)
 
     # Fixed validation windows (no augmentation), built once on the host.
     val_batches = []
@@ -359,17 +388,13 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
                                                   tables.ep_start, tables.step_ep, B, T, asyn))
             hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
             val_batches.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
-    return Setup(api, mcfg, tcfg, mesh, tables, stats, on_device, arrays, arrays_dev, tx, step_jit,
-                 eval_jit, val_batches, key, nbytes)
+    return Setup(api, mcfg, tcfg, mesh, tables, stats, on_device, arrays, arrays_dev, fns["tx"], step_fn,
+                 eval_fn, val_batches, key, nbytes, fns["init"])
 
 
 def init_state(setup: Setup) -> dict:
     """{'params', 'opt_state'} replicated over the mesh (params from PRNGKey(seed) folded)."""
-    repl = NamedSharding(setup.mesh, P())
-    pkey = jax.random.fold_in(setup.key, 2 ** 31 - 2)
-    params = jax.jit(functools.partial(setup.api.init_params, setup.mcfg), out_shardings=repl)(pkey)
-    opt_state = jax.jit(setup.tx.init, out_shardings=repl)(params)
-    return {"params": params, "opt_state": opt_state}
+    return setup.init_fn(jax.random.fold_in(setup.key, 2 ** 31 - 2))
 
 
 def abstract_state(setup: Setup) -> dict:

@@ -1,0 +1,81 @@
+"""Checkpoints: round trip through load_policy, exact kill-and-resume, retention, refusals."""
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from hirt_jax import checkpoint as C
+from hirt_jax import data as D
+from hirt_jax import train_lib as TL
+
+API = TL.model_api("toy")
+DEMOS = D.synthetic_demos(6, (6, 10), 16, seed=1)
+
+
+def _cfg(**kw):
+    base = dict(steps=8, batch_size=4, val_every=4, log_every=2, warmup_steps=2, val_fraction=0.2,
+                val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, aug_shift=1, aug_jitter=0.1)
+    base.update(kw)
+    return TL.make_configs(API, "toy", "hirt", **base)
+
+
+def _equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_round_trip_and_load_policy(tmp_path):
+    mcfg, tcfg = _cfg()   # one config for the whole file: it compiles once
+    res = TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False, meta_extra={"data": "x"},
+                   stop_after=4)
+    cfg, params, stats, meta = C.load_policy(str(tmp_path))
+    assert cfg == mcfg
+    _equal(params, res["params"])
+    assert stats == res["setup"].stats and len(stats["mean"]) == 3
+    assert meta["image_size"] == 16 and meta["tasks"] == ["reach/red", "press/blue"]
+    assert meta["step"] == 4 and meta["variant"] == "hirt" and meta["data"] == "x"
+    assert meta["train_config"]["batch_size"] == 4 and "env_config" in meta
+    # a step directory and the checkpoints directory work too
+    for p in (tmp_path / "checkpoints", tmp_path / "checkpoints" / "4"):
+        _equal(C.load_policy(str(p))[1], params)
+    assert (tmp_path / "metrics.jsonl").exists() and os.listdir(tmp_path / "tb")
+    recs = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
+    assert recs[-1]["step"] == 4 and "val_loss" in recs[-1] and "samples_per_s" in recs[-1]
+
+
+def test_kill_and_resume_is_exact(tmp_path):
+    mcfg, tcfg = _cfg()
+    full = TL.train(str(tmp_path / "a"), API, mcfg, tcfg, DEMOS, progress=False)
+    part = TL.train(str(tmp_path / "b"), API, mcfg, tcfg, DEMOS, progress=False, stop_after=3)
+    assert part["step"] == 3
+    rest = TL.train(str(tmp_path / "b"), API, mcfg, tcfg, DEMOS, progress=False, resume=True)
+    assert rest["step"] == 8
+    _equal(rest["state"], full["state"])
+
+
+def test_refusals(tmp_path):
+    mcfg, tcfg = _cfg()
+    TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False, stop_after=2)
+    before = sorted(os.listdir(tmp_path / "checkpoints"))
+    with pytest.raises(TL.TrainError, match="already holds checkpoints"):
+        TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False)
+    m2, _ = TL.make_configs(API, "toy", "hirt", ["latent_dim=8"], steps=2, batch_size=4)
+    with pytest.raises(C.CheckpointError, match="another config.*latent_dim"):
+        TL.train(str(tmp_path), API, m2, tcfg, DEMOS, progress=False, resume=True)
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == before
+    with pytest.raises(C.CheckpointError, match="no checkpoint"):
+        C.load_policy(str(tmp_path / "nope"))
+
+
+def test_keeps_last_n_and_best(tmp_path):
+    ck = C.RunCheckpointer(str(tmp_path), keep_last=2)
+    state = {"params": {"w": np.ones(3, np.float32)}, "opt_state": {"m": np.zeros(3, np.float32)}}
+    for step, v in [(1, 5.0), (2, 0.5), (3, 4.0), (4, 3.0), (5, 6.0)]:
+        ck.save(step, state, rng=np.zeros(2, np.uint32), config={}, norm_stats={}, meta={}, val_loss=v)
+    assert sorted(ck.mngr.all_steps()) == [2, 4, 5]   # last two + best (val 0.5)
+    assert ck.best_val() == 0.5
+    ck.close()

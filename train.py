@@ -1,0 +1,158 @@
+"""Train a HiRT policy on recorded demos.
+
+`python train.py` with no arguments is the README's main job on a 2-core CPU: it records the
+default demos into ./demos/default if they are missing, trains the `tiny` preset, saves
+checkpoints to ./runs/tiny-hirt and runs a short evaluation at the end.
+
+Examples:
+  python train.py --steps 500 --set lr_policy=1e-3 --set policy.context_len=3
+  python train.py --out runs/x --resume          # continue a killed run exactly
+Config overrides (--set key=value, repeatable): a TrainConfig field (steps, batch_size,
+lr_policy, lr_vlm, warmup_steps, weight_decay, clip_norm, grad_accum, val_fraction,
+val_every, log_every, keep_last, aug_shift, aug_jitter, data_on_device, compute_dtype,
+image_size, ...) or a model config field (latent_dim=32, compute_dtype=bfloat16,
+policy.context_len=3, lora.rank=8, ...). Values are parsed as JSON where possible.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import hirt_jax  # noqa: F401  (XLA flags before jax)
+
+DEFAULT_DATA = os.path.join("demos", "default")
+DEFAULT_TASKS = ("reach", "press", "pick_place")
+DEFAULT_EPISODES = 24           # per task, for the default recording
+DEFAULT_STEPS = 1500
+DEFAULT_BATCH = 16
+DEFAULT_EVAL_EPISODES = 8       # per task
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="train.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="tiny", help="model preset: tiny | base | instructblip-7b (default tiny)")
+    p.add_argument("--variant", default="hirt",
+                   help="hirt | hirt-ic | hirt-cd | hirt-as | vanilla-vla | rt1 (default hirt)")
+    p.add_argument("--data", default=None,
+                   help=f"demo directory (default {DEFAULT_DATA}, recorded there if missing)")
+    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
+                   help="comma-separated tasks to record when the default data is missing")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                   help="episodes per task to record when the default data is missing")
+    p.add_argument("--steps", type=int, default=None, help=f"training steps (default {DEFAULT_STEPS})")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help=f"global batch size, a multiple of the device count (default {DEFAULT_BATCH})")
+    p.add_argument("--out", default=None, help="run directory (default runs/<preset>-<variant>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, sampling and augmentation (default 0)")
+    p.add_argument("--vlm-weights", default=None, help="pretrained VLM weights (not wired yet)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field (repeatable)")
+    p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
+                   help="episodes per task of the final evaluation (0 = skip)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--model-api", default="hirt_jax.models",
+                   help="module implementing the Models API (default hirt_jax.models; 'toy' = tiny "
+                        "stand-in for pipeline tests)")
+    return p.parse_args(argv)
+
+
+def _fail(msg: str):
+    raise SystemExit(f"train.py: error: {msg}")
+
+
+def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int) -> None:
+    """Record the default demos when they are missing (only for the default data dir)."""
+    if os.path.exists(os.path.join(path, "meta.json")) or not default:
+        return
+    try:
+        from envs_mjx import record
+    except ImportError as e:
+        _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
+    print(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
+    t0 = time.perf_counter()
+    record_fn = getattr(record, "record", None) or getattr(record, "record_demos")
+    record_fn(path, tasks=tasks, episodes=episodes, **({"image_size": image_size} if image_size else {}))
+    print(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def load_demos(path: str):
+    try:
+        from envs_mjx import dataset
+    except ImportError as e:
+        _fail(f"cannot import envs_mjx.dataset ({e})")
+    try:
+        return dataset.load(path)
+    except dataset.DatasetError as e:
+        _fail(str(e))
+
+
+def run_eval(run_dir: str, episodes: int):
+    try:
+        from hirt_jax import evaluate
+    except ImportError:
+        print("hirt_jax.evaluate is not available yet; skipping the final evaluation")
+        return None
+    fn = getattr(evaluate, "evaluate_run", None) or getattr(evaluate, "evaluate", None)
+    if fn is None:
+        print("hirt_jax.evaluate has no evaluate_run/evaluate; skipping the final evaluation")
+        return None
+    return fn(run_dir, episodes=episodes)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    if args.vlm_weights is not None:
+        _fail("--vlm-weights is not wired yet (pretrained InstructBLIP loading lands with the "
+              "weights converter); train without it")
+    from hirt_jax import checkpoint as C
+    from hirt_jax import data as D
+    from hirt_jax import train_lib as TL
+
+    import jax
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        jax.distributed.initialize()   # reads JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
+
+    kw = {"seed": args.seed, "steps": args.steps or DEFAULT_STEPS,
+          "batch_size": args.batch_size or DEFAULT_BATCH}
+    try:
+        api = TL.model_api(args.model_api)
+    except ImportError as e:
+        _fail(f"cannot import hirt_jax.models ({e})")
+    try:
+        mcfg, tcfg = TL.make_configs(api, args.preset, args.variant, args.sets, **kw)
+    except TL.TrainError as e:
+        _fail(str(e))
+    if tcfg.batch_size % jax.device_count():
+        _fail(f"batch size {tcfg.batch_size} is not divisible by the {jax.device_count()} devices")
+    run_dir = args.out or os.path.join("runs", f"{args.preset}-{args.variant}")
+    if not args.resume and os.path.isdir(os.path.join(run_dir, "checkpoints")) and \
+            os.listdir(os.path.join(run_dir, "checkpoints")):
+        _fail(f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
+    data = args.data or DEFAULT_DATA
+    tasks = [t for t in args.tasks.split(",") if t]
+    ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size)
+    demos = load_demos(data)
+
+    t0 = time.perf_counter()
+    try:
+        res = TL.train(run_dir, api, mcfg, tcfg, demos, resume=args.resume,
+                       meta_extra={"data": os.path.abspath(data)}, progress=not args.no_progress)
+    except (TL.TrainError, D.DataError, C.CheckpointError) as e:
+        _fail(str(e))
+    dt = time.perf_counter() - t0
+    summary = {"run_dir": run_dir, "step": res["step"], "final_loss": res["history"][-1][1] if res["history"] else None,
+               "val_loss": res["val_loss"], "best_val_loss": res["best_val_loss"], "train_s": round(dt, 1),
+               "data_on_device": res["setup"].on_device}
+    print(json.dumps(summary))
+    if args.eval_episodes > 0:
+        summary["eval"] = run_eval(run_dir, args.eval_episodes)
+    return summary
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

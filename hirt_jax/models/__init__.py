@@ -1,0 +1,12 @@
+"""hirt_jax.models: VLM-latent (InstructBLIP-structured), FiLM fast policy, MAP head.
+
+See docs/MODELS.md and docs/ARCHITECTURE.md ("Models").
+"""
+from hirt_jax.models.config import (PRESETS, VARIANTS, HiRTConfig, LMConfig, LoRAConfig, MAPConfig,
+                                    PolicyConfig, QFormerConfig, TextEncoderConfig, ViTConfig, get_config)
+from hirt_jax.models.hirt import HiRT, count_params, init_params, policy_action, trainable_mask, vlm_latent
+from hirt_jax.models.map_head import MAPHead
+
+__all__ = ["PRESETS", "VARIANTS", "HiRTConfig", "LMConfig", "LoRAConfig", "MAPConfig", "PolicyConfig",
+           "QFormerConfig", "TextEncoderConfig", "ViTConfig", "get_config", "HiRT", "count_params",
+           "init_params", "policy_action", "trainable_mask", "vlm_latent", "MAPHead"]

@@ -1,0 +1,98 @@
+"""HiRT model and the pure functions the trainer and rollout call.
+
+  params = init_params(cfg, key)                           # {"vlm": ..., "policy": ...}
+  latent = vlm_latent(cfg, params, image, tokens)          # uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]
+  dxyz, grip = policy_action(cfg, params, frames, frame_mask, latent)
+                                                           # uint8 [B,T,H,W,3V], bool [B,T], [B,Dz] -> f32 [B,3], [B]
+  mask = trainable_mask(cfg, params)                       # same tree, bool (False = frozen)
+
+``cfg`` is hashable/static: ``jax.jit(functools.partial(vlm_latent, cfg))``. Each function
+touches only its own subtree, so ``params["vlm"]`` alone suffices for vlm_latent and
+``params["policy"]`` alone for policy_action (pass ``{"policy": ...}``).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+from flax import traverse_util
+
+from hirt_jax.models.config import HiRTConfig
+from hirt_jax.models.layers import LORA_LEAVES
+from hirt_jax.models.policy import FastPolicy, LatentActionHead
+from hirt_jax.models.vlm import TextEncoder, VLMLatent
+
+Params = Any
+INIT_POLICY_IMAGE = 64   # policy params do not depend on the image size
+
+
+class HiRT(nn.Module):
+    """Whole model; ``__call__(image, tokens, frames, frame_mask) -> (dxyz, grip_logit)``."""
+    cfg: HiRTConfig
+
+    def setup(self):
+        c = self.cfg
+        self.vlm = VLMLatent(c) if c.uses_vlm else TextEncoder(c)
+        self.policy = FastPolicy(c) if c.has_fast_policy else LatentActionHead(c)
+
+    def encode(self, image, tokens):
+        """uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]."""
+        return self.vlm(image, tokens).astype(jnp.float32)
+
+    def act(self, frames, frame_mask, latent):
+        return self.policy(frames, frame_mask, latent)
+
+    def __call__(self, image, tokens, frames, frame_mask):
+        return self.act(frames, frame_mask, self.encode(image, tokens))
+
+
+def _dummy_inputs(cfg: HiRTConfig):
+    s, p = cfg.vit.image_size, INIT_POLICY_IMAGE
+    return (jnp.zeros((1, s, s, 3), jnp.uint8), jnp.ones((1, cfg.max_text_len), jnp.int32),
+            jnp.zeros((1, cfg.context_len, p, p, 3 * cfg.num_views), jnp.uint8),
+            jnp.ones((1, cfg.context_len), bool))
+
+
+def init_params(cfg: HiRTConfig, key: jax.Array) -> Params:
+    """-> {"vlm": ..., "policy": ...} (param_dtype leaves). Works under jax.eval_shape."""
+    variables = jax.jit(HiRT(cfg).init)(key, *_dummy_inputs(cfg))
+    return dict(variables["params"])
+
+
+def vlm_latent(cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array) -> jax.Array:
+    """image uint8 [B,H,W,3] (resized to cfg.vit.image_size), tokens int32 [B,L] (0 = pad)
+    -> latent f32 [B, cfg.latent_dim]. rt1: a text encoder, the image is ignored."""
+    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, method=HiRT.encode)
+
+
+def policy_action(cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array,
+                  latent: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """frames uint8 [B,T,H,W,3V] (T <= cfg.context_len; V = 2 with use_front: [wrist, front]
+    on channels), frame_mask bool [B,T] (False = padded frame), latent [B, latent_dim]
+    -> (dxyz f32 [B,3], grip_logit f32 [B]) in normalised action units.
+    vanilla-vla: frames and frame_mask are ignored."""
+    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent,
+                           method=HiRT.act)
+
+
+def trainable_mask(cfg: HiRTConfig, params: Params) -> Params:
+    """Same tree as params, bool leaves: True = trained.
+
+    VLM variants with ``lora.freeze_base``: under "vlm" only ``lora_a``/``lora_b`` leaves and
+    the HiRT-added ``map``/``latent_proj`` train; the whole policy trains. rt1's text encoder
+    trains fully. Use with ``optax.multi_transform`` or ``optax.masked``.
+    """
+    flat = traverse_util.flatten_dict(params)
+
+    def trainable(path):
+        if path[0] != "vlm" or not cfg.uses_vlm or not cfg.lora.freeze_base:
+            return True
+        return path[-1] in LORA_LEAVES or path[1] in ("map", "latent_proj")
+
+    return traverse_util.unflatten_dict({k: trainable(k) for k in flat})
+
+
+def count_params(tree) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))

@@ -1,0 +1,102 @@
+"""Fast latent-conditioned policy (paper Sec. 3.2.2) and the vanilla-VLA action head.
+
+FastPolicy: wrist frames [B, T, H, W, 3V] -> FiLM-EfficientNet per frame (and view) ->
+tokens + temporal/spatial(/view) position embeddings -> transformer layers (self-attn over
+valid frames' tokens, + cross-attn to W_h z for hirt/hirt-ic/hirt-as) -> MAP head whose
+probe attends to [prefix W_p z (hirt/ic/as only), visual tokens] -> MLP -> (dxyz, grip_logit).
+
+Outputs are *unbounded linear* in normalised action units: training targets are
+normalised by train_lib's dataset statistics (roughly zero-mean unit-variance), so a tanh
+bound would either clip valid targets or be arbitrary; the env clips the de-normalised
+action to max_delta anyway.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import flax.linen as nn
+
+from hirt_jax.models.config import HiRTConfig
+from hirt_jax.models.film_cnn import FiLMEfficientNet
+from hirt_jax.models.layers import MHA, gelu, key_mask, to_dtype
+from hirt_jax.models.map_head import MAPHead
+
+
+class PolicyLayer(nn.Module):
+    """Pre-LN transformer layer: x [B, N, D], mask [B, N], cond [B, M, D] or None -> [B, N, D]."""
+    num_heads: int
+    mlp_dim: int
+    dtype: object = jnp.float32
+    param_dtype: object = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, cond=None):
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        d = x.shape[-1]
+        h = nn.LayerNorm(name="ln_self", **kw)(x)
+        x = x + MHA(d, self.num_heads, name="self_attn", **kw)(h, h, key_mask(mask))
+        if cond is not None:
+            h = nn.LayerNorm(name="ln_cross", **kw)(x)
+            x = x + MHA(d, self.num_heads, name="cross_attn", **kw)(h, cond)
+        h = nn.LayerNorm(name="ln_mlp", **kw)(x)
+        h = nn.Dense(d, name="fc2", **kw)(gelu(nn.Dense(self.mlp_dim, name="fc1", **kw)(h)))
+        return x + h
+
+
+def _action_mlp(x, hidden, kw):
+    x = nn.LayerNorm(name="head_ln", **kw)(x)
+    x = gelu(nn.Dense(hidden, name="head_fc1", **kw)(x))
+    out = nn.Dense(4, name="head_out", **kw)(x).astype(jnp.float32)
+    return out[:, :3], out[:, 3]
+
+
+class FastPolicy(nn.Module):
+    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, 3], [B]) f32."""
+    cfg: HiRTConfig
+
+    @nn.compact
+    def __call__(self, frames, frame_mask, latent):
+        c, p = self.cfg, self.cfg.policy
+        kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
+        b, t, hh, ww, ch = frames.shape
+        v = c.num_views
+        if ch != 3 * v:
+            raise ValueError(f"policy: frames have {ch} channels, expected {3 * v} (use_front={p.use_front})")
+        if t > p.context_len:
+            raise ValueError(f"policy: {t} frames > context_len {p.context_len}")
+        z = latent.astype(kw["dtype"])
+        imgs = frames.reshape(b, t, hh, ww, v, 3).transpose(0, 1, 4, 2, 3, 5).reshape(b * t * v, hh, ww, 3)
+        zr = jnp.repeat(z, t * v, axis=0)
+        fmap = FiLMEfficientNet(p, name="cnn", **kw)(imgs, zr)                    # [B*T*V, h, w, C]
+        s = fmap.shape[1] * fmap.shape[2]
+        if s * v > p.max_spatial_tokens:
+            raise ValueError(f"policy: {s * v} tokens per frame > max_spatial_tokens {p.max_spatial_tokens}")
+        d = p.token_dim
+        x = nn.Dense(d, name="token_proj", **kw)(fmap.reshape(b, t, v * s, fmap.shape[-1]))  # [B, T, V*S, D]
+        temb = self.param("temporal_embedding", nn.initializers.normal(0.02), (p.context_len, d), kw["param_dtype"])
+        semb = self.param("spatial_embedding", nn.initializers.normal(0.02), (p.max_spatial_tokens, d), kw["param_dtype"])
+        x = x + temb[:t][None, :, None].astype(x.dtype) + semb[: v * s][None, None].astype(x.dtype)
+        x = x.reshape(b, t * v * s, d)
+        mask = jnp.repeat(frame_mask.astype(bool), v * s, axis=1)                 # [B, T*V*S]
+        cond = nn.Dense(d, name="cond_proj", **kw)(z)[:, None] if c.use_cross_attn else None
+        for i in range(p.num_layers):
+            x = PolicyLayer(p.num_heads, p.mlp_dim, name=f"layers_{i}", **kw)(x, mask, cond)
+        if p.num_layers:
+            x = nn.LayerNorm(name="encoder_norm", **kw)(x)
+        if c.use_prefix:
+            prefix = nn.Dense(d, name="prefix_proj", **kw)(z)[:, None]
+            x = jnp.concatenate([prefix, x], axis=1)
+            mask = jnp.concatenate([jnp.ones((b, 1), bool), mask], axis=1)
+        pooled = MAPHead(p.map_heads, p.map_mlp_dim, name="map", **kw)(x, mask)   # [B, D]
+        return _action_mlp(pooled, p.head_hidden, kw)
+
+
+class LatentActionHead(nn.Module):
+    """vanilla-vla: (frames, frame_mask ignored; latent [B, Dz]) -> ([B, 3], [B]) f32."""
+    cfg: HiRTConfig
+
+    @nn.compact
+    def __call__(self, frames, frame_mask, latent):
+        del frames, frame_mask
+        c = self.cfg
+        kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
+        return _action_mlp(latent.astype(kw["dtype"]), c.policy.head_hidden, kw)

@@ -1,0 +1,68 @@
+"""VLM-latent: InstructBLIP-structured VLM + MAP pooling -> latent (paper Sec. 3.2.1).
+
+Param tree (HF InstructBlipForConditionalGeneration naming, flax-style indices):
+  vision_model/...  qformer/...  query_tokens [1, Q, W_qf]  language_projection/{kernel,bias}
+  language_model/...   (HF: language_model.model.*)
+  map/...  latent_proj/{kernel,bias}   (HiRT additions, always trainable)
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import flax.linen as nn
+
+from hirt_jax.models.config import HiRTConfig
+from hirt_jax.models.layers import MHA, Dtype, gelu, key_mask, to_dtype
+from hirt_jax.models.llm import LlamaModel
+from hirt_jax.models.map_head import MAPHead
+from hirt_jax.models.qformer import QFormer
+from hirt_jax.models.vit import VisionTransformer
+
+
+class VLMLatent(nn.Module):
+    """(image uint8 [B, H, W, 3], tokens int32 [B, L]) -> latent [B, latent_dim] (compute dtype)."""
+    cfg: HiRTConfig
+
+    @nn.compact
+    def __call__(self, image, tokens):
+        c = self.cfg
+        kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
+        img = VisionTransformer(c.vit, c.lora, name="vision_model", **kw)(image)          # [B, N, D_vit]
+        q = self.param("query_tokens", nn.initializers.normal(0.02),
+                       (1, c.qformer.num_queries, c.qformer.width), kw["param_dtype"])
+        q = jnp.broadcast_to(q, (image.shape[0],) + q.shape[1:])
+        qo = QFormer(c.qformer, c.lora, name="qformer", **kw)(img, tokens, q)                # [B, Q, W_qf]
+        prefix = nn.Dense(c.lm.width, name="language_projection", **kw)(qo)                  # [B, Q, W_lm]
+        h, valid = LlamaModel(c.lm, c.lora, name="language_model", **kw)(prefix, tokens)    # [B, Q+L, W_lm]
+        pooled = MAPHead(c.vlm_map.num_heads, c.vlm_map.mlp_dim, name="map", **kw)(h, valid)  # [B, W_lm]
+        return nn.Dense(c.latent_dim, name="latent_proj", **kw)(pooled)
+
+
+class TextEncoder(nn.Module):
+    """rt1: (image ignored, tokens int32 [B, L]) -> instruction embedding [B, latent_dim].
+
+    Embedding + learned positions + pre-LN bidirectional transformer (pad-masked) + MAP.
+    """
+    cfg: HiRTConfig
+
+    @nn.compact
+    def __call__(self, image, tokens):
+        del image
+        c, t = self.cfg, self.cfg.text_encoder
+        kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
+        L = tokens.shape[1]
+        x = nn.Embed(c.lm.vocab_size, t.width, name="embed_tokens", **kw)(tokens)
+        if L > c.max_text_len:
+            raise ValueError(f"rt1 text encoder: {L} tokens > max_text_len {c.max_text_len}")
+        pos = self.param("position_embedding", nn.initializers.normal(0.02), (c.max_text_len, t.width),
+                         kw["param_dtype"])
+        x = (x + pos[:L][None].astype(x.dtype)).astype(kw["dtype"])
+        valid = tokens != 0
+        for i in range(t.depth):
+            h = nn.LayerNorm(name=f"layers_{i}_ln1", **kw)(x)
+            x = x + MHA(t.width, t.num_heads, name=f"layers_{i}_attn", **kw)(h, h, key_mask(valid))
+            h = nn.LayerNorm(name=f"layers_{i}_ln2", **kw)(x)
+            h = nn.Dense(t.width, name=f"layers_{i}_fc2", **kw)(gelu(nn.Dense(t.mlp_dim, name=f"layers_{i}_fc1", **kw)(h)))
+            x = x + h
+        x = nn.LayerNorm(name="norm", **kw)(x)
+        pooled = MAPHead(t.num_heads, t.mlp_dim, name="map", **kw)(x, valid)
+        return nn.Dense(c.latent_dim, name="latent_proj", **kw)(pooled)

@@ -32,8 +32,8 @@ TABLE_Z = 0.0
 # Scene geoms whose colour the split changes (see env.py).
 SCENE_GEOMS = ("table", "floor", "backdrop")
 
-FRONT_CAM_POS = (1.30, 0.0, 0.70)
-FRONT_CAM_LOOKAT = (0.42, 0.0, 0.06)
+FRONT_CAM_POS = (1.05, 0.45, 0.72)
+FRONT_CAM_LOOKAT = (0.45, 0.0, 0.15)
 FRONT_CAM_FOVY = 58.0   # the renderer needs one fovy for all cameras (= wrist fovy in panda.xml)
 
 

@@ -15,6 +15,10 @@ position servos track their targets without steady-state sag.
     <flag eulerdamp="disable"/>
   </option>
 
+  <visual>
+    <headlight ambient="0 0 0" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
+  </visual>
+
   <default>
     <default class="panda">
       <joint armature="0.1" damping="1" axis="0 0 1" range="-2.8973 2.8973"/>
@@ -28,11 +32,11 @@ position servos track their targets without steady-state sag.
       </default>
       <default class="finger">
         <joint type="slide" axis="0 1 0" range="0 0.04" armature="0.01" damping="0.5"/>
-        <geom type="box" rgba="0.12 0.12 0.12 1"/>
+        <geom type="box" rgba="0.45 0.45 0.48 1"/>
       </default>
       <default class="pad">
         <geom type="box" contype="1" conaffinity="0" condim="3" friction="1.5 0.01 0.001"
-              solref="0.01 1" solimp="0.95 0.99 0.001" rgba="0.05 0.05 0.05 1" priority="1"/>
+              solref="0.01 1" solimp="0.95 0.99 0.001" rgba="0.25 0.25 0.27 1" priority="1"/>
       </default>
     </default>
   </default>
@@ -80,8 +84,8 @@ position servos track their targets without steady-state sag.
                       <geom name="hand_c" type="box" size="0.025 0.095 0.028" pos="0 0 0.03"
                             contype="1" conaffinity="0" rgba="0.95 0.95 0.97 1"/>
                       <site name="ee" pos="0 0 0.1034" size="0.005" group="3" rgba="1 0 1 1"/>
-                      <camera name="wrist" pos="0.075 0 0.035" xyaxes="0 1 0 0.966 0 0.259" fovy="58"/>
-                      <geom name="wrist_cam_v" type="box" size="0.015 0.02 0.012" pos="0.055 0 0.03"
+                      <camera name="wrist" pos="0.075 0 0.035" xyaxes="0 1 0 0.906 0 0.423" fovy="58"/>
+                      <geom name="wrist_cam_v" type="box" size="0.02 0.02 0.012" pos="0.06 0 0.012"
                             rgba="0.22 0.22 0.25 1"/>
                       <body name="left_finger" pos="0 0 0.0584" gravcomp="1">
                         <inertial mass="0.015" pos="0 0 0.02" diaginertia="2.4e-6 2.4e-6 7.5e-7"/>

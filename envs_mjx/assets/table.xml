@@ -3,8 +3,8 @@ origin, facing +x); a backdrop and floor give the image a readable background. C
 here are the `seen` defaults; the env overrides table/backdrop/floor rgba per episode. -->
 <mujoco model="table">
   <worldbody>
-    <light name="top" pos="0.4 0 1.5" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>
-    <light name="key" pos="1.2 -0.6 1.2" dir="-0.6 0.4 -0.7" directional="true" diffuse="0.3 0.3 0.3"/>
+    <light name="top" pos="0.4 0 1.5" dir="0 0 -1" directional="true" diffuse="0.45 0.45 0.45" ambient="0.25 0.25 0.25"/>
+    <light name="key" pos="1.2 -0.6 1.2" dir="-0.6 0.4 -0.7" directional="true" diffuse="0.25 0.25 0.25"/>
     <!-- collision surface (invisible: alpha 0) + the visible table top (visual box) -->
     <geom name="table_plane" type="plane" size="0 0 1" contype="0" conaffinity="1"
           condim="3" friction="1 0.01 0.001" rgba="0 0 0 0"/>

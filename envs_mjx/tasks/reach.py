@@ -14,7 +14,7 @@ from envs_mjx.tasks import _common as C
 from envs_mjx.tasks.base import TaskFamily, register
 
 N_TARGETS = 3
-DISC_RADIUS = 0.035
+DISC_RADIUS = 0.04
 DISC_HALF_H = 0.004
 TARGET_Z = 0.03             # the point to reach: this far above the disc centre
 SUCCESS_RADIUS = 0.03

@@ -68,8 +68,11 @@ def synthetic_demos(n_episodes: int = 6, length: int | tuple[int, int] = 12, ima
         lengths = rng.integers(length[0], length[1] + 1, n_episodes)
     n = int(lengths.sum())
     hw = (image_size, image_size, 3)
-    wrist = rng.integers(0, 256, (n, *hw), dtype=np.uint8)
-    front = rng.integers(0, 256, (n, *hw), dtype=np.uint8)
+    def images():  # a random colour per step plus pixel noise
+        base = rng.integers(0, 256, (n, 1, 1, 3))
+        return np.clip(base + rng.integers(-40, 41, (n, *hw)), 0, 255).astype(np.uint8)
+
+    wrist, front = images(), images()
     m = wrist.reshape(n, -1, 3).mean(1) / 255.0
     action = np.concatenate([(m - 0.5) * 0.02, (m[:, :1] > 0.5)], 1).astype(np.float32)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
@@ -179,6 +182,11 @@ def denormalise_dxyz(dxyz: jax.Array, stats: dict) -> jax.Array:
 
 
 # ----------------------------------------------------------------------------- sampling (pure)
+
+
+def step_key(key: jax.Array, step, purpose: int) -> jax.Array:
+    """The key of `purpose` (0 = window sampling, 1 = augmentation) at train step `step`."""
+    return jax.random.fold_in(jax.random.fold_in(key, step), purpose)
 
 
 def window_indices(t_global: jax.Array, ep_start: jax.Array, u: jax.Array, context_len: int,
@@ -293,7 +301,7 @@ class HostLoader:
         self._tables = {k: jax.device_put(v, cpu) for k, v in tables_dev.items()}
         self._key = jax.device_put(key, cpu)
         self._sample = jax.jit(lambda k, s, tab: sample_indices(
-            jax.random.fold_in(k, s), tab["targets"], tab["ep_start"], tab["step_ep"],
+            step_key(k, s, 0), tab["targets"], tab["ep_start"], tab["step_ep"],
             batch_size, context_len, async_sampling))
         self.put = put
         self.step = start_step

@@ -109,7 +109,7 @@ def _toy_init(cfg: ToyConfig, key):
     feat = 4 * 4 * 3
     return {"vlm": {"base": {"tok": n(k[0], (259, 8))},
                     "head": {"w": n(k[1], (feat + 8, cfg.latent_dim)), "b": jnp.zeros(cfg.latent_dim)}},
-            "policy": {"w1": n(k[2], (feat + cfg.latent_dim, cfg.hidden)), "b1": jnp.zeros(cfg.hidden),
+            "policy": {"w1": n(k[2], (2 * feat + cfg.latent_dim, cfg.hidden)), "b1": jnp.zeros(cfg.hidden),
                        "w2": n(k[3], (cfg.hidden, 4), 0.1), "b2": jnp.zeros(4)}}
 
 
@@ -133,8 +133,8 @@ def _toy_policy_action(cfg, params, frames, frame_mask, latent):
     p = params["policy"]
     f = _pool(frames).astype(p["w1"].dtype)                       # [B, T, 48]
     m = frame_mask[..., None].astype(f.dtype)
-    f = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
-    h = jax.nn.gelu(jnp.concatenate([f, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])
+    mean = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
+    h = jax.nn.gelu(jnp.concatenate([f[:, -1], mean, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])
     out = h @ p["w2"] + p["b2"]
     return out[:, :3], out[:, 3]
 
@@ -148,6 +148,10 @@ def _toy_trainable(cfg, params):
 def _toy_get_config(preset="toy", variant="hirt", **overrides):
     cfg = ToyConfig(variant=variant, async_sampling=variant != "hirt-as",
                     context_len=1 if variant in ("hirt-ic", "vanilla-vla") else 3)
+    names = [f.name for f in dataclasses.fields(ToyConfig)]
+    bad = [k for k in overrides if k not in names]
+    if bad:
+        raise ValueError(f"unknown config field {bad[0]!r}; valid: {names}")
     return dataclasses.replace(cfg, **overrides)
 
 
@@ -310,15 +314,14 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
     key = jax.random.PRNGKey(tcfg.seed)
 
     def step_fn(state, data, step, stats):
-        skey = jax.random.fold_in(key, step)
         if on_device:
-            idx = D.sample_indices(jax.random.fold_in(skey, 0), data["targets"], data["ep_start"],
+            idx = D.sample_indices(D.step_key(key, step, 0), data["targets"], data["ep_start"],
                                    data["step_ep"], B, T, asyn)
             batch = D.gather(data, idx)
         else:
             batch = data
         batch = jax.lax.with_sharding_constraint(batch, shard)
-        batch = D.augment(jax.random.fold_in(skey, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
+        batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
         lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
         (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])

@@ -89,7 +89,7 @@ def test_gather_matches_manual_and_host_equals_device():
     try:
         s, b = next(loader)
         assert s == 3
-        idx3 = D.sample_indices(jax.random.fold_in(key, 3), jnp.asarray(tab.train_steps),
+        idx3 = D.sample_indices(D.step_key(key, 3, 0), jnp.asarray(tab.train_steps),
                                 jnp.asarray(tab.ep_start), jnp.asarray(tab.step_ep), 16, 4, True)
         np.testing.assert_array_equal(b["frames"], np.asarray(D.gather(
             {k: jnp.asarray(v) for k, v in arrays.items()}, idx3)["frames"]))

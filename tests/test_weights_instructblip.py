@@ -321,3 +321,20 @@ def test_byte_tokenizer_fallback(tmp_path):
     out = t("push the button", 8)
     np.testing.assert_array_equal(out["lm"], text.tokenize("push the button", 8))
     np.testing.assert_array_equal(out["qformer"], text.tokenize("push the button", 8))
+
+
+def test_hub_style_7b_config_reproduces_the_instructblip_7b_preset(tmp_path):
+    """A sparse hub-style config.json (defaults omitted, as Salesforce/instructblip-vicuna-7b's)
+    yields overrides that leave the instructblip-7b preset's VLM unchanged."""
+    from hirt_jax.models import get_config
+
+    (tmp_path / "config.json").write_text(json.dumps({
+        "model_type": "instructblip", "num_query_tokens": 32,
+        "qformer_config": {"model_type": "instructblip_qformer", "vocab_size": 30523},
+        "text_config": {"model_type": "llama", "vocab_size": 32001, "torch_dtype": "float16",
+                        "max_sequence_length": 2048, "pad_token_id": 0},
+        "vision_config": {"model_type": "instructblip_vision_model"}}))
+    overrides = ib.vlm_config_from_hf(ib.read_hf_config(tmp_path))
+    preset = get_config("instructblip-7b")
+    cfg = get_config("instructblip-7b", **overrides)
+    assert (cfg.vit, cfg.qformer, cfg.lm) == (preset.vit, preset.qformer, preset.lm)

@@ -1,0 +1,99 @@
+"""Env core: reset/step shapes, expert success, NaN handling, bad input, splits, rendering."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs_mjx.env import SEEN_SCENE, EnvConfig, make_env
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("reach/red", "seen", EnvConfig(render=False))
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+
+def test_bad_input_errors(env):
+    with pytest.raises(ValueError, match="unknown task family"):
+        make_env("fly/red")
+    with pytest.raises(ValueError, match="unknown colour"):
+        make_env("reach/mauve")
+    with pytest.raises(ValueError, match="unknown split"):
+        make_env("reach", "unseen")
+    with pytest.raises(ValueError, match="image_size"):
+        EnvConfig(image_size=0)
+    with pytest.raises(ValueError, match="timestep"):
+        EnvConfig(ctrl_dt=0.5, n_substeps=1)
+    with pytest.raises(ValueError, match="camera"):
+        make_env("reach", cfg=EnvConfig(render=False, cameras=("side",)))
+    s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        jax.eval_shape(env.step, s, jnp.zeros(3))
+    with pytest.raises(TypeError, match="floating"):
+        jax.eval_shape(env.step, s, jnp.zeros(4, jnp.int32))
+
+
+def test_reset_step_expert_nan(env, fns):
+    reset, step = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 3))
+    assert s.obs["front"].shape == (3, 64, 64, 3) and s.obs["front"].dtype == jnp.uint8
+    assert s.obs["state"]["target_pos"].shape == (3, 3)
+    assert s.info["geom_rgba"].shape == (3, env.mj_model.ngeom, 4)
+    assert np.all(np.asarray(s.info["task"]["colour_ids"][:, 0]) == 0)          # reach/red: target red
+    assert not np.any(s.done) and np.all(s.step_count == 0)
+
+    # env 1 gets NaN actions; env 2 gets a NaN injected into its physics state.
+    s = s.replace(data=s.data.replace(qvel=s.data.qvel.at[2, 0].set(jnp.nan)))
+    es = jax.vmap(lambda _: env.expert_init())(jnp.arange(3))
+    succ_step = np.full(3, -1)
+    for t in range(env.episode_length):
+        a, es = jax.vmap(env.expert)(s.obs["state"], es)
+        a = a.at[1].set(jnp.nan)
+        s = step(s, a)
+        assert not np.any(np.isnan(np.asarray(s.data.qpos)))
+        if t == 0:
+            assert bool(s.info["nan"][2]) and bool(s.done[2]) and not bool(s.success[2])
+            assert bool(s.info["nan_action"][1]) and not bool(s.info["nan_action"][0])
+        succ_step[(succ_step < 0) & np.asarray(s.success)] = t
+        if bool(s.done[0]):
+            break
+    assert bool(s.success[0]) and bool(s.done[0]), "the scripted expert should reach the target"
+    ee, tgt = np.asarray(s.obs["state"]["ee_pos"][0]), np.asarray(s.obs["state"]["target_pos"][0])
+    assert np.linalg.norm(ee - tgt) < 0.03
+    assert int(s.step_count[2]) == 1                      # frozen after the NaN ended it
+    assert not bool(s.success[1])                         # zero actions: stays put
+    # done is sticky: one more step changes nothing for finished envs
+    s2 = step(s, jnp.zeros((3, 4)))
+    np.testing.assert_array_equal(s2.data.qpos[0], s.data.qpos[0])
+    assert int(s2.step_count[0]) == int(s.step_count[0])
+
+
+def test_splits_change_scene_colours_and_instruction():
+    seen = make_env("reach", "seen", EnvConfig(render=False))
+    unseen = make_env("reach", "unseen-scene", EnvConfig(render=False))
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    g = seen._scene_gids
+    r_seen = jax.vmap(lambda k: seen._geom_rgba(k, jnp.zeros(3, jnp.int32)))(keys)
+    r_unseen = jax.vmap(lambda k: unseen._geom_rgba(k, jnp.zeros(3, jnp.int32)))(keys)
+    np.testing.assert_allclose(r_seen[:, g], np.broadcast_to(SEEN_SCENE, (4, 3, 4)))
+    assert not np.any(np.all(np.isclose(r_unseen[:, g], SEEN_SCENE), axis=(1, 2)))
+    info = {"task": {"colour_ids": np.array([2, 0, 1])}}
+    text = seen.instruction(info, np.random.default_rng(0))
+    assert "blue" in text and "red" not in text
+
+
+def test_render_uses_per_env_colours():
+    env = make_env("reach/blue", "seen", EnvConfig(image_size=24))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 2))
+    for cam in ("front", "wrist"):
+        img = np.asarray(s.obs[cam])
+        assert img.shape == (2, 24, 24, 3) and img.dtype == np.uint8
+        assert img.std() > 5, f"{cam} image looks blank"
+    # a blue-ish pixel (the target disc) must appear in the front view of every env
+    f = np.asarray(s.obs["front"]).astype(int)
+    blue = (f[..., 2] > f[..., 0] + 60) & (f[..., 2] > f[..., 1] + 40)
+    assert blue.reshape(2, -1).any(axis=1).all()

@@ -86,6 +86,14 @@ def batched_data(m, batch, seed=0):
   return jax.tree.map(lambda *x: jnp.stack(x), *ds)
 
 
+def _loadavg():
+  try:
+    import os
+    return os.getloadavg()[0]
+  except OSError:
+    return None
+
+
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument("--batch", type=int, default=16)
@@ -105,17 +113,28 @@ def main():
   jax.block_until_ready(fn(data, rgba))
   compile_s = time.perf_counter() - t0
 
-  n, t0 = 0, time.perf_counter()
-  while (n < args.iters) if args.iters else (time.perf_counter() - t0 < args.seconds or n < 2):
+  # Per-call wall and process CPU time; the min is the least contended call (the CPU is
+  # often shared), the CPU time says what the work costs independent of contention.
+  walls, cpus = [], []
+  t0 = time.perf_counter()
+  while (len(walls) < args.iters) if args.iters else (
+      time.perf_counter() - t0 < args.seconds or len(walls) < 2):
+    w, c = time.perf_counter(), time.process_time()
     jax.block_until_ready(fn(data, rgba))
-    n += 1
-  dt = (time.perf_counter() - t0) / n
+    walls.append(time.perf_counter() - w)
+    cpus.append(time.process_time() - c)
+  n = len(walls)
+  dt = float(np.mean(walls))
   n_cams = len(renderer.cam_ids)
   res = dict(scene=scene, backend=jax.default_backend(), device=str(jax.devices()[0]),
              batch=args.batch, size=args.size, shadows=args.shadows, n_cams=n_cams,
              n_geoms_drawn=int(drawn_geoms(m).sum()), ngeom=int(m.ngeom),
              seconds_per_call=dt, images_per_s=args.batch * n_cams / dt,
-             env_frames_per_s=args.batch / dt, compile_s=compile_s, iters=n)
+             env_frames_per_s=args.batch / dt, compile_s=compile_s, iters=n,
+             min_seconds_per_call=min(walls), images_per_s_best=args.batch * n_cams / min(walls),
+             cpu_seconds_per_call=float(np.median(cpus)),
+             images_per_cpu_second=args.batch * n_cams / float(np.median(cpus)),
+             load_avg_1min=_loadavg())
   print(json.dumps(res))
   if args.json:
     with open(args.json, "w") as f:

@@ -105,6 +105,7 @@ class Agent:
     tasks: tuple[str, ...]
     env_config: dict
     vlm_every_step: bool = False
+    views: tuple[str, ...] = ("wrist",)
     meta: dict = dataclasses.field(default_factory=dict)
 
 
@@ -135,6 +136,7 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
                  max_text_len=int(cfg.max_text_len), tokenize=api.tokenize,
                  tasks=tuple(meta.get("tasks") or ()), env_config=dict(meta.get("env_config") or {}),
                  vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
+                 views=("wrist", "front") if getattr(cfg, "num_views", 1) == 2 else ("wrist",),
                  meta={**meta, "ckpt": os.path.abspath(ckpt_path)})
 
 
@@ -232,7 +234,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info()}
     else:
         sp = speed.measure_modules(agent.vlm_fn, agent.policy, (H, W), agent.context,
-                                   agent.max_text_len, n=speed_calls)
+                                   agent.max_text_len, n=speed_calls, views=len(agent.views))
     if timings_ms:
         sp = {**sp, **{k: float(v) for k, v in timings_ms.items()}, "timings_given": True}
     log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
@@ -264,8 +266,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
             bsz = -(-min(batch_size, episodes) // n_dev) * n_dev
             nv_first = min(videos, bsz) if vid_dir else 0
             run_v = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
-                                   record_frames=nv_first) if nv_first else None
-            run = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context)
+                                   record_frames=nv_first, views=agent.views) if nv_first else None
+            run = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context, views=agent.views)
             t0 = time.perf_counter()
             compile_s = 0.0
             for c0 in range(0, episodes, bsz):

@@ -284,14 +284,22 @@ def init_history(wrist0, context: int):
     return frames, mask
 
 
+def policy_image(obs, views: tuple[str, ...] = ("wrist",)):
+    """The policy's per-tick image: the named cameras stacked on the channel axis
+    ([wrist] -> [B,H,W,3]; [wrist, front] -> [B,H,W,6], the models' `use_front` layout)."""
+    return obs[views[0]] if len(views) == 1 else jnp.concatenate([obs[v] for v in views], -1)
+
+
 def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, schedule: Schedule,
-                       context: int, record_actions: bool = False, record_frames: int = 0):
+                       context: int, record_actions: bool = False, record_frames: int = 0,
+                       views: tuple[str, ...] = ("wrist",)):
     """Runs one episode from a batched initial State (traceable; see `rollout`).
 
-    state0: batched State (leading axis B); tokens int32 [B,L]. Returns RolloutResult.
+    state0: batched State (leading axis B); tokens int32 [B,L]; views: cameras of the policy's
+    frame history, stacked on channels. Returns RolloutResult.
     """
     B = state0.success.shape[0]
-    frames, mask = init_history(state0.obs["wrist"], context)
+    frames, mask = init_history(policy_image(state0.obs, views), context)
     latent_shape = jax.eval_shape(vlm_fn, state0.obs["front"], tokens)
     ring = jnp.zeros((schedule.n_slots,) + tuple(latent_shape.shape), latent_shape.dtype)
     pcarry = policy.init(state0)
@@ -324,7 +332,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         succ_now = counting & nst.success.astype(bool)
         steps = c["steps"] + counting.astype(jnp.int32)
         finished = c["finished"] | succ_now | nst.done.astype(bool)
-        frames, fmask = _push(c["frames"], c["mask"], nst.obs["wrist"])
+        frames, fmask = _push(c["frames"], c["mask"], policy_image(nst.obs, views))
         out = {}
         if record_actions:
             out["actions"] = applied
@@ -346,7 +354,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
 
 def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedule,
                  context: int, record_actions: bool = False, record_frames: int = 0,
-                 shard: bool = True):
+                 shard: bool = True, views: tuple[str, ...] = ("wrist",)):
     """Returns a jitted `run(keys [B,2] or [B] key array, tokens int32 [B,L]) -> RolloutResult`
     that resets B envs and runs one whole episode (`schedule.length` ticks) in one lax.scan.
 
@@ -361,7 +369,7 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
     def run(keys, tokens):
         state0 = jax.vmap(env.reset)(keys)
         return rollout_from_state(env, vlm_fn, policy, state0, tokens, schedule, context,
-                                  record_actions, record_frames)
+                                  record_actions, record_frames, tuple(views))
 
     devices = jax.local_devices()
     if shard and len(devices) > 1:
@@ -377,7 +385,7 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
 
 def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, keys, tokens, schedule: Schedule,
             context: int, record_actions: bool = False, record_frames: int = 0,
-            shard: bool = True) -> RolloutResult:
+            shard: bool = True, views: tuple[str, ...] = ("wrist",)) -> RolloutResult:
     """Convenience: build, pad the batch to a multiple of the local device count, run, and
     strip the padding. keys: [B] typed key array or uint32 [B,2]; tokens int32 [B,L]."""
     n_dev = len(jax.local_devices()) if shard else 1
@@ -387,7 +395,7 @@ def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, keys, tokens, schedul
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)], 0)
         tokens = jnp.concatenate([tokens, jnp.repeat(tokens[-1:], pad, 0)], 0)
     fn = make_rollout(env, vlm_fn, policy, schedule, context, record_actions, record_frames,
-                      shard)
+                      shard, views)
     res = fn(keys, jnp.asarray(tokens))
     if pad:
         res = res._replace(success=res.success[:B], steps=res.steps[:B],

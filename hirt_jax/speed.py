@@ -72,17 +72,19 @@ def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-tu
 
 
 def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
-                    context: int, token_len: int, n: int = MIN_CALLS, key: Any = None) -> dict:
+                    context: int, token_len: int, n: int = MIN_CALLS, key: Any = None,
+                    views: int = 1) -> dict:
     """Latency (ms) at batch 1 of the VLM, the policy and the whole agent step (no physics,
     no rendering). vlm_fn(image [1,H,W,3] u8, tokens [1,L]) -> latent [1,D];
-    policy_fn(frames [1,T,H,W,3] u8, mask [1,T], latent [1,D]) -> action [1,4].
+    policy_fn(frames [1,T,H,W,3*views] u8, mask [1,T], latent [1,D]) -> action [1,4].
     Returns {'vlm_ms', 'policy_ms', 'step_ms', '*_p10_ms', '*_p90_ms', 'n', **hardware_info()}.
     """
     H, W = image_hw
     key = jax.random.PRNGKey(0) if key is None else key
     k1, k2 = jax.random.split(key)
     image = jax.random.randint(k1, (1, H, W, 3), 0, 256).astype(jnp.uint8)
-    frames = jax.random.randint(k2, (1, context, H, W, 3), 0, 256).astype(jnp.uint8)
+    frames = jax.random.randint(k2, (1, context, H, W, 3 * views), 0, 256).astype(jnp.uint8)
+    wrist = frames[:, -1]
     mask = jnp.ones((1, context), bool)
     tokens = jnp.ones((1, token_len), jnp.int32)
     vlm = jax.jit(vlm_fn)
@@ -98,7 +100,7 @@ def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
 
     out = {"n": n}
     for name, fn, args in (("vlm", vlm, (image, tokens)), ("policy", pol, (frames, mask, latent)),
-                           ("step", agent_step, (frames, mask, image, image, tokens))):
+                           ("step", agent_step, (frames, mask, image, wrist, tokens))):
         r = time_calls(fn, *args, n=n)
         out[f"{name}_ms"] = r["median_ms"]
         out[f"{name}_p10_ms"] = r["p10_ms"]

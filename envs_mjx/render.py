@@ -165,30 +165,6 @@ _HIT = {_PLANE: _hit_plane, _SPHERE: _hit_sphere, _CAPSULE: _hit_capsule,
         _ELLIPSOID: _hit_ellipsoid, _CYLINDER: _hit_cylinder, _BOX: _hit_box}
 
 
-def _local_normal(gtype, p, size):
-  """Outward normal at local hit point p [..., 3] of a geom of type gtype [...]."""
-  px, py, pz = p[..., 0], p[..., 1], p[..., 2]
-  zeros, ones = jnp.zeros_like(px), jnp.ones_like(px)
-  n_plane = jnp.stack([zeros, zeros, ones], -1)
-  n_sphere = p
-  n_ellipsoid = p / (size * size)
-  h = size[..., 1]
-  n_capsule = jnp.stack([px, py, pz - jnp.clip(pz, -h, h)], -1)
-  rxy = jnp.sqrt(px * px + py * py)
-  cap = jnp.abs(jnp.abs(pz) - h) < jnp.abs(rxy - size[..., 0])
-  n_cylinder = jnp.where(cap[..., None], jnp.stack([zeros, zeros, jnp.sign(pz)], -1),
-                         jnp.stack([px, py, zeros], -1))
-  q = jnp.abs(p) / size
-  axis = jnp.argmax(q, -1)
-  n_box = jax.nn.one_hot(axis, 3, dtype=p.dtype) * jnp.sign(p)
-  n = jnp.select(
-      [gtype[..., None] == _PLANE, gtype[..., None] == _SPHERE,
-       gtype[..., None] == _ELLIPSOID, gtype[..., None] == _CAPSULE,
-       gtype[..., None] == _CYLINDER],
-      [n_plane, n_sphere, n_ellipsoid, n_capsule, n_cylinder], n_box)
-  return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-
-
 # ----------------------------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -312,36 +288,42 @@ class Renderer:
     hit = jnp.isfinite(t)
     t_safe = jnp.where(hit, t, 0.0)
 
-    # shade only the winner
+    # shade only the winner. Structure-of-arrays: every per-pixel quantity is a [C, R] array
+    # per component (rays minor), scalar attributes gathered from small [Gd] tables.
+    bg = jnp.asarray(BACKGROUND_RGB, jnp.float32)
     if len(self.geom_ids) == 0:
-      color = jnp.broadcast_to(jnp.asarray(BACKGROUND_RGB, jnp.float32), (C, H * W, 3))
+      color = jnp.broadcast_to(bg, (C, H * W, 3))
     else:
-      gtype = jnp.asarray(self.geom_type)[idx]                            # [C, R]
-      gpos, gmat = pos[idx], mat[idx]                                     # [C, R, 3(, 3)]
-      gsize = jnp.asarray(self.geom_size)[idx]
-      p_world = cam_pos[:, None, :] + t_safe[..., None] * dirs            # [C, R, 3]
-      p_local = jnp.einsum("crji,crj->cri", gmat, p_world - gpos)
-      n = jnp.einsum("crij,crj->cri", gmat, _local_normal(gtype, p_local, gsize))
-      n = jnp.where(jnp.sum(n * dirs, -1, keepdims=True) > 0, -n, n)     # two-sided
-      base = drawn_rgba[idx, :3]
-      cell = jnp.asarray(self.checker)[idx]
-      parity = (jnp.floor(p_local[..., 0] / jnp.where(cell > 0, cell, 1.0))
-                + jnp.floor(p_local[..., 1] / jnp.where(cell > 0, cell, 1.0)))
-      odd = (cell > 0) & (jnp.mod(parity, 2.0) > 0.5)
-      base = base * jnp.where(odd, 0.8, 1.0)[..., None]
-      light = self._lighting(data, p_world, n, dirs, cam_mat, pos, mat, alive)
-      color = jnp.where(hit[..., None], base * light,
-                        jnp.asarray(BACKGROUND_RGB, jnp.float32))
+      take = lambda table: jnp.take(table, idx, axis=0)                   # [Gd] -> [C, R]
+      gtype = take(jnp.asarray(self.geom_type))
+      gpos = [take(pos[:, i]) for i in range(3)]
+      gmat = [[take(mat[:, i, j]) for j in range(3)] for i in range(3)]
+      gsize = [take(jnp.asarray(self.geom_size[:, i])) for i in range(3)]
+      base = [take(drawn_rgba[:, i]) for i in range(3)]
+      cell = take(jnp.asarray(self.checker))
+      d = [dirs[..., i] for i in range(3)]
+      pw = [cam_pos[:, i, None] + t_safe * d[i] for i in range(3)]
+      rel = [pw[i] - gpos[i] for i in range(3)]
+      pl = [sum(gmat[i][j] * rel[i] for i in range(3)) for j in range(3)]   # mat^T (p - c)
+      nl = _local_normal_soa(gtype, pl, gsize)
+      n = [sum(gmat[i][j] * nl[j] for j in range(3)) for i in range(3)]
+      flip = jnp.where(_dot(n, d) > 0, -1.0, 1.0)                          # two-sided
+      n = [ni * flip for ni in n]
+      safe_cell = jnp.where(cell > 0, cell, 1.0)
+      parity = jnp.floor(pl[0] / safe_cell) + jnp.floor(pl[1] / safe_cell)
+      shade = jnp.where((cell > 0) & (jnp.mod(parity, 2.0) > 0.5), 0.8, 1.0)
+      light = self._lighting(data, pw, n, cam_mat, pos, mat, alive)
+      color = jnp.stack([jnp.where(hit, base[k] * shade * light[k], bg[k]) for k in range(3)],
+                        -1)
     rgb = jnp.floor(jnp.clip(color, 0.0, 1.0) * 255.0 + 0.5).astype(jnp.uint8)
     depth = jnp.where(hit, t, _INF)
     return rgb.reshape(C, H, W, 3), depth.reshape(C, H, W)
 
-  def _lighting(self, data, p, n, dirs, cam_mat, pos, mat, alive):
-    """Light factor [C, R, 3] for hit points p [C, R, 3] with normals n (facing the camera)."""
-    # headlight: directional along the camera's -z
-    head_dir = -cam_mat[:, :, 2]                                          # [C, 3]
-    lam = jnp.maximum(-jnp.sum(n * head_dir[:, None, :], -1), 0.0)
-    total = self.head_ambient + lam[..., None] * self.head_diffuse
+  def _lighting(self, data, p, n, cam_mat, pos, mat, alive):
+    """Light factor (3 x [C, R]) for hit points p (3 x [C, R]), normals n facing the camera."""
+    head_dir = [-cam_mat[:, i, 2, None] for i in range(3)]                # camera -z, [C, 1]
+    lam = jnp.maximum(-_dot(n, head_dir), 0.0)
+    total = [self.head_ambient[k] + lam * self.head_diffuse[k] for k in range(3)]
     if len(self.light_body) == 0:
       return total
     bx = data.xpos[self.light_body].astype(jnp.float32)                   # [L, 3]
@@ -351,34 +333,64 @@ class Renderer:
     ldir = ldir / jnp.maximum(jnp.linalg.norm(ldir, axis=-1, keepdims=True), 1e-12)
     for li in range(len(self.light_body)):
       if self.light_type[li] == _LIGHT_DIRECTIONAL:
-        to_light = jnp.broadcast_to(-ldir[li], p.shape)
-        dist = jnp.full(p.shape[:-1], _INF)
+        to_light = [jnp.broadcast_to(-ldir[li, i], p[0].shape) for i in range(3)]
+        dist = jnp.full(p[0].shape, _INF)
         atten = 1.0
       else:
-        v = lpos[li] - p
-        dist = jnp.linalg.norm(v, axis=-1)
-        to_light = v / jnp.maximum(dist, 1e-12)[..., None]
+        v = [lpos[li, i] - p[i] for i in range(3)]
+        dist = jnp.sqrt(_dot(v, v))
+        inv = 1.0 / jnp.maximum(dist, 1e-12)
+        to_light = [vi * inv for vi in v]
         a = self.light_atten[li]
         atten = 1.0 / jnp.maximum(a[0] + a[1] * dist + a[2] * dist * dist, 1e-6)
         if self.light_type[li] == _LIGHT_SPOT:
-          cosang = -jnp.sum(to_light * ldir[li], -1)
+          cosang = -_dot(to_light, [ldir[li, i] for i in range(3)])
           spot = jnp.where(cosang >= self.light_cos_cutoff[li],
                            jnp.maximum(cosang, 0.0) ** self.light_exponent[li], 0.0)
           atten = atten * spot
-      lam = jnp.maximum(jnp.sum(n * to_light, -1), 0.0) * atten
+      lam = jnp.maximum(_dot(n, to_light), 0.0) * atten
       if self.shadows and self.light_shadow[li] and len(self.geom_ids):
-        origin = p + _SHADOW_EPS * n
+        origin = [p[i] + _SHADOW_EPS * n[i] for i in range(3)]
         blocked = self._trace(functools.partial(_world_to_local, origin, to_light, pos, mat),
                               alive, any_hit_within=dist - 2 * _SHADOW_EPS)
         lam = jnp.where(blocked, 0.0, lam)
-      total = total + self.light_ambient[li] + lam[..., None] * self.light_diffuse[li]
+      total = [total[k] + self.light_ambient[li, k] + lam * self.light_diffuse[li, k]
+               for k in range(3)]
     return total
 
 
+def _local_normal_soa(gtype, p, size):
+  """Outward local normal (3 x [C, R]) at local hit point p of a geom of type gtype [C, R]."""
+  px, py, pz = p
+  zeros, ones = jnp.zeros_like(px), jnp.ones_like(px)
+  h, r = size[1], size[0]
+  cz = pz - jnp.clip(pz, -h, h)
+  rxy = jnp.sqrt(px * px + py * py)
+  on_cap = jnp.abs(jnp.abs(pz) - h) < jnp.abs(rxy - r)
+  q = [jnp.abs(p[i]) / jnp.maximum(size[i], 1e-12) for i in range(3)]
+  bx = (q[0] >= q[1]) & (q[0] >= q[2])
+  by = ~bx & (q[1] >= q[2])
+  bz = ~bx & ~by
+  is_ = {k: gtype == k for k in (_PLANE, _SPHERE, _ELLIPSOID, _CAPSULE, _CYLINDER)}
+  per_type = (  # (type, (nx, ny, nz)); box is the default
+      (_PLANE, (zeros, zeros, ones)),
+      (_SPHERE, (px, py, pz)),
+      (_ELLIPSOID, tuple(p[i] / (size[i] * size[i]) for i in range(3))),
+      (_CAPSULE, (px, py, cz)),
+      (_CYLINDER, (jnp.where(on_cap, 0.0, px), jnp.where(on_cap, 0.0, py),
+                   jnp.where(on_cap, jnp.sign(pz), 0.0))),
+  )
+  n = [jnp.where(b, jnp.sign(p[i]), 0.0) for i, b in enumerate((bx, by, bz))]
+  for k, comps in per_type:
+    n = [jnp.where(is_[k], c, ni) for c, ni in zip(comps, n)]
+  inv = 1.0 / jnp.maximum(jnp.sqrt(_dot(n, n)), 1e-12)
+  return [ni * inv for ni in n]
+
+
 def _world_to_local(origin, dirs, pos, mat, start, stop):
-  """Per-pixel world rays origin/dirs [C, R, 3] -> local component triples [C, G, R]."""
-  rel = [origin[:, None, :, i] - pos[start:stop, i, None] for i in range(3)]   # [C, G, R]
-  dw = [dirs[:, None, :, i] for i in range(3)]
+  """Per-pixel world rays origin/dirs (3 x [C, R]) -> local component triples [C, G, R]."""
+  rel = [origin[i][:, None, :] - pos[start:stop, i, None] for i in range(3)]   # [C, G, R]
+  dw = [dirs[i][:, None, :] for i in range(3)]
   m = mat[start:stop, :, :, None]                                               # [G, 3, 3, 1]
   o = tuple(sum(rel[i] * m[:, i, j] for i in range(3)) for j in range(3))
   d = tuple(sum(dw[i] * m[:, i, j] for i in range(3)) for j in range(3))

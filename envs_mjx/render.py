@@ -179,9 +179,9 @@ class Renderer:
   width: int
   shadows: bool
   cam_ids: np.ndarray        # int32 [C]
-  rays_cam: np.ndarray       # float32 [H*W, 3] unit ray directions in the camera frame
-  ray_uv: np.ndarray         # float32 [H*W, 2] unnormalised camera ray = (u, v, -1)
-  ray_norm: np.ndarray       # float32 [H*W] |(u, v, -1)|
+  rays_cam: np.ndarray       # float32 [C, H*W, 3] unit ray directions in the camera frame
+  ray_uv: np.ndarray         # float32 [C, H*W, 2] unnormalised camera ray = (u, v, -1)
+  ray_norm: np.ndarray       # float32 [C, H*W] |(u, v, -1)|
   geom_ids: np.ndarray       # int32 [Gd] drawn geoms, grouped by type (order of `groups`)
   groups: tuple[tuple[int, int, int], ...]   # (geom type, start, stop) into geom_ids
   geom_type: np.ndarray      # int32 [Gd]
@@ -248,7 +248,7 @@ class Renderer:
     # A = mat_g^T cam_x etc., so each (ray, geom) costs 2 FMAs per component.
     basis = jnp.einsum("gji,cjk->cgki", mat, cam_mat)                     # [C, Gd, 3(axis), 3]
     o_loc = jnp.einsum("gji,cgj->cgi", mat, cam_pos[:, None, :] - pos)    # [C, Gd, 3]
-    u, v = self.ray_uv[:, 0], self.ray_uv[:, 1]                          # [R]
+    u, v = self.ray_uv[:, None, :, 0], self.ray_uv[:, None, :, 1]        # [C, 1, R]
 
     def local_rays(start, stop):
       bs, oo = basis[:, start:stop, :, :, None], o_loc[:, start:stop, :, None]
@@ -258,7 +258,7 @@ class Renderer:
 
     t, idx = self._trace(local_rays, alive)
     t = t * self.ray_norm                                                 # -> metres
-    dirs = jnp.einsum("cij,rj->cri", cam_mat, self.rays_cam)              # [C, R, 3] unit
+    dirs = jnp.einsum("cij,crj->cri", cam_mat, self.rays_cam)             # [C, R, 3] unit
     return t, idx, dirs, cam_pos, cam_mat
 
   # -- public ------------------------------------------------------------------------------
@@ -429,19 +429,15 @@ def drawn_geoms(mj_model: mujoco.MjModel) -> np.ndarray:
 
 def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("front", "wrist"),
                   height: int = 64, width: int = 64, shadows: bool = False) -> Renderer:
-  """Precompute everything model-dependent. All cameras must share the same cam_fovy."""
+  """Precompute everything model-dependent (see the module docstring)."""
   cam_ids = []
   for name in camera_names:
     cid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
     if cid < 0:
       raise ValueError(f"camera {name!r} not in model")
     cam_ids.append(cid)
-  fovys = {float(mj_model.cam_fovy[c]) for c in cam_ids}
-  if len(fovys) > 1:
-    raise ValueError(f"cameras {camera_names} have different fovy {sorted(fovys)}")
-  fovy = fovys.pop()
-  rays = camera_rays(fovy, height, width)
-  uv = (rays[:, :2] / -rays[:, 2:]).astype(np.float32)
+  rays = np.stack([camera_rays(float(mj_model.cam_fovy[c]), height, width) for c in cam_ids])
+  uv = (rays[..., :2] / -rays[..., 2:]).astype(np.float32)
 
   drawn = drawn_geoms(mj_model)
   types = np.asarray(mj_model.geom_type).copy()

@@ -36,7 +36,7 @@ def random_scene_xml(rng: np.random.Generator, n_geoms: int = 10) -> str:
     eye = rng.uniform([-1.5, -1.5, 0.4], [1.5, 1.5, 1.5])
     eye[:2] += np.sign(eye[:2]) * 0.5
     cams.append(f"<camera name='{name}' pos='{' '.join(map(str, eye))}' mode='targetbody' "
-                f"target='target' fovy='50'/>")
+                f"target='target' fovy='{50 if name == 'front' else 70}'/>")
   return f"""<mujoco><worldbody>
     <light pos='0 0 3' dir='0 0 -1' directional='true'/>
     <light pos='0.5 0.5 2' dir='0 0 -1' castshadow='true'/>
@@ -55,14 +55,15 @@ def _forward(m):
 def _mj_ray_image(m, d, renderer):
   """Native mj_ray per pixel: geom id [C, R] (-1 = miss), distance [C, R] (inf = miss)."""
   group = np.array([1, 1, 1, 0, 0, 0], np.uint8)
-  rays = renderer.rays_cam.astype(np.float64)
-  C = len(renderer.cam_ids)
-  ids = np.full((C, len(rays)), -1, np.int64)
-  dist = np.full((C, len(rays)), np.inf)
+  rays = renderer.rays_cam.astype(np.float64)                     # [C, R, 3]
+  C, R = rays.shape[:2]
+  ids = np.full((C, R), -1, np.int64)
+  dist = np.full((C, R), np.inf)
   gid = np.zeros(1, np.int32)
   for c, cam in enumerate(renderer.cam_ids):
     pnt = d.cam_xpos[cam].copy()
-    world = rays @ d.cam_xmat[cam].reshape(3, 3).T
+    world = rays[c] @ d.cam_xmat[cam].reshape(3, 3).T
+    assert np.allclose(np.linalg.norm(world, axis=-1), 1.0)
     for r in range(len(rays)):
       x = mujoco.mj_ray(m, d, pnt, world[r], group, 1, -1, gid)
       if x >= 0:

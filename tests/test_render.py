@@ -64,7 +64,7 @@ def _mj_ray_image(m, d, renderer):
     pnt = d.cam_xpos[cam].copy()
     world = rays[c] @ d.cam_xmat[cam].reshape(3, 3).T
     assert np.allclose(np.linalg.norm(world, axis=-1), 1.0)
-    for r in range(len(rays)):
+    for r in range(R):
       x = mujoco.mj_ray(m, d, pnt, world[r], group, 1, -1, gid)
       if x >= 0:
         ids[c, r], dist[c, r] = gid[0], x

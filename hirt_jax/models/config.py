@@ -225,8 +225,8 @@ def _b3_policy() -> PolicyConfig:
         stem_channels=40,
         stages=((1, 3, 1, 24, 2), (6, 3, 2, 32, 3), (6, 5, 2, 48, 3), (6, 3, 2, 96, 5),
                 (6, 5, 1, 136, 5), (6, 5, 2, 232, 6), (6, 3, 1, 384, 2)),
-        head_channels=1536, gn_groups=8, token_dim=512, num_layers=2, num_heads=8,
-        mlp_dim=1024, map_heads=8, map_mlp_dim=1024, head_hidden=512, context_len=6,
+        head_channels=1536, gn_groups=8, token_dim=512, num_layers=4, num_heads=8,
+        mlp_dim=2048, map_heads=8, map_mlp_dim=1024, head_hidden=512, context_len=6,
         max_spatial_tokens=64)
 
 

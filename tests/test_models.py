@@ -1,0 +1,279 @@
+"""Unit tests of hirt_jax.models (tiny preset, batch 2, 32x32 images; big presets abstractly)."""
+import hirt_jax  # noqa: F401  (XLA flags before jax)
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import traverse_util
+
+from hirt_jax import text
+from hirt_jax.models import (VARIANTS, HiRT, MAPHead, count_params, get_config, init_params, policy_action,
+                             trainable_mask, vlm_latent)
+from hirt_jax.models.film_cnn import FiLM, FiLMEfficientNet
+from hirt_jax.models.layers import LORA_LEAVES
+from hirt_jax.models.llm import LlamaModel
+
+B, S = 2, 32
+
+
+def _inputs(cfg, seed=0, T=None):
+    r = np.random.RandomState(seed)
+    T = T or cfg.context_len
+    img = jnp.asarray(r.randint(0, 256, (B, S, S, 3)), jnp.uint8)
+    tok = jnp.asarray(text.tokenize(["pick up the red block", "reach"], 16))
+    fr = jnp.asarray(r.randint(0, 256, (B, T, S, S, 3 * cfg.num_views)), jnp.uint8)
+    fm = jnp.ones((B, T), bool).at[1, 0].set(False)
+    return img, tok, fr, fm
+
+
+@functools.lru_cache(maxsize=None)
+def _model(variant="hirt", **kw):
+    cfg = get_config("tiny", variant, **kw)
+    params = init_params(cfg, jax.random.PRNGKey(0))
+    return cfg, params
+
+
+@functools.lru_cache(maxsize=None)
+def _fns(cfg):
+    return jax.jit(functools.partial(vlm_latent, cfg)), jax.jit(functools.partial(policy_action, cfg))
+
+
+def _perturb(tree, key, scale=0.1):
+    leaves, td = jax.tree_util.tree_flatten(tree)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(
+        td, [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)])
+
+
+# ---------------------------------------------------------------- text / config
+def test_tokenizer():
+    t = text.tokenize(["ab", "a" * 50], 8)
+    assert t.dtype == np.int32 and t.shape == (2, 8)
+    assert list(t[0]) == [text.BOS_ID, ord("a") + 3, ord("b") + 3, text.EOS_ID, 0, 0, 0, 0]
+    assert t[1, -1] == text.EOS_ID and (t[1] != 0).all()
+    assert text.detokenize(t[:1]) == ["ab"]
+
+
+def test_get_config_overrides_and_errors():
+    cfg = get_config("tiny", "hirt", latent_dim=32, vit__depth=1, lora={"rank": 2})
+    assert (cfg.latent_dim, cfg.vit.depth, cfg.lora.rank) == (32, 1, 2)
+    hash(cfg)
+    assert get_config("tiny", "hirt-ic").context_len == 1
+    assert get_config("tiny", "hirt").context_len == 6
+    assert get_config("tiny", "hirt-as").async_sampling is False
+    assert get_config("tiny", "hirt").async_sampling is True
+    assert get_config("tiny", "rt1").uses_vlm is False
+    assert get_config("tiny", "vanilla-vla").vlm_every_step is True
+    for bad, msg in [(dict(nope=1), "unknown config field"), (dict(vit__nope=1), "unknown config field"),
+                     (dict(foo__x=1), "unknown config section"), (dict(latent_dim="a"), "want int"),
+                     (dict(compute_dtype="f8"), "compute_dtype"), (dict(vit__num_heads=3), "divisible")]:
+        with pytest.raises(ValueError, match=msg):
+            get_config("tiny", "hirt", **bad)
+    with pytest.raises(ValueError, match="unknown variant"):
+        get_config("tiny", "hirt-x")
+    with pytest.raises(ValueError, match="unknown preset"):
+        get_config("huge")
+
+
+# ---------------------------------------------------------------- shapes, every variant
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_shapes_dtypes_under_jit(variant):
+    cfg, params = _model(variant)
+    assert set(params) == {"vlm", "policy"}
+    img, tok, fr, fm = _inputs(cfg)
+    fv, fp = _fns(cfg)
+    lat = fv(params, img, tok)
+    assert lat.shape == (B, cfg.latent_dim) and lat.dtype == jnp.float32
+    dxyz, grip = fp(params, fr, fm, lat)
+    assert dxyz.shape == (B, 3) and grip.shape == (B,)
+    assert dxyz.dtype == jnp.float32 and grip.dtype == jnp.float32
+    assert np.isfinite(np.asarray(dxyz)).all() and np.isfinite(np.asarray(grip)).all()
+    # each function only needs its own subtree
+    lat2 = fv({"vlm": params["vlm"]}, img, tok)
+    np.testing.assert_allclose(lat, lat2, rtol=1e-6, atol=1e-6)
+    m = trainable_mask(cfg, params)
+    assert jax.tree_util.tree_structure(m) == jax.tree_util.tree_structure(params)
+
+
+@pytest.mark.parametrize("preset", ["base", "instructblip-7b"])
+def test_large_presets_abstract(preset):
+    cfg = get_config(preset, "hirt")
+    params = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
+    n_vlm, n_pol = count_params(params["vlm"]), count_params(params["policy"])
+    assert n_vlm > 20 * n_pol
+    if preset == "instructblip-7b":
+        assert 7.5e9 < n_vlm < 8.5e9, n_vlm
+        assert params["vlm"]["language_model"]["embed_tokens"]["embedding"].shape == (32001, 4096)
+        assert params["vlm"]["query_tokens"].shape == (1, 32, 768)
+        assert "crossattention" in params["vlm"]["qformer"]["encoder"]["layer_0"]
+        assert "crossattention" not in params["vlm"]["qformer"]["encoder"]["layer_1"]
+    else:
+        assert 2e8 < n_vlm < 9e8 and 25e6 < n_pol < 45e6, (n_vlm, n_pol)
+    img = jax.ShapeDtypeStruct((1, 224, 224, 3), jnp.uint8)
+    tok = jax.ShapeDtypeStruct((1, cfg.max_text_len), jnp.int32)
+    lat = jax.eval_shape(functools.partial(vlm_latent, cfg), params, img, tok)
+    assert lat.shape == (1, cfg.latent_dim)
+    fr = jax.ShapeDtypeStruct((1, 6, 64, 64, 3), jnp.uint8)
+    a, g = jax.eval_shape(functools.partial(policy_action, cfg), params, fr,
+                          jax.ShapeDtypeStruct((1, 6), jnp.bool_), lat)
+    assert a.shape == (1, 3) and g.shape == (1,)
+
+
+# ---------------------------------------------------------------- tracing
+def test_no_retrace_on_same_shapes():
+    cfg, params = _model("hirt")
+    img, tok, fr, fm = _inputs(cfg)
+    n = {"v": 0, "p": 0}
+
+    def fv(p, i, t):
+        n["v"] += 1
+        return vlm_latent(cfg, p, i, t)
+
+    def fp(p, f, m, z):
+        n["p"] += 1
+        return policy_action(cfg, p, f, m, z)
+
+    fv, fp = jax.jit(fv), jax.jit(fp)
+    for s in range(3):
+        img, tok, fr, fm = _inputs(cfg, seed=s)
+        z = fv(params, img, tok)
+        fp(params, fr, fm, z)
+    # same config rebuilt from scratch is the same static arg
+    cfg2 = get_config("tiny", "hirt")
+    assert cfg2 == cfg and hash(cfg2) == hash(cfg)
+    assert n == {"v": 1, "p": 1}
+
+
+# ---------------------------------------------------------------- invariances
+def test_film_identity_at_init():
+    h = jax.random.normal(jax.random.PRNGKey(1), (2, 4, 4, 8))
+    z = jax.random.normal(jax.random.PRNGKey(2), (2, 16))
+    film = FiLM()
+    p = film.init(jax.random.PRNGKey(0), h, z)
+    np.testing.assert_array_equal(film.apply(p, h, z), h)
+    cfg, _ = _model("hirt")
+    cnn = FiLMEfficientNet(cfg.policy)
+    imgs = jnp.asarray(np.random.RandomState(0).randint(0, 256, (2, S, S, 3)), jnp.uint8)
+    pc = cnn.init(jax.random.PRNGKey(0), imgs, z)
+    np.testing.assert_allclose(cnn.apply(pc, imgs, z), cnn.apply(pc, imgs, 3 * z), atol=1e-6)
+
+
+def test_lora_at_init_equals_base():
+    cfg, params = _model("hirt")
+    cfg0 = dataclasses.replace(cfg, lora=dataclasses.replace(cfg.lora, rank=0))
+    flat = traverse_util.flatten_dict(params["vlm"])
+    n_lora = sum(1 for k in flat if k[-1] in LORA_LEAVES)
+    assert n_lora > 0
+    base = traverse_util.unflatten_dict({k: v for k, v in flat.items() if k[-1] not in LORA_LEAVES})
+    ref_tree = jax.eval_shape(functools.partial(init_params, cfg0), jax.random.PRNGKey(0))["vlm"]
+    assert jax.tree_util.tree_structure(ref_tree) == jax.tree_util.tree_structure(base)
+    img, tok, _, _ = _inputs(cfg)
+    np.testing.assert_allclose(_fns(cfg)[0](params, img, tok),
+                               jax.jit(functools.partial(vlm_latent, cfg0))({"vlm": base}, img, tok),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_map_masked_tokens_cannot_change_output():
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 7, 16))
+    mask = jnp.array([[1, 1, 1, 0, 0, 1, 0], [1, 0, 0, 0, 0, 0, 0]], bool)
+    m = MAPHead(num_heads=2, mlp_dim=32)
+    p = m.init(jax.random.PRNGKey(1), x, mask)
+    y = m.apply(p, x, mask)
+    x2 = jnp.where(mask[..., None], x, 100.0 * jax.random.normal(jax.random.PRNGKey(3), x.shape))
+    np.testing.assert_allclose(y, m.apply(p, x2, mask), atol=1e-5)
+    assert y.shape == (2, 16)
+    assert not np.allclose(y, m.apply(p, x2, None), atol=1e-3)
+
+
+def test_lm_is_causal():
+    cfg, _ = _model("hirt")
+    lm = LlamaModel(cfg.lm, cfg.lora)
+    pre = jax.random.normal(jax.random.PRNGKey(0), (1, 3, cfg.lm.width))
+    tok = jnp.asarray(text.tokenize(["abcdef"], 8))
+    p = lm.init(jax.random.PRNGKey(1), pre, tok)
+    h1, _ = lm.apply(p, pre, tok)
+    tok2 = tok.at[0, 5].set(100)
+    h2, _ = lm.apply(p, pre, tok2)
+    k = 3 + 5
+    np.testing.assert_allclose(h1[:, :k], h2[:, :k], atol=1e-5)
+    assert not np.allclose(h1[:, k:], h2[:, k:], atol=1e-4)
+
+
+def test_padding_and_frame_masks_honoured():
+    cfg, params = _model("hirt")
+    img, _, fr, fm = _inputs(cfg)
+    fv, fp = _fns(cfg)
+    t16 = jnp.asarray(text.tokenize(["pick", "reach it"], 16))
+    t24 = jnp.asarray(text.tokenize(["pick", "reach it"], 24))
+    np.testing.assert_allclose(fv(params, img, t16), fv(params, img, t24), atol=1e-5)
+    z = fv(params, img, t16)
+    noise = jnp.asarray(np.random.RandomState(9).randint(0, 256, fr.shape), jnp.uint8)
+    fr2 = jnp.where(fm[:, :, None, None, None], fr, noise)
+    a1, g1 = fp(params, fr, fm, z)
+    a2, g2 = fp(params, fr2, fm, z)
+    np.testing.assert_allclose(a1, a2, atol=1e-5)
+    np.testing.assert_allclose(g1, g2, atol=1e-5)
+
+
+# ---------------------------------------------------------------- training-related
+def test_gradients_only_where_mask_allows():
+    cfg, params = _model("hirt")
+    img, tok, fr, fm = _inputs(cfg)
+    mask = trainable_mask(cfg, params)
+    fm_flat = traverse_util.flatten_dict(mask)
+    assert not fm_flat[("vlm", "vision_model", "encoder", "layers_0", "self_attn", "qkv", "kernel")]
+    assert fm_flat[("vlm", "vision_model", "encoder", "layers_0", "self_attn", "qkv", "lora_b")]
+    assert fm_flat[("vlm", "map", "probe")] and all(v for k, v in fm_flat.items() if k[0] == "policy")
+
+    def loss(p):
+        z = vlm_latent(cfg, p, img, tok)
+        a, g = policy_action(cfg, p, fr, fm, z)
+        return jnp.sum(a ** 2) + jnp.sum(g ** 2)
+
+    labels = jax.tree_util.tree_map(lambda t: "train" if t else "freeze", mask)
+    tx = optax.multi_transform({"train": optax.adam(1e-2), "freeze": optax.set_to_zero()}, labels)
+    state = tx.init(params)
+
+    @jax.jit
+    def step(p, s):
+        g = jax.grad(loss)(p)
+        u, s = tx.update(g, s, p)
+        return optax.apply_updates(p, u), g
+
+    new, grads = step(params, state)
+    fg = traverse_util.flatten_dict(grads)
+    # LoRA B gets gradient at init (A does not, as B == 0): the adapters can learn.
+    assert any(np.abs(np.asarray(v)).max() > 0 for k, v in fg.items() if k[-1] == "lora_b" and k[1] == "language_model")
+    f0, f1 = traverse_util.flatten_dict(params), traverse_util.flatten_dict(new)
+    for k in f0:
+        changed = not np.array_equal(np.asarray(f0[k]), np.asarray(f1[k]))
+        if not fm_flat[k]:
+            assert not changed, k
+    assert not np.array_equal(f0[("vlm", "map", "probe")], f1[("vlm", "map", "probe")])
+    assert not np.array_equal(f0[("policy", "head_out", "kernel")], f1[("policy", "head_out", "kernel")])
+    # rt1's text encoder is fully trainable
+    cfg_rt1, p_rt1 = _model("rt1")
+    assert all(jax.tree_util.tree_leaves(trainable_mask(cfg_rt1, p_rt1)))
+
+
+def test_bf16_compute_matches_f32():
+    cfg, params = _model("hirt")
+    # non-trivial FiLM / LoRA so bf16 paths are exercised
+    params = {"vlm": _perturb(params["vlm"], jax.random.PRNGKey(5), 0.02), "policy": params["policy"]}
+    cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
+    img, tok, fr, fm = _inputs(cfg)
+    z32 = jax.jit(functools.partial(vlm_latent, cfg))(params, img, tok)
+    z16 = jax.jit(functools.partial(vlm_latent, cfg16))(params, img, tok)
+    assert z16.dtype == jnp.float32
+    scale = float(jnp.abs(z32).max())
+    np.testing.assert_allclose(z16, z32, atol=0.05 * scale + 1e-3)
+    a32, g32 = _fns(cfg)[1](params, fr, fm, z32)
+    a16, g16 = jax.jit(functools.partial(policy_action, cfg16))(params, fr, fm, z32)
+    sa = float(jnp.abs(a32).max()) + float(jnp.abs(g32).max())
+    np.testing.assert_allclose(a16, a32, atol=0.05 * sa + 1e-3)
+    np.testing.assert_allclose(g16, g32, atol=0.05 * sa + 1e-3)

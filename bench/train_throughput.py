@@ -1,0 +1,112 @@
+"""Training throughput (samples/s) of the two data paths, on synthetic demos.
+
+  device: the dataset lives on the device; windows are gathered inside the jitted step
+  host:   numpy gather on the host in a prefetch thread, batches put on the device(s)
+For each path: the data path alone (sampling + gather, no model) and the full train step.
+Prints one JSON object and a table.
+
+  python bench/train_throughput.py                       # tiny HiRT, batch 16, 64 px
+  python bench/train_throughput.py --model toy --steps 50
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import hirt_jax  # noqa: E402,F401  (XLA flags before jax)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hirt_jax import data as D  # noqa: E402
+from hirt_jax import train_lib as TL  # noqa: E402
+
+
+def _time(fn, n: int, warmup: int = 2) -> float:
+    for i in range(warmup):
+        jax.block_until_ready(fn(i))
+    t0 = time.perf_counter()
+    out = None
+    for i in range(n):
+        out = fn(warmup + i)
+    jax.block_until_ready(out)
+    return time.perf_counter() - t0
+
+
+def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_size: int,
+          episodes: int, length: int) -> dict:
+    api = TL.model_api(model)
+    demos = D.synthetic_demos(episodes, length, image_size)
+    res = {"model": model if model == "toy" else f"{preset}/{variant}", "batch_size": batch,
+           "image_size": image_size, "steps_timed": steps, "n_steps_data": int(len(demos.action)),
+           "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+           "platform": jax.devices()[0].platform}
+    for path in ("device", "host"):
+        mcfg, tcfg = TL.make_configs(api, preset, variant, steps=10_000, batch_size=batch,
+                                     val_fraction=0.0, data_on_device=path)
+        s = TL.build(api, mcfg, tcfg, demos)
+        res["data_mb"] = round(s.data_bytes / 2 ** 20, 1)
+        T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
+        # data path alone
+        if path == "device":
+            gather = jax.jit(lambda d, st: D.gather(d, D.sample_indices(
+                D.step_key(s.key, st, 0), d["targets"], d["ep_start"], d["step_ep"], batch, T, asyn)))
+            dt = _time(lambda i: gather(s.arrays_dev, jnp.int32(i)), steps)
+        else:
+            loader = TL.host_loader(s, 0)
+            try:
+                dt = _time(lambda i: next(loader)[1], steps)
+            finally:
+                loader.close()
+        res[f"{path}_data_samples_per_s"] = round(steps * batch / dt, 1)
+        # full train step
+        state = TL.init_state(s)
+        if path == "device":
+            def one(i):
+                nonlocal state
+                state, m = s.step_fn(state, s.arrays_dev, jnp.int32(i))
+                return m["loss"]
+            dt = _time(one, steps)
+        else:
+            loader = TL.host_loader(s, 0)
+
+            def one(i):
+                nonlocal state
+                _, b = next(loader)
+                state, m = s.step_fn(state, b, jnp.int32(i))
+                return m["loss"]
+            try:
+                dt = _time(one, steps)
+            finally:
+                loader.close()
+        res[f"{path}_train_samples_per_s"] = round(steps * batch / dt, 1)
+        res[f"{path}_train_step_ms"] = round(1000 * dt / steps, 2)
+    return res
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="hirt_jax.models", help="hirt_jax.models or toy")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--variant", default="hirt")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--steps", type=int, default=20, help="timed steps per measurement")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--length", type=int, default=50)
+    a = p.parse_args(argv)
+    r = bench(a.model, a.preset, a.variant, a.batch_size, a.steps, a.image_size, a.episodes, a.length)
+    print(json.dumps(r))
+    print(f"\n{'path':8} {'data only (samples/s)':>22} {'train step (samples/s)':>23} {'step ms':>9}")
+    for path in ("device", "host"):
+        print(f"{path:8} {r[path + '_data_samples_per_s']:>22.1f} {r[path + '_train_samples_per_s']:>23.1f} "
+              f"{r[path + '_train_step_ms']:>9.2f}")
+    print(f"({r['model']}, batch {r['batch_size']}, {r['image_size']} px, {r['devices']})")
+
+
+if __name__ == "__main__":
+    main()

@@ -61,12 +61,16 @@ def builtin_scene_xml() -> str:
   </worldbody></mujoco>"""
 
 
-def load_scene():
+def load_scene(which="auto"):
+  if which == "builtin":
+    return mujoco.MjModel.from_xml_string(builtin_scene_xml()), "builtin"
   try:
     import envs_mjx.env  # noqa: F401
     from envs_mjx import panda
     return panda.load_model(), "panda"
   except Exception:  # the Panda env is being written in parallel; fall back
+    if which == "panda":
+      raise
     return mujoco.MjModel.from_xml_string(builtin_scene_xml()), "builtin"
 
 
@@ -102,9 +106,10 @@ def main():
   ap.add_argument("--iters", type=int, default=0, help="0: run for ~--seconds")
   ap.add_argument("--seconds", type=float, default=3.0)
   ap.add_argument("--json", default="")
+  ap.add_argument("--scene", choices=("auto", "panda", "builtin"), default="auto")
   args = ap.parse_args()
 
-  m, scene = load_scene()
+  m, scene = load_scene(args.scene)
   renderer = make_renderer(m, ("front", "wrist"), args.size, args.size, shadows=args.shadows)
   data = batched_data(m, args.batch)
   rgba = jnp.broadcast_to(jnp.asarray(renderer.geom_rgba), (args.batch, m.ngeom, 4))

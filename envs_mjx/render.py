@@ -230,7 +230,10 @@ class Renderer:
         best_t = hit if best_t is None else best_t | hit
         continue
       tmin = jnp.min(t, -2)
-      imin = jnp.argmin(t, -2).astype(jnp.int32) + start
+      # == jnp.argmin (first minimum), but as a plain min-reduce: XLA:CPU runs argmin's
+      # variadic (value, index) reduce ~6x slower than the whole intersection test.
+      gi = jnp.arange(stop - start, dtype=jnp.int32)[:, None]
+      imin = jnp.min(jnp.where(t == tmin[..., None, :], gi, stop - start), -2) + start
       if best_t is None:
         best_t, best_i = tmin, imin
       else:

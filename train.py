@@ -9,8 +9,7 @@ Examples:
   python train.py --out runs/x --resume          # continue a killed run exactly
 Config overrides (--set key=value, repeatable): a TrainConfig field (steps, batch_size,
 lr_policy, lr_vlm, warmup_steps, weight_decay, clip_norm, grad_accum, val_fraction,
-val_every, log_every, keep_last, aug_shift, aug_jitter, data_on_device, compute_dtype,
-image_size, ...) or a model config field (latent_dim=32, compute_dtype=bfloat16,
+val_every, log_every, keep_last, aug_shift, aug_jitter, data_on_device, image_size, ...) or a model config field (latent_dim=32, compute_dtype=bfloat16,
 policy.context_len=3, lora.rank=8, ...). Values are parsed as JSON where possible.
 """
 from __future__ import annotations
@@ -26,8 +25,8 @@ import hirt_jax  # noqa: F401  (XLA flags before jax)
 DEFAULT_DATA = os.path.join("demos", "default")
 DEFAULT_TASKS = ("reach", "press", "pick_place")
 DEFAULT_EPISODES = 24           # per task, for the default recording
-DEFAULT_STEPS = 1500
-DEFAULT_BATCH = 16
+DEFAULT_STEPS = 400          # tiny HiRT: ~1-3 s/step at batch 8 on 2 shared CPU cores
+DEFAULT_BATCH = 8
 DEFAULT_EVAL_EPISODES = 8       # per task
 
 
@@ -75,7 +74,10 @@ def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, imag
         _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
     print(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
     t0 = time.perf_counter()
-    record_fn = getattr(record, "record", None) or getattr(record, "record_demos")
+    record_fn = getattr(record, "record", None) or getattr(record, "record_demos", None)
+    if record_fn is None:
+        _fail("envs_mjx.record has no record() function; record the demos with "
+              f"`python -m envs_mjx.record --out {path}`")
     record_fn(path, tasks=tasks, episodes=episodes, **({"image_size": image_size} if image_size else {}))
     print(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
 
@@ -92,16 +94,20 @@ def load_demos(path: str):
 
 
 def run_eval(run_dir: str, episodes: int):
+    """Short closed-loop evaluation of the run's best checkpoint on its training tasks."""
     try:
         from hirt_jax import evaluate
-    except ImportError:
-        print("hirt_jax.evaluate is not available yet; skipping the final evaluation")
+    except ImportError as e:
+        print(f"hirt_jax.evaluate is unavailable ({e}); skipping the final evaluation")
         return None
-    fn = getattr(evaluate, "evaluate_run", None) or getattr(evaluate, "evaluate", None)
-    if fn is None:
-        print("hirt_jax.evaluate has no evaluate_run/evaluate; skipping the final evaluation")
+    try:
+        records = evaluate.evaluate(run_dir, episodes=episodes, out_dir=os.path.join(run_dir, "eval"))
+        evaluate.write_outputs(records, os.path.join(run_dir, "eval"), plot=False)
+    except Exception as e:  # noqa: BLE001  (training results are saved; report and go on)
+        print(f"final evaluation failed: {e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''}")
         return None
-    return fn(run_dir, episodes=episodes)
+    print(evaluate.format_table(records))
+    return records
 
 
 def main(argv=None) -> dict:

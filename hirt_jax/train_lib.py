@@ -68,7 +68,8 @@ class TrainConfig:
     device_data_max_frac: float = 0.5   # 'auto' keeps data on device if it uses < this share
     prefetch: int = 2               # host loader queue depth
     image_size: int = 0             # expected demo image size (0 = take the data's)
-    compute_dtype: str = ""         # "" = the model config's compute_dtype
+    # bf16 compute: the model config's `compute_dtype` (params stay f32 master weights; the
+    # loss casts a bf16 copy, so the gradient flows back to the f32 leaves).
 
     def validate(self) -> "TrainConfig":
         if self.steps < 1 or self.batch_size < 1:
@@ -77,8 +78,6 @@ class TrainConfig:
             raise TrainError(f"data_on_device={self.data_on_device!r}; choose auto, device or host")
         if self.grad_accum < 1:
             raise TrainError("grad_accum must be >= 1")
-        if self.compute_dtype not in ("", "float32", "bfloat16", "float16"):
-            raise TrainError(f"compute_dtype={self.compute_dtype!r}; choose float32, bfloat16 or float16")
         return self
 
 
@@ -226,7 +225,7 @@ def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_k
 
 
 def compute_dtype(mcfg, tcfg) -> str:
-    return tcfg.compute_dtype or getattr(mcfg, "compute_dtype", "float32") or "float32"
+    return getattr(mcfg, "compute_dtype", "float32") or "float32"
 
 
 def cast_floating(tree, dtype):

@@ -182,3 +182,10 @@ def load(path: str, images: bool = True, expected_hash: str | None = None) -> De
         cat[k] = cat[k].astype(np.int64)
     cat["ep_success"] = cat["ep_success"].astype(bool)
     return Demos(meta=meta, **cat)
+
+
+def episode_keys(seeds) -> "jax.Array":
+    """PRNG keys [len(seeds), 2] for episode seeds (recording and evaluation both use this)."""
+    import jax
+    import jax.numpy as jnp
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(np.asarray(seeds, np.int64) % (2 ** 31), jnp.uint32))

@@ -141,3 +141,71 @@ def pin(fam, data, joints: tuple[str, ...], values: jax.Array):
     qa = jnp.asarray([fam._q[j] for j in joints])
     va = jnp.asarray([fam._v[j] for j in joints])
     return data.replace(qpos=data.qpos.at[qa].set(values), qvel=data.qvel.at[va].set(0.0))
+
+
+BLOCK_HALF = 0.02            # 4 cm cube; the Panda opens to 8 cm
+
+
+def block_xml(name: str) -> str:
+    """A graspable block on x/y/z slide joints (no rotation). The z joint's lower limit is
+    the table top, so the block needs no table contact; it collides with the robot only."""
+    return f"""
+<body name="{name}" pos="0 0 {BLOCK_HALF}">
+  <joint name="{name}_x" type="slide" axis="1 0 0" damping="0.5"/>
+  <joint name="{name}_y" type="slide" axis="0 1 0" damping="0.5"/>
+  <joint name="{name}_z" type="slide" axis="0 0 1" range="0 0.4" damping="0.5"/>
+  <geom name="{name}_geom" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" mass="0.05"
+        friction="1.5 0.01 0.001" rgba="{NEUTRAL_RGBA}" contype="0" conaffinity="1" condim="3"/>
+</body>"""
+
+
+def marker_xml(name: str, gtype: str, size: str, z: float, rgba: str = NEUTRAL_RGBA) -> str:
+    """A visual-only mocap marker (plate, goal region, distractor, moving target)."""
+    return f"""
+<body name="{name}" mocap="true" pos="0.5 0.4 {z}">
+  <geom name="{name}_geom" type="{gtype}" size="{size}" rgba="{rgba}" contype="0" conaffinity="0"/>
+</body>"""
+
+
+def block_pos(fam, data, name: str) -> jax.Array:
+    """World centre of a block_xml block, float32 [3]."""
+    q = jnp.stack([fam.qpos(data, f"{name}_{a}") for a in "xyz"])
+    return (q + jnp.array([0.0, 0.0, BLOCK_HALF])).astype(jnp.float32)
+
+
+# Pick-and-place phase machine (expert state = (phase, timer) int32). Phases:
+APPROACH, DESCEND, CLOSE, CARRY, LOWER, RELEASE = range(6)
+
+
+def pick_place_expert(ee, width, block, goal, es, lead=jnp.zeros(3), carry_h=0.10, place_z=None):
+    """Scripted grasp of `block` [3] and transport to above `goal` [3] (then lower to
+    place_z and release; place_z=None: just hold it at goal). Returns (action [4], es)."""
+    phase, timer = es
+    hover = block + lead + jnp.array([0.0, 0.0, 0.07])
+    at_block = block + lead
+    near_xy = xy_dist(ee, block + lead) < 0.008
+    low = ee[2] - block[2] < 0.008
+    held = (jnp.linalg.norm(ee - block) < 0.03) & (width[0] < 2 * BLOCK_HALF + 0.006)
+    above_goal = goal + jnp.array([0.0, 0.0, carry_h])
+    at_goal_xy = xy_dist(ee, goal) < 0.01
+    pz = goal[2] + 0.01 if place_z is None else place_z
+    lower_to = goal.at[2].set(pz)
+
+    nxt = jnp.select(
+        [phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == CARRY, phase == LOWER],
+        [jnp.where(near_xy, DESCEND, APPROACH),
+         jnp.where(low, CLOSE, jnp.where(xy_dist(ee, block + lead) > 0.02, APPROACH, DESCEND)),
+         jnp.where(timer >= 3, CARRY, CLOSE),
+         jnp.where(~held, APPROACH, jnp.where(at_goal_xy & (place_z is not None), LOWER, CARRY)),
+         jnp.where(ee[2] < pz + 0.006, RELEASE, LOWER)],
+        RELEASE)
+    timer = jnp.where(nxt == phase, timer + 1, 0)
+    phase = nxt
+    target = jnp.select([phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == CARRY, phase == LOWER],
+                        [hover, at_block, at_block, above_goal, lower_to], ee + jnp.array([0.0, 0.0, 0.02]))
+    # Carry: rise first, then travel, so the block clears the distractors.
+    rising = (phase == CARRY) & (ee[2] < above_goal[2] - 0.03) & ~at_goal_xy
+    target = jnp.where(rising, ee.at[2].set(above_goal[2]), target)
+    grip = jnp.where((phase >= CLOSE) & (phase <= LOWER), 1.0, 0.0)
+    action = jnp.concatenate([move_to(ee, target, 0.02), grip[None]]).astype(jnp.float32)
+    return action, (phase, timer)

@@ -92,7 +92,7 @@ class Button(C.ObjectFamily, TaskFamily):
         xy = info["button_xy"]
         press = self._press(data)
         top = jnp.concatenate([xy, (CAP_REST_Z + CAP_HALF[2] - press)[:, None]], axis=1)
-        return {**self.robot_state(data), "target_pos": top[0].astype(jnp.float32),
+        return {"target_pos": top[0].astype(jnp.float32),
                 "press": press.astype(jnp.float32), "distractor_pos": top[1:].reshape(-1).astype(jnp.float32)}
 
     def expert(self, state, expert_state):

@@ -1,0 +1,104 @@
+"""Run the scripted experts batched (physics only, no rendering) and report success per task.
+
+    python -m envs_mjx.check_experts --episodes 200 --json PATH [--tasks all] [--split seen]
+
+Episode i of a task uses seed `--seed-base + i` (key = `dataset.episode_key(seed)`), the
+same keys `envs_mjx.record` uses, so a seed that succeeds here is recorded there. Writes
+{task: {"success_rate", "mean_length", "episodes", "seconds"}} to --json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import envs_mjx  # noqa: F401  (sets the XLA CPU flag before jax initialises)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_mjx import dataset
+from envs_mjx.env import EnvConfig, make_env
+from envs_mjx.tasks import FAMILIES, SPLITS
+
+
+def resolve_tasks(spec: str) -> list[str]:
+    """'all' or a comma list of task strings -> list of task strings (validated)."""
+    from envs_mjx.tasks import parse_task
+    tasks = sorted(FAMILIES) if spec.strip() == "all" else [t.strip() for t in spec.split(",") if t.strip()]
+    if not tasks:
+        raise ValueError(f"--tasks {spec!r} names no task; use 'all' or e.g. 'button,pick_place/red/green'")
+    for t in tasks:
+        parse_task(t)
+    return tasks
+
+
+def expert_rollout(env, key: jax.Array):
+    """One expert episode (vmap over keys) -> (success bool [], length int32 [])."""
+    def body(carry, _):
+        s, es = carry
+        a, es = env.expert(s.obs["state"], es)
+        return (env.step(s, a), es), None
+
+    s0 = env.reset(key)
+    (s, _), _ = jax.lax.scan(body, (s0, env.expert_init()), None, length=env.episode_length)
+    return s.success, s.step_count
+
+
+def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int,
+               cfg: EnvConfig | None = None) -> dict:
+    env = make_env(task, split, cfg or EnvConfig(render=False))
+    run = jax.jit(jax.vmap(lambda k: expert_rollout(env, k)))
+    succ, length = [], []
+    t0 = time.time()
+    for start in range(0, episodes, batch):
+        seeds = np.arange(start, min(start + batch, episodes)) + seed_base
+        n = len(seeds)
+        keys = dataset.episode_keys(np.pad(seeds, (0, batch - n), mode="edge"))
+        s, ln = jax.device_get(run(keys))
+        succ.append(s[:n])
+        length.append(ln[:n])
+    succ, length = np.concatenate(succ), np.concatenate(length)
+    return {"success_rate": float(succ.mean()), "mean_length": float(length.mean()),
+            "episodes": int(episodes), "seconds": round(time.time() - t0, 2),
+            "failed_seeds": [int(x) for x in (np.arange(episodes) + seed_base)[~succ][:20]]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--tasks", default="all", help="'all' or comma list, e.g. button,pick_place/red/green")
+    p.add_argument("--split", default="seen", choices=SPLITS)
+    p.add_argument("--batch", type=int, default=50, help="envs per jitted batch")
+    p.add_argument("--seed-base", type=int, default=dataset.DEMO_SEED_BASE)
+    p.add_argument("--json", default=None, help="write results here")
+    p.add_argument("--min-success", type=float, default=0.0, help="exit 1 if any task is below")
+    a = p.parse_args(argv)
+    if a.episodes < 1 or a.batch < 1:
+        p.error("--episodes and --batch must be >= 1")
+    try:
+        tasks = resolve_tasks(a.tasks)
+    except ValueError as e:
+        p.error(str(e))
+    results = {}
+    for t in tasks:
+        r = check_task(t, a.split, a.episodes, min(a.batch, a.episodes), a.seed_base)
+        results[t] = r
+        print(f"{t:24s} {a.split:13s} success {r['success_rate']:6.1%}  mean length {r['mean_length']:6.1f}"
+              f"  ({r['seconds']:.0f} s)", flush=True)
+    if a.json:
+        os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
+        with open(a.json, "w") as f:
+            json.dump({"split": a.split, "episodes": a.episodes, "seed_base": a.seed_base, "tasks": results},
+                      f, indent=2)
+    bad = [t for t, r in results.items() if r["success_rate"] < a.min_success]
+    if bad:
+        print(f"below --min-success {a.min_success}: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

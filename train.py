@@ -74,11 +74,14 @@ def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, imag
         _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
     print(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
     t0 = time.perf_counter()
-    record_fn = getattr(record, "record", None) or getattr(record, "record_demos", None)
-    if record_fn is None:
-        _fail("envs_mjx.record has no record() function; record the demos with "
-              f"`python -m envs_mjx.record --out {path}`")
-    record_fn(path, tasks=tasks, episodes=episodes, **({"image_size": image_size} if image_size else {}))
+    cfg = None
+    if image_size:
+        from envs_mjx.env import EnvConfig
+        cfg = EnvConfig(image_size=image_size)
+    try:
+        record.record(tasks, episodes, "seen", path, cfg=cfg)
+    except ValueError as e:
+        _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
     print(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
 
 

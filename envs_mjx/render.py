@@ -215,7 +215,8 @@ class Renderer:
     """Nearest hit of rays against all drawn geoms.
 
     local_rays(start, stop) -> (o, d): component triples broadcastable to [..., G, R], the
-    rays in the local frames of drawn geoms start:stop. alive: bool [Gd] dynamic mask.
+    rays in the local frames of drawn geoms start:stop. alive: bool [Gd] dynamic mask or
+    None (all drawn).
     Returns (t [..., R] in units of |d|, index into geom_ids [..., R] int32), or, with
     any_hit_within [..., R] given, bool [..., R]: some geom is hit at 0 <= t < any_hit_within.
     """
@@ -224,7 +225,8 @@ class Renderer:
       o, d = local_rays(start, stop)
       size = [self.geom_size[start:stop, i, None] for i in range(3)]       # [G, 1]
       t = _HIT[gtype](o, d, size)
-      t = jnp.where(alive[start:stop, None], t, _INF)
+      if alive is not None:
+        t = jnp.where(alive[start:stop, None], t, _INF)
       if any_hit_within is not None:
         hit = jnp.any(t < any_hit_within[..., None, :], axis=-2)
         best_t = hit if best_t is None else best_t | hit
@@ -251,6 +253,14 @@ class Renderer:
     # A = mat_g^T cam_x etc., so each (ray, geom) costs 2 FMAs per component.
     basis = jnp.einsum("gji,cjk->cgki", mat, cam_mat)                     # [C, Gd, 3(axis), 3]
     o_loc = jnp.einsum("gji,cgj->cgi", mat, cam_pos[:, None, :] - pos)    # [C, Gd, 3]
+    if alive is not None:
+      # Hidden geoms: give them the camera's frame and put the camera 1e6 m behind them, so
+      # every camera ray (local direction (u, v, -1)) moves away and misses any primitive.
+      # Exact, and unlike a per-(ray, geom) mask it keeps XLA's fused loop fast (a dynamic
+      # [C, Gd, R] mask made the trace ~9x slower on CPU).
+      basis = jnp.where(alive[None, :, None, None], basis, jnp.eye(3, dtype=basis.dtype))
+      o_loc = jnp.where(alive[None, :, None], o_loc,
+                        jnp.asarray([0.0, 0.0, -1e6], o_loc.dtype))
     u, v = self.ray_uv[:, None, :, 0], self.ray_uv[:, None, :, 1]        # [C, 1, R]
 
     def local_rays(start, stop):
@@ -259,7 +269,7 @@ class Renderer:
       d = tuple(u * bs[:, :, 0, i] + v * bs[:, :, 1, i] - bs[:, :, 2, i] for i in range(3))
       return o, d
 
-    t, idx = self._trace(local_rays, alive)
+    t, idx = self._trace(local_rays, None)
     t = t * self.ray_norm                                                 # -> metres
     dirs = jnp.einsum("cij,crj->cri", cam_mat, self.rays_cam)             # [C, R, 3] unit
     return t, idx, dirs, cam_pos, cam_mat
@@ -276,9 +286,8 @@ class Renderer:
     C, H, W = len(self.cam_ids), self.height, self.width
     rgba = jnp.asarray(self.geom_rgba if geom_rgba is None else geom_rgba, jnp.float32)
     drawn_rgba = rgba[self.geom_ids]                                      # [Gd, 4]
-    alive = drawn_rgba[:, 3] > 0
-    if geom_rgba is None:
-      alive = jnp.ones_like(alive)   # static mask already applied in make_renderer
+    # None: the static mask applied in make_renderer is all there is
+    alive = None if geom_rgba is None else drawn_rgba[:, 3] > 0
 
     pos, mat = self._geom_frames(data)
     pos, mat = pos.astype(jnp.float32), mat.astype(jnp.float32)

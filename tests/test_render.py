@@ -98,8 +98,7 @@ def _segmentation(m, d, renderer):
   @jax.jit
   def seg(data):
     pos, mat = renderer._geom_frames(data)
-    alive = jnp.ones(len(renderer.geom_ids), bool)
-    t, idx = renderer._primary_hits(data, pos, mat, alive)[:2]
+    t, idx = renderer._primary_hits(data, pos, mat, None)[:2]
     return jnp.where(jnp.isfinite(t), jnp.asarray(renderer.geom_ids)[idx], -1)
 
   return np.asarray(seg(data))

@@ -338,3 +338,15 @@ def test_hub_style_7b_config_reproduces_the_instructblip_7b_preset(tmp_path):
     preset = get_config("instructblip-7b")
     cfg = get_config("instructblip-7b", **overrides)
     assert (cfg.vit, cfg.qformer, cfg.lm) == (preset.vit, preset.qformer, preset.lm)
+
+
+def test_cli_converts_to_orbax(reference, tmp_path, capsys):
+    from hirt_jax.weights.instructblip import main
+
+    _, ckpt = reference
+    main([str(ckpt), str(tmp_path / "out"), "--dtype", "float32"])
+    assert '"params": ' in capsys.readouterr().out
+    ov, p = ib.load_vlm_weights(tmp_path / "out")
+    ov0, p0 = ib.convert_instructblip(ckpt)
+    assert ov == ov0
+    _assert_trees_equal(p, p0)

@@ -166,6 +166,8 @@ def load(path: str, images: bool = True, expected_hash: str | None = None) -> De
     if expected_hash is not None and expected_hash != meta["config_hash"]:
         raise DatasetError(f"dataset {path!r} was recorded with env config hash {meta['config_hash']}, "
                            f"current env has {expected_hash} (re-record or use matching EnvConfig)")
+    if not meta.get("complete", True):
+        raise DatasetError(f"dataset {path!r} is an unfinished recording (rerun the same envs_mjx.record command to resume)")
     if not meta["shards"]:
         raise DatasetError(f"dataset {path!r} has no shards (recording never finished a shard)")
     parts = [_read_shard(os.path.join(path, s), meta, images) for s in meta["shards"]]

@@ -1,0 +1,261 @@
+"""Record scripted-expert demos into the chunked HDF5 container (see envs_mjx/dataset.py).
+
+    python -m envs_mjx.record --tasks all --episodes-per-task 50 --split seen --out DIR
+    python -m envs_mjx.record --gif DIR --out docs/demos        # export GIFs of a dataset
+
+Per task, attempts run in batches of --batch envs (one jitted vmap+scan per batch); attempt
+i uses seed `--seed-base + i` (default `dataset.DEMO_SEED_BASE`; evaluation uses the
+disjoint `EVAL_SEED_BASE` range). Successful episodes are kept, cut at the step the task
+succeeded, until the task has --episodes-per-task of them. Batch j of task k is shard
+`shard-{k * 1000 + j:05d}.h5`, written to a temp file and renamed, and meta.json is
+rewritten (also atomically) after every shard: a killed run leaves only whole shards and a
+rerun of the same command skips them. The same command gives the same bytes (no timestamps
+in the HDF5 files, deterministic seeds and batch composition).
+
+Step t of an episode stores the observation before action t: front/wrist frames, the
+flattened privileged state (keys sorted; layout in meta["state_layout"], zero-padded to
+meta["state_dim"]) and the expert's action.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import time
+
+import envs_mjx  # noqa: F401  (sets the XLA CPU flag before jax initialises)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_mjx import dataset as ds
+from envs_mjx.check_experts import resolve_tasks
+from envs_mjx.env import EnvConfig, make_env
+from envs_mjx.tasks import SPLITS
+
+SHARDS_PER_TASK = 1000
+MAX_ATTEMPTS_FACTOR = 4          # give up on a task after this many attempts per wanted episode
+
+
+def state_layout(env) -> list[tuple[str, int]]:
+    """[(key, size)] of the flattened privileged state, keys sorted."""
+    shapes = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs["state"]
+    return [(k, int(np.prod(shapes[k].shape))) for k in sorted(shapes)]
+
+
+def flatten_state(st: dict, dim: int) -> jax.Array:
+    """obs["state"] dict -> float32 [dim] (sorted keys, zero-padded)."""
+    v = jnp.concatenate([jnp.ravel(st[k]).astype(jnp.float32) for k in sorted(st)])
+    return jnp.pad(v, (0, dim - v.shape[0]))
+
+
+def make_batch_fn(env, state_dim: int):
+    """jit(vmap(episode)): keys [B, 2] -> dict of per-step arrays [B, T, ...], length [B],
+    success [B], and the task info (for instructions)."""
+    def episode(key):
+        def body(carry, _):
+            s, es = carry
+            a, es = env.expert(s.obs["state"], es)
+            a = jnp.asarray(a, jnp.float32)
+            s2 = env.step(s, a)
+            out = {"front": s.obs["front"], "wrist": s.obs["wrist"], "action": a,
+                   "state": flatten_state(s.obs["state"], state_dim), "done": s2.done}
+            return (s2, es), out
+
+        s0 = env.reset(key)
+        (s, _), traj = jax.lax.scan(body, (s0, env.expert_init()), None, length=env.episode_length)
+        length = jnp.where(traj["done"].any(), jnp.argmax(traj["done"]) + 1, env.episode_length)
+        return traj, length.astype(jnp.int32), s.success, s.info["task"]
+
+    return jax.jit(jax.vmap(episode))
+
+
+def env_hash_payload(env) -> dict:
+    return {"env_config": dataclasses.asdict(env.cfg), "split": env.split,
+            "mjcf_sha256": hashlib.sha256(env.xml.encode()).hexdigest()}
+
+
+def env_hash(task: str, split: str = "seen", cfg: EnvConfig | None = None) -> str:
+    """Per-task hash of env config + MJCF (what meta["task_hashes"][task] stores)."""
+    return ds.config_hash(env_hash_payload(make_env(task, split, cfg or EnvConfig())))
+
+
+def _write_atomic_json(path: str, obj: dict) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_shard(path: str, eps: list[dict], config_hash: str, image_size: int, state_dim: int) -> None:
+    """Atomically write the episodes `eps` (dicts of per-step arrays + per-episode fields)."""
+    import h5py
+
+    H = image_size
+    lengths = np.array([e["length"] for e in eps], np.int64)
+    n = int(lengths.sum())
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if eps else np.zeros(0, np.int64)
+
+    def cat(k, tail, dt):
+        return np.concatenate([e[k] for e in eps]).astype(dt) if eps else np.zeros((0, *tail), dt)
+
+    tmp = f"{path}.tmp-{os.getpid()}"
+    strs = h5py.string_dtype("utf-8")
+    kw = dict(track_times=False)
+    with h5py.File(tmp, "w", libver=("earliest", "v110"), track_order=False) as f:
+        f.attrs["config_hash"] = config_hash
+        f.attrs["format_version"] = ds.FORMAT_VERSION
+        f.attrs["n_episodes"] = len(eps)
+        f.attrs["n_steps"] = n
+        for k in ("front", "wrist"):
+            arr = cat(k, (H, H, 3), np.uint8)
+            f.create_dataset(k, data=arr, chunks=(max(1, min(64, n)), H, H, 3) if n else None, **kw)
+        f.create_dataset("action", data=cat("action", (4,), np.float32), **kw)
+        f.create_dataset("state", data=cat("state", (state_dim,), np.float32), **kw)
+        f.create_dataset("ep_offset", data=offsets, **kw)
+        f.create_dataset("ep_length", data=lengths, **kw)
+        f.create_dataset("ep_seed", data=np.array([e["seed"] for e in eps], np.int64), **kw)
+        f.create_dataset("ep_success", data=np.array([e["success"] for e in eps], bool), **kw)
+        f.create_dataset("ep_task", data=np.array([e["task"] for e in eps], dtype=object), dtype=strs, **kw)
+        f.create_dataset("ep_instruction", data=np.array([e["instruction"] for e in eps], dtype=object),
+                         dtype=strs, **kw)
+    os.replace(tmp, path)
+
+
+def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch: int = 16,
+           seed_base: int = ds.DEMO_SEED_BASE, cfg: EnvConfig | None = None, progress: bool = True) -> dict:
+    """Record (or resume) a dataset; returns the final meta dict."""
+    from tqdm import tqdm
+
+    cfg = cfg or EnvConfig()
+    if not cfg.render:
+        raise ValueError("record needs EnvConfig(render=True): demos store camera frames")
+    if episodes_per_task < 1 or batch < 1:
+        raise ValueError("--episodes-per-task and --batch must be >= 1")
+    max_attempts = episodes_per_task * MAX_ATTEMPTS_FACTOR
+    if max_attempts > ds.EVAL_SEED_BASE - ds.DEMO_SEED_BASE or seed_base + max_attempts > ds.EVAL_SEED_BASE:
+        raise ValueError(f"demo seeds would reach EVAL_SEED_BASE={ds.EVAL_SEED_BASE}; record fewer episodes")
+    if -(-max_attempts // batch) > SHARDS_PER_TASK:
+        raise ValueError(f"too many shards per task; raise --batch above {max_attempts // SHARDS_PER_TASK}")
+    os.makedirs(out, exist_ok=True)
+
+    envs = {t: make_env(t, split, cfg) for t in tasks}
+    layouts = {t: state_layout(e) for t, e in envs.items()}
+    state_dim = max(sum(s for _, s in lay) for lay in layouts.values())
+    task_hashes = {t: ds.config_hash(env_hash_payload(e)) for t, e in envs.items()}
+    meta = {"format_version": ds.FORMAT_VERSION, "tasks": tasks, "split": split,
+            "episodes_per_task": episodes_per_task, "batch": batch, "seed_base": seed_base,
+            "env_config": dataclasses.asdict(cfg), "task_hashes": task_hashes,
+            "state_layout": {t: [list(x) for x in lay] for t, lay in layouts.items()},
+            "state_dim": state_dim, "image_size": cfg.image_size,
+            "episode_length": {t: e.episode_length for t, e in envs.items()},
+            "action": ["dx", "dy", "dz", "grip"], "seed_rule": "episode seed = seed_base + attempt index per task",
+            "demo_seed_base": ds.DEMO_SEED_BASE, "eval_seed_base": ds.EVAL_SEED_BASE}
+    meta["hash_fields"] = sorted(k for k in meta if k != "hash_fields")
+    meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
+    mpath = os.path.join(out, ds.META_NAME)
+    if os.path.exists(mpath):
+        old = ds.read_meta(out)
+        if old["config_hash"] != meta["config_hash"]:
+            raise ds.DatasetError(f"{out!r} holds a different recording (config hash {old['config_hash']} != "
+                                  f"{meta['config_hash']}); use a new --out or delete it")
+    shards: list[str] = []
+    meta.update(shards=shards, n_steps=0, n_episodes=0, complete=False)
+    bar = tqdm(total=episodes_per_task * len(tasks), disable=not progress, unit="ep", desc="record")
+    for k, task in enumerate(tasks):
+        env, fn, got, t0 = envs[task], None, 0, time.time()
+        for j in range(SHARDS_PER_TASK):
+            if got >= episodes_per_task or j * batch >= max_attempts:
+                break
+            name = ds.SHARD_FMT.format(k * SHARDS_PER_TASK + j)
+            path = os.path.join(out, name)
+            if os.path.exists(path):               # finished by an earlier run
+                import h5py
+                with h5py.File(path, "r") as f:
+                    n_ep, n_st = int(f.attrs["n_episodes"]), int(f.attrs["n_steps"])
+            else:
+                fn = fn or make_batch_fn(env, state_dim)
+                seeds = seed_base + j * batch + np.arange(batch)
+                traj, length, success, tinfo = jax.device_get(fn(ds.episode_keys(seeds)))
+                eps = []
+                for i in np.flatnonzero(success)[: episodes_per_task - got]:
+                    L = int(length[i])
+                    info_i = jax.tree_util.tree_map(lambda x: x[i], tinfo)
+                    eps.append({"front": traj["front"][i, :L], "wrist": traj["wrist"][i, :L],
+                                "action": traj["action"][i, :L], "state": traj["state"][i, :L],
+                                "length": L, "seed": int(seeds[i]), "success": True, "task": task,
+                                "instruction": env.instruction(info_i, int(seeds[i]))})
+                write_shard(path, eps, meta["config_hash"], cfg.image_size, state_dim)
+                n_ep, n_st = len(eps), int(sum(e["length"] for e in eps))
+            got += n_ep
+            shards.append(name)
+            meta["n_steps"] += n_st
+            meta["n_episodes"] += n_ep
+            _write_atomic_json(mpath, meta)
+            bar.update(n_ep)
+        bar.write(f"{task}: {got} episodes ({time.time() - t0:.0f} s)")
+        if got < episodes_per_task:
+            print(f"warning: {task}: only {got}/{episodes_per_task} successful episodes in "
+                  f"{max_attempts} attempts", file=sys.stderr)
+    bar.close()
+    meta["complete"] = True
+    _write_atomic_json(mpath, meta)
+    return meta
+
+
+def export_gifs(data_dir: str, out: str, per_task: int = 1, scale: int = 3, fps: int = 10) -> list[str]:
+    """Write `per_task` episodes of each task as GIFs (front | wrist side by side)."""
+    import imageio.v2 as imageio
+
+    demos = ds.load(data_dir)
+    os.makedirs(out, exist_ok=True)
+    written, seen = [], {}
+    for i in range(demos.n_episodes):
+        task = str(demos.ep_task[i])
+        if seen.get(task, 0) >= per_task:
+            continue
+        seen[task] = seen.get(task, 0) + 1
+        ep = demos.episode(i)
+        frames = np.concatenate([ep["front"], ep["wrist"]], axis=2).repeat(scale, 1).repeat(scale, 2)
+        path = os.path.join(out, f"{task.replace('/', '_')}_{seen[task] - 1}.gif")
+        imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
+        written.append(path)
+    return written
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", default="all", help="'all' or comma list, e.g. button,pick_place/red/green")
+    p.add_argument("--episodes-per-task", type=int, default=50)
+    p.add_argument("--split", default="seen", choices=SPLITS)
+    p.add_argument("--out", required=True)
+    p.add_argument("--batch", type=int, default=16, help="envs per jitted batch (= attempts per shard)")
+    p.add_argument("--seed-base", type=int, default=ds.DEMO_SEED_BASE)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--gif", default=None, metavar="DATA_DIR", help="export GIFs of DATA_DIR into --out instead")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        if a.gif:
+            for path in export_gifs(a.gif, a.out):
+                print(path)
+            return 0
+        tasks = resolve_tasks(a.tasks)
+        t0 = time.time()
+        meta = record(tasks, a.episodes_per_task, a.split, a.out, a.batch, a.seed_base,
+                      EnvConfig(image_size=a.image_size), progress=not a.no_progress)
+    except (ValueError, ds.DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{meta['n_episodes']} episodes, {meta['n_steps']} steps in {len(meta['shards'])} shards "
+          f"-> {a.out} ({time.time() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,9 +15,21 @@ expression in the geom's local frame, immediately min-reduced over that type's g
 producer + reduction, so the [C, R, G] distances are never materialised). The per-type winners
 are then combined, and only the winning geom is shaded (normal, colour, lights) per pixel.
 
+Performance notes (XLA:CPU, measured with bench/render_throughput.py):
+- jnp.argmin over geoms (a variadic value+index reduce) was 6x slower than all the
+  intersection math; the winner index is a second plain min-reduce instead (same result).
+- A dynamic per-(ray, geom) visibility mask (geom_rgba alpha 0) made the fused loop ~9x
+  slower; hidden geoms are instead moved out of every camera ray's reach through their
+  per-(camera, geom) frame (exact). Shadow rays still use the per-pair mask (optional path).
+- Per-pixel work is structure-of-arrays ([C, R] per component); [..., 3] minor axes and
+  per-pixel 3x3 einsums (tiny batched dots) were several times slower.
+- Bounding-sphere culling is not done: with static shapes a cull can only mask work, not skip
+  it, under vmap (lax.cond becomes select), so it would not change the cost.
+
 Conventions / choices:
 - Camera: MuJoCo convention, looks along -z of cam_xmat, +y up, vertical field of view
-  `cam_fovy`, square pixels, pixel centres at (i + 0.5, j + 0.5). Row 0 is the top row.
+  `cam_fovy` (per camera), square pixels, pixel centres at (i + 0.5, j + 0.5). Row 0 is
+  the top row.
 - depth: Euclidean distance from the camera centre along the pixel ray (metres), `inf` where
   the ray hits nothing.
 - Geoms drawn: model rgba alpha > 0 (material rgba if the geom uses a material and has the
@@ -63,6 +75,9 @@ BACKGROUND_RGB = (0.12, 0.12, 0.14)
 _VISIBLE_GROUPS = 3          # MuJoCo's default mjvOption shows geom groups 0, 1, 2
 _SHADOW_EPS = 1e-4           # shadow ray origin offset along the normal (metres)
 _INF = np.float32(np.inf)
+# Full f32 for the few small matrix products: on GPUs XLA's default f32 dot may use TF32
+# (10-bit mantissa), which would change pixels and break CPU/GPU agreement.
+_einsum = functools.partial(jnp.einsum, precision=jax.lax.Precision.HIGHEST)
 
 
 # ----------------------------------------------------------------------------------------
@@ -208,7 +223,7 @@ class Renderer:
     """World pose of drawn geoms: centre [Gd, 3] (with local offset), rotation [Gd, 3, 3]."""
     pos = data.geom_xpos[self.geom_ids]
     mat = data.geom_xmat[self.geom_ids].reshape(-1, 3, 3)
-    pos = pos + jnp.einsum("gij,gj->gi", mat, self.geom_offset)
+    pos = pos + _einsum("gij,gj->gi", mat, self.geom_offset)
     return pos, mat
 
   def _trace(self, local_rays, alive, any_hit_within=None):
@@ -251,8 +266,8 @@ class Renderer:
     cam_mat = data.cam_xmat[self.cam_ids].reshape(C, 3, 3).astype(jnp.float32)
     # camera-frame ray = (u, v, -1) (unnormalised); in geom frame g: u*A + v*B - Z with
     # A = mat_g^T cam_x etc., so each (ray, geom) costs 2 FMAs per component.
-    basis = jnp.einsum("gji,cjk->cgki", mat, cam_mat)                     # [C, Gd, 3(axis), 3]
-    o_loc = jnp.einsum("gji,cgj->cgi", mat, cam_pos[:, None, :] - pos)    # [C, Gd, 3]
+    basis = _einsum("gji,cjk->cgki", mat, cam_mat)                     # [C, Gd, 3(axis), 3]
+    o_loc = _einsum("gji,cgj->cgi", mat, cam_pos[:, None, :] - pos)    # [C, Gd, 3]
     if alive is not None:
       # Hidden geoms: give them the camera's frame and put the camera 1e6 m behind them, so
       # every camera ray (local direction (u, v, -1)) moves away and misses any primitive.
@@ -271,7 +286,7 @@ class Renderer:
 
     t, idx = self._trace(local_rays, None)
     t = t * self.ray_norm                                                 # -> metres
-    dirs = jnp.einsum("cij,crj->cri", cam_mat, self.rays_cam)             # [C, R, 3] unit
+    dirs = _einsum("cij,crj->cri", cam_mat, self.rays_cam)             # [C, R, 3] unit
     return t, idx, dirs, cam_pos, cam_mat
 
   # -- public ------------------------------------------------------------------------------
@@ -340,8 +355,8 @@ class Renderer:
       return total
     bx = data.xpos[self.light_body].astype(jnp.float32)                   # [L, 3]
     bm = data.xmat[self.light_body].reshape(-1, 3, 3).astype(jnp.float32)
-    lpos = bx + jnp.einsum("lij,lj->li", bm, self.light_pos)
-    ldir = jnp.einsum("lij,lj->li", bm, self.light_dir)
+    lpos = bx + _einsum("lij,lj->li", bm, self.light_pos)
+    ldir = _einsum("lij,lj->li", bm, self.light_dir)
     ldir = ldir / jnp.maximum(jnp.linalg.norm(ldir, axis=-1, keepdims=True), 1e-12)
     for li in range(len(self.light_body)):
       if self.light_type[li] == _LIGHT_DIRECTIONAL:

@@ -1,0 +1,55 @@
+"""Task families of issue 4: colour/split draws, instructions, and a small expert check.
+
+The expert check is the CI-sized version of `python -m envs_mjx.check_experts`: 4
+episodes per family, physics only (no rendering), each family must succeed on all but at
+most one (the full 200-episode run asks for >= 90%)."""
+import numpy as np
+import pytest
+import jax
+
+from envs_mjx.tasks import FAMILIES, parse_task
+from envs_mjx.tasks import _common as C
+
+MINE = ("button", "pick_place", "dynamic_pick", "dynamic_reach")
+
+
+def test_registered_and_listed():
+    from envs_mjx.tasks import describe
+    text = describe()
+    for f in MINE:
+        assert f in FAMILIES and f in text
+        assert len(FAMILIES[f].instruction_templates) >= 3
+
+
+@pytest.mark.parametrize("split", ["seen", "unseen-scene", "unseen-combo"])
+def test_colour_pairings_follow_split(split):
+    args = parse_task("pick_place")
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    ids = np.asarray(jax.vmap(lambda k: C.sample_colours(k, args, split, 4))(keys))
+    assert all(len(set(r)) == 4 for r in ids)          # all distinct: a wrong-colour object is present
+    held = np.array([C.held_out(a, b) for a, b in ids[:, :2]])
+    assert held.all() if split == "unseen-combo" else not held.any()
+
+
+def test_fixed_colours_honoured():
+    args = parse_task("pick_place/red/green")
+    ids = np.asarray(C.sample_colours(jax.random.PRNGKey(1), args, "seen", 4))
+    assert tuple(ids[:2]) == (0, 1)
+    args = parse_task("button/blue")
+    ids = np.asarray(jax.vmap(lambda k: C.sample_colours(k, args, "seen", 3))(jax.random.split(jax.random.PRNGKey(2), 16)))
+    assert (ids[:, 0] == 2).all()
+
+
+def test_instruction_uses_target_colour():
+    fam = FAMILIES["pick_place"]()
+    rng = np.random.default_rng(0)
+    s = fam.instruction({"colour_ids": np.array([3, 4, 0, 1])}, rng)
+    assert "yellow" in s and "purple" in s and "red" not in s
+
+
+@pytest.mark.parametrize("task", MINE)
+def test_expert_small(task):
+    from envs_mjx.check_experts import check_task
+    r = check_task(task, "seen", episodes=4, batch=4, seed_base=0)
+    assert r["success_rate"] >= 0.75, r
+    assert r["mean_length"] < FAMILIES[task].episode_length

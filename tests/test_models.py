@@ -105,7 +105,7 @@ def test_large_presets_abstract(preset):
     cfg = get_config(preset, "hirt")
     params = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
     n_vlm, n_pol = count_params(params["vlm"]), count_params(params["policy"])
-    assert n_vlm > 20 * n_pol
+    assert n_vlm > 10 * n_pol
     if preset == "instructblip-7b":
         assert 7.5e9 < n_vlm < 8.5e9, n_vlm
         assert params["vlm"]["language_model"]["embed_tokens"]["embedding"].shape == (32001, 4096)

@@ -102,11 +102,13 @@ def solve_ik(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, idx: panda.RobotIn
     """Kinematics-only IK (no dynamics): set the arm qpos so the EE sits at `ee_target`.
 
     Used at reset to place the gripper; returns data with qpos updated and kinematics current.
+    The loop runs iters + 1 kinematics passes and skips the last IK update, so the (costly to
+    compile) kinematics appears once in the program instead of twice.
     """
-    def body(_, d):
+    def body(i, d):
         d = mjx.com_pos(m, mjx.kinematics(m, d))
         q = ik_step(m, d, ee_target, idx, cfg)
+        q = jnp.where(i < iters, q, d.qpos[idx.arm_qpos])
         return d.replace(qpos=d.qpos.at[idx.arm_qpos].set(q))
 
-    d = jax.lax.fori_loop(0, iters, body, d)
-    return mjx.com_pos(m, mjx.kinematics(m, d))
+    return jax.lax.fori_loop(0, iters + 1, body, d)

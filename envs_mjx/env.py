@@ -29,6 +29,20 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+try:  # MJX's stage functions (see _step_after_position_stages)
+    from mujoco.mjx._src import collision_driver as _mjx_collision
+    from mujoco.mjx._src import constraint as _mjx_constraint
+    from mujoco.mjx._src import forward as _mjx_forward
+    from mujoco.mjx._src import sensor as _mjx_sensor
+    from mujoco.mjx._src import smooth as _mjx_smooth
+    from mujoco.mjx._src import solver as _mjx_solver
+    from mujoco.mjx._src.types import IntegratorType as _IntegratorType
+
+    _INTEGRATORS = {_IntegratorType.EULER: _mjx_forward.euler, _IntegratorType.IMPLICITFAST: _mjx_forward.implicit}
+    _MJX_STAGES_OK = True
+except (ImportError, AttributeError):  # pragma: no cover - other MJX layout: plain mjx.step
+    _INTEGRATORS, _MJX_STAGES_OK = {}, False
+
 from envs_mjx import controller as ctl
 from envs_mjx import panda
 from envs_mjx.tasks import COLOUR_NAMES, FAMILIES, SPLITS, TaskFamily, parse_task
@@ -87,6 +101,38 @@ class State:
     done: jax.Array      # bool []
     step_count: jax.Array  # int32 []
     info: dict
+
+
+def _position_stages(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """The first stages of mjx.forward's fwd_position (= Env._fwd)."""
+    return mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+
+
+def _step_after_position_stages(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """mjx.step(m, d) for `d` on which `_position_stages` just ran: mjx.forward's remaining
+    stages in mjx's order (mujoco/mjx/_src/forward.py: fwd_position, forward, step), then the
+    integrator. Falls back to mjx.step where this MJX build differs from that layout."""
+    if not _MJX_STAGES_OK or m.opt.integrator not in _INTEGRATORS:
+        return mjx.step(m, d)
+    F, S = _mjx_forward, _mjx_smooth
+    d = S.tendon(m, d)
+    d = S.crb(m, d)
+    d = S.tendon_armature(m, d)
+    d = S.factor_m(m, d)
+    d = _mjx_collision.collision(m, d)
+    d = _mjx_constraint.make_constraint(m, d)
+    d = S.transmission(m, d)
+    d = _mjx_sensor.sensor_pos(m, d)
+    d = F.fwd_velocity(m, d)
+    d = _mjx_sensor.sensor_vel(m, d)
+    d = F.fwd_actuation(m, d)
+    d = F.fwd_acceleration(m, d)
+    if d._impl.efc_J.size == 0:  # noqa: SLF001  (as in mjx.forward)
+        d = d.replace(qacc=d.qacc_smooth)
+    else:
+        d = _mjx_solver.solve(m, d)
+        d = _mjx_sensor.sensor_acc(m, d)
+    return _INTEGRATORS[m.opt.integrator](m, d)
 
 
 def _zero_renderer(n_cams: int, size: int):
@@ -172,6 +218,20 @@ class Env:
         """Positions-only update so observations, IK and rendering see the current qpos."""
         return mjx.camlight(self.mx, mjx.com_pos(self.mx, mjx.kinematics(self.mx, d)))
 
+    def _substeps(self, d: mjx.Data) -> mjx.Data:
+        """`n_substeps` × mjx.step, then `_fwd` (positions current for the new qpos): the same
+        computation, arranged as n_substeps + 1 loop iterations that each run the position
+        stages (kinematics, com_pos, camlight) and then, except in the last one, the rest of
+        mjx.step. The position stages (kinematics is the largest part of an MJX step's
+        program) are thus compiled once instead of twice."""
+        m, n = self.mx, self.cfg.n_substeps
+
+        def body(i, d):
+            d = _position_stages(m, d)
+            return jax.lax.cond(i < n, lambda x: _step_after_position_stages(m, x), lambda x: x, d)
+
+        return jax.lax.fori_loop(0, n + 1, body, d)
+
     def _observe(self, d: mjx.Data, info: dict) -> dict:
         rgb, _ = self.render_fn(d, info["geom_rgba"])
         obs = {cam: rgb[i] for i, cam in enumerate(self.cfg.cameras)}
@@ -204,7 +264,9 @@ class Env:
         ee_start = ctl.update_target(jnp.asarray(ee_start, jnp.float32), jnp.zeros(3), self.ctrl_cfg)
         d = ctl.solve_ik(self.mx, d, ee_start, self.idx, self.ctrl_cfg)
         ctrl = jnp.zeros((self.mx.nu,), d.ctrl.dtype).at[:7].set(d.qpos[self.idx.arm_qpos]).at[7].set(panda.FINGER_OPEN)
-        d = self._fwd(d.replace(ctrl=ctrl))
+        # solve_ik left kinematics + com_pos current for this qpos (ctrl does not change them):
+        # only the cameras/lights are missing (no second kinematics pass in the program).
+        d = mjx.camlight(self.mx, d.replace(ctrl=ctrl))
         info = {"task": tinfo,
                 "geom_rgba": self._geom_rgba(k_scene, jnp.asarray(tinfo["colour_ids"])),
                 "ee_target": d.site_xpos[self.idx.ee_site].astype(jnp.float32),
@@ -232,8 +294,7 @@ class Env:
         ee_target = ctl.update_target(info0["ee_target"], action[:3], self.ctrl_cfg)
         ctrl = ctl.compute_ctrl(self.mx, d, ee_target, action[3], self.idx, self.ctrl_cfg)
         d = d.replace(ctrl=ctrl.astype(d.ctrl.dtype))
-        d = jax.lax.fori_loop(0, self.cfg.n_substeps, lambda _, x: mjx.step(self.mx, x), d)
-        d = self._fwd(d)
+        d = self._substeps(d)
         nan = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
         d = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), d0, d)
 

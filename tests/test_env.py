@@ -8,13 +8,13 @@ from envs_mjx.env import SEEN_SCENE, EnvConfig, make_env
 
 
 @pytest.fixture(scope="module")
-def env():
-    return make_env("reach/red", "seen", EnvConfig(render=False))
+def env(reach_env):
+    return reach_env          # session-scoped (conftest.py): shared with other test files
 
 
 @pytest.fixture(scope="module")
-def fns(env):
-    return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+def fns(reach_fns):
+    return reach_fns          # jit(vmap(reset)), jit(vmap(step)): compiled once per session
 
 
 def test_bad_input_errors(env):

@@ -163,7 +163,8 @@ def load(path: str, images: bool = True, expected_hash: str | None = None) -> De
     (`envs_mjx.record.env_hash`); a mismatch means the demos came from another env.
     """
     meta = read_meta(path)
-    if expected_hash is not None and expected_hash != meta["config_hash"]:
+    known = {meta["config_hash"], *meta.get("task_hashes", {}).values()}
+    if expected_hash is not None and expected_hash not in known:
         raise DatasetError(f"dataset {path!r} was recorded with env config hash {meta['config_hash']}, "
                            f"current env has {expected_hash} (re-record or use matching EnvConfig)")
     if not meta.get("complete", True):

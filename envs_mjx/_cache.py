@@ -18,6 +18,9 @@ import pathlib
 
 DEFAULT_DIR = pathlib.Path.home() / ".cache" / "hirt_jax" / "jax_cache"
 ENV_VAR = "HIRT_JAX_CACHE_DIR"
+# A size limit turns on jax's LRU eviction, which also takes a file lock around every read and
+# write: several processes (parallel test runs, train + eval) can then share the directory.
+MAX_SIZE_BYTES = 4 << 30
 
 
 def cache_dir(path: str | os.PathLike | None = None) -> pathlib.Path | None:
@@ -33,7 +36,8 @@ def cache_dir(path: str | os.PathLike | None = None) -> pathlib.Path | None:
     return pathlib.Path(path).expanduser()
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_time_s: float = 0.0) -> str | None:
+def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_time_s: float = 0.0,
+                             max_size_bytes: int = MAX_SIZE_BYTES) -> str | None:
     """Turn on JAX's persistent compilation cache in `path` (default ~/.cache/hirt_jax/jax_cache
     or $HIRT_JAX_CACHE_DIR). Every compile taking >= `min_compile_time_s` is stored. Returns the
     directory used, or None when disabled via the environment variable or on an unwritable dir."""
@@ -49,6 +53,12 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_
     jax.config.update("jax_compilation_cache_dir", str(d))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:
+        import filelock  # noqa: F401  (jax needs it for a size-limited cache)
+
+        jax.config.update("jax_compilation_cache_max_size", int(max_size_bytes))
+    except ImportError:  # pragma: no cover
+        pass
     try:  # jax >= 0.4.36: the cache is otherwise only enabled lazily / on some backends
         jax.config.update("jax_enable_compilation_cache", True)
     except AttributeError:  # pragma: no cover - older jax

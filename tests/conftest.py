@@ -11,7 +11,8 @@ configure_xla_flags()
 # that subprocesses (CLI tests) inherit it and jax is not imported here. An identical
 # program compiled twice (in this process, a subprocess or a later run) is then loaded from
 # disk instead of recompiled. HIRT_JAX_CACHE_DIR=off disables it (see envs_mjx/_cache.py).
-from envs_mjx._cache import cache_dir as _cache_dir  # noqa: E402  (imports no jax)
+from envs_mjx._cache import MAX_SIZE_BYTES as _MAX_SIZE  # noqa: E402  (imports no jax)
+from envs_mjx._cache import cache_dir as _cache_dir  # noqa: E402
 
 _CACHE = _cache_dir()
 if _CACHE is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
@@ -20,6 +21,7 @@ if _CACHE is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+        os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(_MAX_SIZE))  # LRU + file lock
     except OSError:
         pass
 

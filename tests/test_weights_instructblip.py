@@ -114,23 +114,32 @@ CLIP_STD = np.array([0.26862954, 0.26130258, 0.27577711], np.float32)
 
 
 def _inputs(seed=0):
+    """(image, LM ids [2, 9], Q-Former ids [2, 6]): two genuinely different id streams, as
+    HF's processor gives (LLaMA ids for the LM, BERT ids for the Q-Former), of different
+    lengths and padding. LM ids are drawn above the Q-Former vocabulary (so feeding them to
+    the Q-Former would index out of its embedding table) and avoid IMAGE_TOKEN; each stream
+    has one row right-padded with 0, at different places."""
     rng = np.random.default_rng(seed)
     image = rng.integers(0, 256, (2, VISION["image_size"], VISION["image_size"], 3), dtype=np.uint8)
-    # Ids valid in both vocabularies (the VLM feeds the same instruction ids to the Q-Former
-    # and the LM); row 1 is right-padded with 0.
-    tokens = rng.integers(3, QFORMER["vocab_size"], (2, 7)).astype(np.int32)
-    tokens[1, 4:] = 0
-    return image, tokens
+    lm = rng.integers(QFORMER["vocab_size"], IMAGE_TOKEN, (2, 9)).astype(np.int32)
+    lm[:, 0] = 1                      # BOS, as the LLaMA tokenizer prepends
+    lm[1, 5:] = 0
+    qf = rng.integers(4, QFORMER["vocab_size"], (2, 6)).astype(np.int32)
+    qf[:, 0] = 2                      # [CLS]
+    qf[0, -1] = 3                     # [SEP]
+    qf[1, 3], qf[1, 4:] = 3, 0
+    return image, lm, qf
 
 
-def _reference_outputs(model, image, tokens):
-    """(vision last_hidden_state, Q-Former query outputs, LM last hidden states) from torch."""
+def _reference_outputs(model, image, lm_tokens, qformer_tokens):
+    """(vision last_hidden_state, Q-Former query outputs, LM last hidden states, LM mask) from torch."""
     import torch
 
     pix = (image.astype(np.float32) / 255.0 - CLIP_MEAN) / CLIP_STD
     pix = torch.from_numpy(pix).permute(0, 3, 1, 2).contiguous()
-    qids = torch.from_numpy(tokens.astype(np.int64))
-    lm_ids = torch.cat([torch.full((2, NUM_QUERY), IMAGE_TOKEN, dtype=torch.long), qids], 1)
+    qids = torch.from_numpy(qformer_tokens.astype(np.int64))
+    ids = torch.from_numpy(lm_tokens.astype(np.int64))
+    lm_ids = torch.cat([torch.full((ids.shape[0], NUM_QUERY), IMAGE_TOKEN, dtype=torch.long), ids], 1)
     lm_mask = (lm_ids != 0).long()
     captured = {}
     hook = model.language_model.model.register_forward_hook(
@@ -152,7 +161,7 @@ def _rel(a, b):
     return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
 
 
-def _flax_outputs(overrides, pre, image, tokens, lora_rank=0):
+def _flax_outputs(overrides, pre, image, tokens, qformer_tokens, lora_rank=0):
     import jax
 
     from hirt_jax.models import HiRT, get_config
@@ -161,9 +170,9 @@ def _flax_outputs(overrides, pre, image, tokens, lora_rank=0):
     cfg = get_config("tiny", "hirt", **overrides, lora__rank=lora_rank)
     # Only the VLM subtree, eagerly (jitting the whole HiRT init is slow on a shared CPU);
     # same tree as init_params(cfg, key)["vlm"].
-    params = HiRT(cfg).init(jax.random.PRNGKey(0), image, tokens, method=HiRT.encode)["params"]
+    params = HiRT(cfg).init(jax.random.PRNGKey(0), image, tokens, qformer_tokens, method=HiRT.encode)["params"]
     vlm = merge_pretrained(params["vlm"], pre)
-    latent, inter = HiRT(cfg).apply({"params": {"vlm": vlm}}, image, tokens, method=HiRT.encode,
+    latent, inter = HiRT(cfg).apply({"params": {"vlm": vlm}}, image, tokens, qformer_tokens, method=HiRT.encode,
                                     capture_intermediates=True, mutable=["intermediates"])
     it = inter["intermediates"]["vlm"]
     lm_h, lm_valid = it["language_model"]["__call__"][0]
@@ -172,27 +181,65 @@ def _flax_outputs(overrides, pre, image, tokens, lora_rank=0):
 
 
 def test_parity_with_transformers_reference(reference):
+    """Separate Q-Former (BERT) and LM (LLaMA) id streams, as InstructBLIP's processor gives."""
     model, ckpt = reference
     overrides, pre = ib.convert_instructblip(ckpt)
-    image, tokens = _inputs()
-    v_ref, q_ref, lm_ref, valid_ref = _reference_outputs(model, image, tokens)
-    v, q, lm, valid, latent = _flax_outputs(overrides, pre, image, tokens)
+    image, lm_tokens, qf_tokens = _inputs()
+    assert lm_tokens.shape != qf_tokens.shape and lm_tokens.max() >= QFORMER["vocab_size"]
+    v_ref, q_ref, lm_ref, valid_ref = _reference_outputs(model, image, lm_tokens, qf_tokens)
+    v, q, lm, valid, latent = _flax_outputs(overrides, pre, image, lm_tokens, qf_tokens)
     np.testing.assert_array_equal(valid, valid_ref)
     errs = {"vision": _rel(v, v_ref), "qformer": _rel(q, q_ref),
             "lm": _rel(lm[valid], lm_ref[valid_ref])}
     print("relative errors (f32):", errs)
     assert max(errs.values()) < 1e-4, errs
     assert np.isfinite(latent).all()
+    # Q-Former padding is honoured: extra trailing pad ids change nothing
+    qf_long = np.pad(qf_tokens, ((0, 0), (0, 3)))
+    _, q2, lm2, _, _ = _flax_outputs(overrides, pre, image, lm_tokens, qf_long)
+    assert _rel(q2, q_ref) < 1e-4 and _rel(lm2[valid], lm_ref[valid_ref]) < 1e-4
+
+
+def test_parity_single_stream_when_ids_fit_both_vocabularies(reference):
+    """qformer_tokens=None (the byte-level default) feeds the same ids to both modules."""
+    model, ckpt = reference
+    overrides, pre = ib.convert_instructblip(ckpt)
+    image, _, tokens = _inputs(2)
+    _, q_ref, lm_ref, valid_ref = _reference_outputs(model, image, tokens, tokens)
+    _, q, lm, valid, _ = _flax_outputs(overrides, pre, image, tokens, None)
+    assert _rel(q, q_ref) < 1e-4 and _rel(lm[valid], lm_ref[valid_ref]) < 1e-4
 
 
 def test_parity_holds_with_lora_on_top(reference):
     """LoRA B starts at zero, so converted weights + fresh LoRA reproduce the reference."""
     model, ckpt = reference
     overrides, pre = ib.convert_instructblip(ckpt)
-    image, tokens = _inputs(1)
-    _, q_ref, lm_ref, valid_ref = _reference_outputs(model, image, tokens)
-    _, q, lm, valid, _ = _flax_outputs(overrides, pre, image, tokens, lora_rank=4)
+    image, lm_tokens, qf_tokens = _inputs(1)
+    _, q_ref, lm_ref, valid_ref = _reference_outputs(model, image, lm_tokens, qf_tokens)
+    _, q, lm, valid, _ = _flax_outputs(overrides, pre, image, lm_tokens, qf_tokens, lora_rank=4)
     assert _rel(q, q_ref) < 1e-4 and _rel(lm[valid], lm_ref[valid_ref]) < 1e-4
+
+
+def test_bicubic_resize_matches_instructblip_image_processor():
+    """The VLM's resize (for images not already cfg.vit.image_size) follows the processor's
+    (BlipImageProcessor) PIL bicubic resize to within one grey level on almost every pixel."""
+    transformers = pytest.importorskip("transformers")
+    pytest.importorskip("PIL")
+    from hirt_jax.models.vlm import resize_image_bicubic
+
+    # InstructBLIP's processor resizes with PIL (BlipImageProcessor's PIL backend)
+    cls = getattr(transformers, "BlipImageProcessorPil", None) or transformers.BlipImageProcessor
+    proc = cls(size={"height": 32, "width": 32}, do_rescale=False,
+                                                   do_normalize=False, do_convert_rgb=False)
+    rng = np.random.default_rng(0)
+    for h, w in [(20, 20), (48, 48), (48, 64), (20, 30)]:
+        img = rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8)
+        ref = proc(images=list(img), return_tensors="np")["pixel_values"].transpose(0, 2, 3, 1)
+        got = np.asarray(resize_image_bicubic(img, 32)).astype(np.float32)
+        d = np.abs(got - ref)
+        assert d.max() <= 1 and (d > 0).mean() < 0.01, (h, w, d.max(), (d > 0).mean())
+    same = rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    assert resize_image_bicubic(same, 32) is same   # already sized: untouched
 
 
 # ----------------------------------------------------------------------------------------

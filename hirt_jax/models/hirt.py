@@ -2,6 +2,7 @@
 
   params = init_params(cfg, key)                           # {"vlm": ..., "policy": ...}
   latent = vlm_latent(cfg, params, image, tokens)          # uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]
+  latent = vlm_latent(cfg, params, image, tokens, qformer_tokens)   # + Q-Former ids int32 [B,Lq]
   dxyz, grip = policy_action(cfg, params, frames, frame_mask, latent)
                                                            # uint8 [B,T,H,W,3V], bool [B,T], [B,Dz] -> f32 [B,3], [B]
   mask = trainable_mask(cfg, params)                       # same tree, bool (False = frozen)
@@ -37,9 +38,10 @@ class HiRT(nn.Module):
         self.vlm = VLMLatent(c) if c.uses_vlm else TextEncoder(c)
         self.policy = FastPolicy(c) if c.has_fast_policy else LatentActionHead(c)
 
-    def encode(self, image, tokens):
-        """uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]."""
-        return self.vlm(image, tokens).astype(jnp.float32)
+    def encode(self, image, tokens, qformer_tokens=None):
+        """uint8 [B,H,W,3], int32 [B,L] (LM ids), int32 [B,Lq] | None (Q-Former ids)
+        -> f32 [B, latent_dim]."""
+        return self.vlm(image, tokens, qformer_tokens).astype(jnp.float32)
 
     def act(self, frames, frame_mask, latent):
         return self.policy(frames, frame_mask, latent)
@@ -61,10 +63,16 @@ def init_params(cfg: HiRTConfig, key: jax.Array) -> Params:
     return dict(variables["params"])
 
 
-def vlm_latent(cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array) -> jax.Array:
-    """image uint8 [B,H,W,3] (resized to cfg.vit.image_size), tokens int32 [B,L] (0 = pad)
-    -> latent f32 [B, cfg.latent_dim]. rt1: a text encoder, the image is ignored."""
-    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, method=HiRT.encode)
+def vlm_latent(cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array,
+               qformer_tokens: jax.Array | None = None) -> jax.Array:
+    """image uint8 [B,H,W,3] (resized bicubically to cfg.vit.image_size), tokens int32 [B,L]
+    (LM ids, 0 = pad), qformer_tokens int32 [B,Lq] (Q-Former ids, 0 = pad; None = reuse
+    ``tokens``, the byte-level default) -> latent f32 [B, cfg.latent_dim].
+    With real InstructBLIP weights pass both streams of ``hirt_jax.weights.load_tokenizer``:
+    ``vlm_latent(cfg, p, img, ids["lm"], ids["qformer"])``.
+    rt1: a text encoder over ``tokens``; the image and ``qformer_tokens`` are ignored."""
+    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, qformer_tokens,
+                           method=HiRT.encode)
 
 
 def policy_action(cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array,

@@ -4,9 +4,15 @@ Param tree (HF InstructBlipForConditionalGeneration naming, flax-style indices):
   vision_model/...  qformer/...  query_tokens [1, Q, W_qf]  language_projection/{kernel,bias}
   language_model/...   (HF: language_model.model.*)
   map/...  latent_proj/{kernel,bias}   (HiRT additions, always trainable)
+
+Two instruction streams, as InstructBLIP: ``tokens`` (LM ids, LLaMA vocabulary) feed the
+language model and ``qformer_tokens`` (BERT ids) the instruction-aware Q-Former; when
+``qformer_tokens`` is None the same array feeds both (the byte-level default). Id 0 is padding
+in both streams (masked as attention keys).
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
@@ -18,19 +24,44 @@ from hirt_jax.models.qformer import QFormer
 from hirt_jax.models.vit import VisionTransformer
 
 
+def resize_image_bicubic(image, size: int):
+    """uint8 [B, H, W, 3] -> uint8 [B, size, size, 3], like InstructBLIP's image processor
+    (PIL ``Image.resize(..., BICUBIC)``): Keys cubic (a = -0.5) with PIL-style antialiasing
+    when shrinking, width pass then height pass, each rounded and clipped to uint8 as PIL's
+    8-bit pipeline does. Agrees with PIL to within one grey level on almost every pixel for
+    square and landscape inputs (not bit-exact; PIL's fixed-point weights and, for some
+    shapes, its pass order differ). Identity when the image already has the size."""
+    if image.shape[1] == size and image.shape[2] == size:
+        return image
+    x = image.astype(jnp.float32)
+    for shape in ((x.shape[0], x.shape[1], size, 3), (x.shape[0], size, size, 3)):
+        if x.shape != shape:
+            x = jnp.clip(jnp.round(jax.image.resize(x, shape, "cubic", antialias=True)), 0, 255)
+    return x.astype(jnp.uint8)
+
+
 class VLMLatent(nn.Module):
-    """(image uint8 [B, H, W, 3], tokens int32 [B, L]) -> latent [B, latent_dim] (compute dtype)."""
+    """(image uint8 [B, H, W, 3], tokens int32 [B, L], qformer_tokens int32 [B, Lq] | None)
+    -> latent [B, latent_dim] (compute dtype).
+
+    ``tokens`` are the LM ids; ``qformer_tokens`` the Q-Former ids (None: reuse ``tokens``).
+    The image is resized bicubically to ``cfg.vit.image_size`` (InstructBLIP's processor).
+    """
     cfg: HiRTConfig
 
     @nn.compact
-    def __call__(self, image, tokens):
+    def __call__(self, image, tokens, qformer_tokens=None):
         c = self.cfg
         kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
+        qformer_tokens = tokens if qformer_tokens is None else qformer_tokens
+        if qformer_tokens.shape[0] != tokens.shape[0]:
+            raise ValueError(f"qformer_tokens batch {qformer_tokens.shape[0]} != tokens batch {tokens.shape[0]}")
+        image = resize_image_bicubic(image, c.vit.image_size)
         img = VisionTransformer(c.vit, c.lora, name="vision_model", **kw)(image)          # [B, N, D_vit]
         q = self.param("query_tokens", nn.initializers.normal(0.02),
                        (1, c.qformer.num_queries, c.qformer.width), kw["param_dtype"])
         q = jnp.broadcast_to(q, (image.shape[0],) + q.shape[1:])
-        qo = QFormer(c.qformer, c.lora, name="qformer", **kw)(img, tokens, q)                # [B, Q, W_qf]
+        qo = QFormer(c.qformer, c.lora, name="qformer", **kw)(img, qformer_tokens, q)        # [B, Q, W_qf]
         prefix = nn.Dense(c.lm.width, name="language_projection", **kw)(qo)                  # [B, Q, W_lm]
         h, valid = LlamaModel(c.lm, c.lora, name="language_model", **kw)(prefix, tokens)    # [B, Q+L, W_lm]
         pooled = MAPHead(c.vlm_map.num_heads, c.vlm_map.mlp_dim, name="map", **kw)(h, valid)  # [B, W_lm]
@@ -38,15 +69,15 @@ class VLMLatent(nn.Module):
 
 
 class TextEncoder(nn.Module):
-    """rt1: (image ignored, tokens int32 [B, L]) -> instruction embedding [B, latent_dim].
+    """rt1: (image ignored, tokens int32 [B, L], qformer_tokens ignored) -> instruction embedding [B, latent_dim].
 
     Embedding + learned positions + pre-LN bidirectional transformer (pad-masked) + MAP.
     """
     cfg: HiRTConfig
 
     @nn.compact
-    def __call__(self, image, tokens):
-        del image
+    def __call__(self, image, tokens, qformer_tokens=None):
+        del image, qformer_tokens   # one text stream: the LM ids
         c, t = self.cfg, self.cfg.text_encoder
         kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
         L = tokens.shape[1]

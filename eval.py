@@ -33,6 +33,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--videos", type=int, default=0, help="GIFs of the first N episodes per setting")
     p.add_argument("--expert", action="store_true", help="also evaluate the scripted experts")
+    p.add_argument("--zero", action="store_true",
+                   help="also evaluate the do-nothing baseline (zero action) on the same episodes")
     p.add_argument("--speed-calls", type=int, default=100)
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
     return p.parse_args(argv)
@@ -41,8 +43,8 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     a = parse_args(argv)
     from hirt_jax import evaluate as E
-    if not a.ckpt and not a.expert:
-        print("eval.py: error: give --ckpt RUN_DIR (or --expert --tasks ...)", file=sys.stderr)
+    if not a.ckpt and not a.expert and not a.zero:
+        print("eval.py: error: give --ckpt RUN_DIR (or --expert / --zero --tasks ...)", file=sys.stderr)
         return 2
     timings = {k: v for k, v in (("vlm_ms", a.vlm_ms), ("policy_ms", a.policy_ms)) if v is not None}
     common = dict(intervals=a.intervals, episodes=a.episodes, split=a.split, latency=a.latency,
@@ -53,6 +55,11 @@ def main(argv=None) -> int:
     try:
         for ck in a.ckpt:
             records += E.evaluate(ck, tasks=a.tasks, which=a.which, **common)
+        if a.zero:
+            if not a.ckpt and not a.tasks:
+                raise E.EvalError("--zero needs --ckpt or --tasks")
+            records += E.evaluate(a.ckpt[0] if a.ckpt else None, tasks=a.tasks, baseline="zero",
+                                  **{**common, "timings_ms": None, "intervals": [1]})
         if a.expert:
             records += E.evaluate(a.ckpt[0] if a.ckpt else None, tasks=a.tasks, expert=True,
                                   **{**common, "timings_ms": None})

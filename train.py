@@ -22,12 +22,25 @@ import time
 
 import hirt_jax  # noqa: F401  (XLA flags before jax)
 
+T_START = time.perf_counter()
+
+
+def _enable_cache() -> None:
+    """JAX's persistent compilation cache (envs_mjx._cache; HIRT_JAX_CACHE_DIR=off disables)."""
+    try:
+        from envs_mjx._cache import enable_compilation_cache
+    except ImportError:
+        return
+    enable_compilation_cache()
+
 DEFAULT_DATA = os.path.join("demos", "default")
-DEFAULT_TASKS = ("reach", "press", "pick_place")
-DEFAULT_EPISODES = 24           # per task, for the default recording
-DEFAULT_STEPS = 400          # tiny HiRT: ~1-3 s/step at batch 8 on 2 shared CPU cores
-DEFAULT_BATCH = 8
-DEFAULT_EVAL_EPISODES = 8       # per task
+# Defaults sized for ~15 min wall on 2 shared CPU cores (measured, BENCHMARKS.md "Main job").
+DEFAULT_TASKS = ("reach", "button")   # coloured target / button among distractors
+DEFAULT_EPISODES = 32           # per task, for the default recording (2 batches of 16)
+DEFAULT_STEPS = 300             # tiny HiRT: ~1 s/step at batch 16 on 2 shared CPU cores
+DEFAULT_BATCH = 16
+DEFAULT_EVAL_EPISODES = 16      # per task (one rollout batch)
+DEFAULT_EVAL_INTERVALS = (1, 4)  # VLM refresh intervals of the final evaluation
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -53,6 +66,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="override a config field (repeatable)")
     p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
                    help="episodes per task of the final evaluation (0 = skip)")
+    p.add_argument("--eval-intervals", default=",".join(map(str, DEFAULT_EVAL_INTERVALS)),
+                   help="comma-separated VLM refresh intervals of the final evaluation")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="skip the do-nothing baseline of the final evaluation")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     p.add_argument("--model-api", default="hirt_jax.models",
                    help="module implementing the Models API (default hirt_jax.models; 'toy' = tiny "
@@ -66,8 +83,17 @@ def _fail(msg: str):
 
 def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int) -> None:
     """Record the default demos when they are missing (only for the default data dir)."""
-    if os.path.exists(os.path.join(path, "meta.json")) or not default:
+    if not default:
         return
+    mpath = os.path.join(path, "meta.json")
+    if os.path.exists(mpath):
+        try:
+            with open(mpath) as f:
+                if json.load(f).get("complete", True):
+                    return
+        except (OSError, ValueError):
+            pass
+        print(f"{path}: recording incomplete; resuming it", flush=True)
     try:
         from envs_mjx import record
     except ImportError as e:
@@ -96,25 +122,45 @@ def load_demos(path: str):
         _fail(str(e))
 
 
-def run_eval(run_dir: str, episodes: int):
-    """Short closed-loop evaluation of the run's best checkpoint on its training tasks."""
+def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True):
+    """Short closed-loop evaluation of the run's best checkpoint on its training tasks, on
+    evaluation seeds (disjoint from the demo seeds), and of the do-nothing baseline on the
+    same episodes. Writes run_dir/eval/results.{json,csv} and main_job.json (the comparison)."""
     try:
         from hirt_jax import evaluate
     except ImportError as e:
         print(f"hirt_jax.evaluate is unavailable ({e}); skipping the final evaluation")
         return None
+    out = os.path.join(run_dir, "eval")
+    t0 = time.perf_counter()
     try:
-        records = evaluate.evaluate(run_dir, episodes=episodes, out_dir=os.path.join(run_dir, "eval"))
-        evaluate.write_outputs(records, os.path.join(run_dir, "eval"), plot=False)
+        records = evaluate.evaluate(run_dir, intervals=intervals, episodes=episodes, out_dir=out,
+                                    speed_calls=20)
+        t_pol = time.perf_counter() - t0
+        if baseline:
+            records += evaluate.evaluate(run_dir, episodes=episodes, out_dir=out, baseline="zero")
+        evaluate.write_outputs(records, out, plot=False)
     except Exception as e:  # noqa: BLE001  (training results are saved; report and go on)
         print(f"final evaluation failed: {e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''}")
         return None
     print(evaluate.format_table(records))
-    return records
+    avg = evaluate.average_records(records)
+    cmp_ = {"policy": {f"k={r['interval']}": round(r["rate"], 3) for r in avg if r["variant"] != "do-nothing"},
+            "do_nothing": next((round(r["rate"], 3) for r in avg if r["variant"] == "do-nothing"), None),
+            "episodes_per_task": episodes, "tasks": sorted({r["task"] for r in records}),
+            "eval_seed_first": records[0]["seed_first"] if records else None,
+            "eval_policy_s": round(t_pol, 1), "eval_total_s": round(time.perf_counter() - t0, 1)}
+    with open(os.path.join(out, "main_job.json"), "w") as f:
+        json.dump(cmp_, f, indent=1)
+    print("success (average over tasks): policy " +
+          ", ".join(f"{k} {v:.2f}" for k, v in cmp_["policy"].items()) +
+          (f" | do-nothing {cmp_['do_nothing']:.2f}" if cmp_["do_nothing"] is not None else ""))
+    return {"records": records, "comparison": cmp_}
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    _enable_cache()
     if args.vlm_weights is not None:
         _fail("--vlm-weights is not wired yet (pretrained InstructBLIP loading lands with the "
               "weights converter); train without it")
@@ -144,7 +190,9 @@ def main(argv=None) -> dict:
         _fail(f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
     data = args.data or DEFAULT_DATA
     tasks = [t for t in args.tasks.split(",") if t]
+    t_rec = time.perf_counter()
     ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size)
+    t_rec = time.perf_counter() - t_rec
     demos = load_demos(data)
 
     t0 = time.perf_counter()
@@ -154,12 +202,26 @@ def main(argv=None) -> dict:
     except (TL.TrainError, D.DataError, C.CheckpointError) as e:
         _fail(str(e))
     dt = time.perf_counter() - t0
-    summary = {"run_dir": run_dir, "step": res["step"], "final_loss": res["history"][-1][1] if res["history"] else None,
+    hist = res["history"]
+    summary = {"run_dir": run_dir, "step": res["step"],
+               "first_loss": hist[0][1] if hist else None, "final_loss": hist[-1][1] if hist else None,
                "val_loss": res["val_loss"], "best_val_loss": res["best_val_loss"], "train_s": round(dt, 1),
+               "record_s": round(t_rec, 1),
+               **{k: round(v, 2) for k, v in res.get("timing", {}).items()},
                "data_on_device": res["setup"].on_device}
     print(json.dumps(summary))
     if args.eval_episodes > 0:
-        summary["eval"] = run_eval(run_dir, args.eval_episodes)
+        try:
+            intervals = tuple(int(k) for k in args.eval_intervals.split(",") if k)
+        except ValueError:
+            _fail(f"--eval-intervals {args.eval_intervals!r}: want comma-separated integers")
+        ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline)
+        summary["eval"] = ev["comparison"] if ev else None
+    summary["total_s"] = round(time.perf_counter() - T_START, 1)
+    with open(os.path.join(run_dir, "main_job_summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    print(json.dumps({k: summary[k] for k in ("record_s", "init_s", "first_step_s", "train_s", "total_s")
+                      if k in summary}))
     return summary
 
 

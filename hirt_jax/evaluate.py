@@ -147,6 +147,20 @@ def expert_agent(tasks, env_config=None) -> Agent:
                  meta={"ckpt": "expert"})
 
 
+def zero_policy(frames, mask, latent):
+    """Do-nothing baseline: Δxyz = 0, gripper open, whatever it sees."""
+    return jnp.zeros((frames.shape[0], 4), jnp.float32)
+
+
+def zero_agent(tasks, env_config=None) -> Agent:
+    """The do-nothing baseline as an Agent: runs through the same rollout path as a
+    checkpoint (same envs, seeds and success test), so its rate is the floor a policy must beat."""
+    from hirt_jax.text import tokenize
+    return Agent(name="do-nothing", vlm_fn=R.null_vlm, policy=zero_policy, context=1, max_text_len=8,
+                 tokenize=tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
+                 meta={"ckpt": "do-nothing"})
+
+
 # ----------------------------------------------------------------------------- running
 def _instructions(env, keys, seeds) -> list[str]:
     st = jax.jit(jax.vmap(env.reset))(keys)
@@ -174,8 +188,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
              out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
              timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
              env_factory: Callable | None = None, which: str = "best",
-             log: Callable = print) -> list[dict]:
-    """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts).
+             log: Callable = print, baseline: str | None = None) -> list[dict]:
+    """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
+    with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
 
     tasks: default = the checkpoint's training tasks. intervals: VLM refresh intervals k >= 1.
     latency: d control steps of VLM staleness (latency_mode "none"). latency_mode "parallel" /
@@ -195,7 +210,18 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if time_scale <= 0:
         raise EvalError(f"time scale must be > 0, got {time_scale}")
     seeds = episode_seeds(episodes, seed)
-    if expert or ckpt_path is None:
+    if baseline not in (None, "zero"):
+        raise EvalError(f"unknown baseline {baseline!r}; choose zero")
+    if baseline == "zero":
+        env_cfg = {}
+        if ckpt_path is not None:
+            a = load_agent(ckpt_path, which)
+            tasks, env_cfg = tasks or a.tasks, a.env_config
+        if not tasks:
+            raise EvalError("the do-nothing baseline needs tasks (or a checkpoint to take them from)")
+        agent = zero_agent(tasks, env_cfg)
+        intervals = (1,)
+    elif expert or ckpt_path is None:
         env_cfg = {}
         if ckpt_path is not None:
             a = load_agent(ckpt_path, which)
@@ -230,7 +256,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     first = envs[tasks[0]]
     st0 = jax.vmap(first.reset)(jax.random.split(jax.random.PRNGKey(0), 1))
     H, W = st0.obs["wrist"].shape[1:3]
-    if agent.policy is None:
+    if agent.policy is None or baseline is not None:
         sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info()}
     else:
         sp = speed.measure_modules(agent.vlm_fn, agent.policy, (H, W), agent.context,

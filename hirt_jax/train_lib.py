@@ -264,7 +264,7 @@ class Setup:
     val_batches: list
     key: jax.Array               # PRNGKey(seed), uint32 [2]
     data_bytes: int
-    init_fn: Any                 # key -> {'params', 'opt_state'} (jitted, replicated)
+    init_fn: Any                 # key -> {'params', 'opt_state'} (replicated)
 
 
 def make_mesh() -> Mesh:
@@ -293,6 +293,8 @@ def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
 
 
 _FN_CACHE: dict = {}
+# XLA options for run-once programs (init): compile time matters, run time does not.
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict:
@@ -332,15 +334,27 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
         return new, metrics
 
-    def init_fn(pkey):
+    def init_raw(pkey):
         params = api.init_params(mcfg, pkey)
         return {"params": params, "opt_state": tx.init(params)}
+
+    def init_fn(pkey):
+        # The init runs once, so it is compiled with XLA's backend optimisations off: on a
+        # loaded 2-core CPU the tiny preset's init compiles in ~27 s instead of ~97 s (eager,
+        # op-by-op init was slower still, ~210 s: one small compile per distinct op).
+        # Same program, same PRNG ops: the values equal the optimised build's.
+        lowered = jax.jit(init_raw, out_shardings=repl).lower(pkey)
+        try:
+            compiled = lowered.compile(compiler_options=_FAST_COMPILE)
+        except Exception:  # noqa: BLE001  (backend without these options)
+            compiled = lowered.compile()
+        return compiled(pkey)
 
     fns = {"tx": tx,
            "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl)),
            "eval": jax.jit(lambda params, batch, stats: loss_fn(api, mcfg, dtype, stats, params, batch),
                            out_shardings=repl),
-           "init": jax.jit(init_fn, out_shardings=repl)}
+           "init": init_fn}
     if len(_FN_CACHE) > 8:
         _FN_CACHE.clear()
     _FN_CACHE[ck] = fns
@@ -461,14 +475,20 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
         saved = ckpt.restore_json(latest)
         C.check_compatible(saved["config"], config, saved["meta"], demos)
         stats = saved["norm_stats"]
+    t_build = time.perf_counter()
     setup = build(api, mcfg, tcfg, demos, stats)
     meta = run_meta(setup, demos, meta_extra)
+    timing = {"build_s": time.perf_counter() - t_build}
+    t_init = time.perf_counter()
     if latest is not None:
         restored = ckpt.restore_train(latest, abstract_state(setup))
         state, step = restored["state"], restored["step"]
         log(f"resumed {run_dir} at step {step}")
     else:
         state, step = init_state(setup), 0
+    jax.block_until_ready(state)
+    timing["init_s"] = time.perf_counter() - t_init
+    first_step = step
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(config, f, indent=1)
@@ -509,6 +529,10 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
                 new_state, m = setup.step_fn(state, batch, jnp.int32(step))
             state = new_state
             step += 1
+            if step == first_step + 1:  # the first step of this invocation includes its compile
+                jax.block_until_ready(m)
+                timing["first_step_s"] = time.perf_counter() - last_t
+                t_steady, s_steady = time.perf_counter(), step
             pending.append((step, m))
             boundary = step % tcfg.val_every == 0 or step == end
             if step % tcfg.log_every == 0 or boundary:
@@ -550,5 +574,7 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
         ckpt.close()
         mfile.close()
         tb.close()
+    if step > first_step + 1:
+        timing["steady_s_per_step"] = (time.perf_counter() - t_steady) / (step - s_steady)
     return {"params": state["params"], "state": state, "step": step, "val_loss": val_loss,
-            "best_val_loss": best, "history": history, "setup": setup}
+            "best_val_loss": best, "history": history, "setup": setup, "timing": timing}

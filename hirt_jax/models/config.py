@@ -200,7 +200,16 @@ class HiRTConfig:
 
 
 def _tiny() -> HiRTConfig:
-    return HiRTConfig(preset="tiny")
+    # CPU preset that keeps the paper's proportion: the VLM costs ~9x the fast policy per
+    # call (vlm_latent ~110 MFLOPs vs policy_action ~13 MFLOPs at batch 1, 6 frames of 64x64),
+    # so the VLM refresh interval matters. The ViT is wider than the dataclass defaults
+    # (128, 4 heads, mlp 512); the policy's first stage downsamples (stride 2) and its
+    # CNN / transformer are slimmer (expand 3, head 32, tokens 32).
+    return HiRTConfig(
+        preset="tiny",
+        vit=ViTConfig(width=128, num_heads=4, mlp_dim=512),
+        policy=PolicyConfig(stages=((1, 3, 2, 8, 1), (3, 3, 2, 16, 1), (3, 3, 2, 24, 1), (3, 3, 1, 32, 1)),
+                            head_channels=32, token_dim=32, mlp_dim=64, map_mlp_dim=64, head_hidden=64))
 
 
 def _base() -> HiRTConfig:

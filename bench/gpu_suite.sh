@@ -9,12 +9,16 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, mujoco; print(jax.__version__, mujoco.__version__, jax.devices())" 2>&1 | grep -v warp
+T=${T:-100}
 run() { echo "### $*" | tee -a "$OUT/suite.log"; timeout "${T:-240}" python3 "$@" 2>&1 | grep -v -E "warp|^$" | tee -a "$OUT/suite.log" | tail -8; }
 run bench/render_parity.py --save "$OUT/render_gpu.npz" --n 16 --size 64
-for b in 1024 4096; do for s in 64 128; do
-  run bench/render_throughput.py --batch $b --size $s --scene panda --seconds 3; done; done
-for b in 1024 4096 16384; do
-  run bench/env_throughput.py --batch $b --steps 20; done
+run bench/render_throughput.py --batch 4096 --size 64 --scene panda --seconds 3
+run bench/env_throughput.py --batch 4096 --steps 20
+run bench/render_throughput.py --batch 1024 --size 64 --scene panda --seconds 3
+run bench/render_throughput.py --batch 1024 --size 128 --scene panda --seconds 3
+run bench/render_throughput.py --batch 4096 --size 128 --scene panda --seconds 3
+run bench/env_throughput.py --batch 1024 --steps 20
+run bench/env_throughput.py --batch 16384 --steps 10 --reps 1
 run bench/train_throughput.py --preset base --batch-size 256 --steps 20
 run bench/rollout_throughput.py --preset base --batch 1024 4096 --interval 4 --steps 40
 run bench/vlm_interval_cost.py --vlm model --preset base --batch 256

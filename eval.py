@@ -61,8 +61,10 @@ def main(argv=None) -> int:
             records += E.evaluate(a.ckpt[0] if a.ckpt else None, tasks=a.tasks, baseline="zero",
                                   **{**common, "timings_ms": None, "intervals": [1]})
         if a.expert:
+            # Given --vlm-ms/--policy-ms apply to the expert only without a checkpoint (the
+            # expert then acts on the latency-aware schedule of those timings).
             records += E.evaluate(a.ckpt[0] if a.ckpt else None, tasks=a.tasks, expert=True,
-                                  **{**common, "timings_ms": None})
+                                  **{**common, "timings_ms": None if a.ckpt else (timings or None)})
     except E.EvalError as e:
         print(f"eval.py: error: {e}", file=sys.stderr)
         return 2

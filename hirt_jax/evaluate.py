@@ -240,8 +240,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if agent.vlm_every_step and intervals != (1,):
         log(f"[eval] {agent.name}: the VLM drives every action; evaluating interval 1 only")
         intervals = (1,)
-    if agent.policy is None:
-        intervals = (1,)
+    if agent.policy is None and latency_mode == "none":
+        intervals = (1,)   # the expert ignores the latent; k matters only for latency-aware timing
 
     envs = {}
     for task in tasks:   # build every env first: unknown tasks fail before any long run

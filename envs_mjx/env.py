@@ -29,20 +29,6 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-try:  # MJX's stage functions (see _step_after_position_stages)
-    from mujoco.mjx._src import collision_driver as _mjx_collision
-    from mujoco.mjx._src import constraint as _mjx_constraint
-    from mujoco.mjx._src import forward as _mjx_forward
-    from mujoco.mjx._src import sensor as _mjx_sensor
-    from mujoco.mjx._src import smooth as _mjx_smooth
-    from mujoco.mjx._src import solver as _mjx_solver
-    from mujoco.mjx._src.types import IntegratorType as _IntegratorType
-
-    _INTEGRATORS = {_IntegratorType.EULER: _mjx_forward.euler, _IntegratorType.IMPLICITFAST: _mjx_forward.implicit}
-    _MJX_STAGES_OK = True
-except (ImportError, AttributeError):  # pragma: no cover - other MJX layout: plain mjx.step
-    _INTEGRATORS, _MJX_STAGES_OK = {}, False
-
 from envs_mjx import controller as ctl
 from envs_mjx import panda
 from envs_mjx.tasks import COLOUR_NAMES, FAMILIES, SPLITS, TaskFamily, parse_task
@@ -103,38 +89,6 @@ class State:
     info: dict
 
 
-def _position_stages(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """The first stages of mjx.forward's fwd_position (= Env._fwd)."""
-    return mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, d)))
-
-
-def _step_after_position_stages(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """mjx.step(m, d) for `d` on which `_position_stages` just ran: mjx.forward's remaining
-    stages in mjx's order (mujoco/mjx/_src/forward.py: fwd_position, forward, step), then the
-    integrator. Falls back to mjx.step where this MJX build differs from that layout."""
-    if not _MJX_STAGES_OK or m.opt.integrator not in _INTEGRATORS:
-        return mjx.step(m, d)
-    F, S = _mjx_forward, _mjx_smooth
-    d = S.tendon(m, d)
-    d = S.crb(m, d)
-    d = S.tendon_armature(m, d)
-    d = S.factor_m(m, d)
-    d = _mjx_collision.collision(m, d)
-    d = _mjx_constraint.make_constraint(m, d)
-    d = S.transmission(m, d)
-    d = _mjx_sensor.sensor_pos(m, d)
-    d = F.fwd_velocity(m, d)
-    d = _mjx_sensor.sensor_vel(m, d)
-    d = F.fwd_actuation(m, d)
-    d = F.fwd_acceleration(m, d)
-    if d._impl.efc_J.size == 0:  # noqa: SLF001  (as in mjx.forward)
-        d = d.replace(qacc=d.qacc_smooth)
-    else:
-        d = _mjx_solver.solve(m, d)
-        d = _mjx_sensor.sensor_acc(m, d)
-    return _INTEGRATORS[m.opt.integrator](m, d)
-
-
 def _zero_renderer(n_cams: int, size: int):
     def render(data, geom_rgba=None):
         return (jnp.zeros((n_cams, size, size, 3), jnp.uint8), jnp.zeros((n_cams, size, size), jnp.float32))
@@ -181,6 +135,11 @@ class Env:
         self._scene_gids = np.array([panda.geom_id(m, g) for g in panda.SCENE_GEOMS], np.int32)
         self._colour_gids = self._resolve_coloured_geoms()
         self._colour_table = np.array([[*COLOURS[c], 1.0] for c in COLOUR_NAMES], np.float32)
+        # reset/step are traced once per process and shape (jax caches an inner jit's jaxpr):
+        # jit(vmap(step)), a rollout scan and any other program built from them reuse the
+        # trace instead of re-tracing MJX (seconds of Python each). XLA inlines them.
+        self._reset_jit = jax.jit(self._reset)
+        self._step_jit = jax.jit(self._step)
 
     # -- setup helpers -----------------------------------------------------------------------
 
@@ -218,20 +177,6 @@ class Env:
         """Positions-only update so observations, IK and rendering see the current qpos."""
         return mjx.camlight(self.mx, mjx.com_pos(self.mx, mjx.kinematics(self.mx, d)))
 
-    def _substeps(self, d: mjx.Data) -> mjx.Data:
-        """`n_substeps` × mjx.step, then `_fwd` (positions current for the new qpos): the same
-        computation, arranged as n_substeps + 1 loop iterations that each run the position
-        stages (kinematics, com_pos, camlight) and then, except in the last one, the rest of
-        mjx.step. The position stages (kinematics is the largest part of an MJX step's
-        program) are thus compiled once instead of twice."""
-        m, n = self.mx, self.cfg.n_substeps
-
-        def body(i, d):
-            d = _position_stages(m, d)
-            return jax.lax.cond(i < n, lambda x: _step_after_position_stages(m, x), lambda x: x, d)
-
-        return jax.lax.fori_loop(0, n + 1, body, d)
-
     def _observe(self, d: mjx.Data, info: dict) -> dict:
         rgb, _ = self.render_fn(d, info["geom_rgba"])
         obs = {cam: rgb[i] for i, cam in enumerate(self.cfg.cameras)}
@@ -246,6 +191,9 @@ class Env:
 
     def reset(self, key: jax.Array) -> State:
         """key: PRNG key (one env) -> State."""
+        return self._reset_jit(key)
+
+    def _reset(self, key: jax.Array) -> State:
         k_task, k_ee, k_scene = jax.random.split(key, 3)
         tinfo = self.family.sample(k_task, self.args, self.split, self.mj_model)
         if "qpos_objects" not in tinfo or "colour_ids" not in tinfo:
@@ -284,7 +232,9 @@ class Env:
                              "(batch envs with jax.vmap(env.step))")
         if not jnp.issubdtype(action.dtype, jnp.floating):
             raise TypeError(f"action must be floating point, got {action.dtype}")
-        action = action.astype(jnp.float32)
+        return self._step_jit(state, action.astype(jnp.float32))
+
+    def _step(self, state: State, action: jax.Array) -> State:
         nan_action = ~jnp.all(jnp.isfinite(action))
         action = jnp.where(nan_action, jnp.zeros_like(action), action)
 
@@ -294,7 +244,10 @@ class Env:
         ee_target = ctl.update_target(info0["ee_target"], action[:3], self.ctrl_cfg)
         ctrl = ctl.compute_ctrl(self.mx, d, ee_target, action[3], self.idx, self.ctrl_cfg)
         d = d.replace(ctrl=ctrl.astype(d.ctrl.dtype))
-        d = self._substeps(d)
+        # (One jitted program fusing the 10 substeps' position stages with the final _fwd via
+        # a lax.cond compiles ~25% faster but runs ~40% slower on XLA:CPU: kept plain.)
+        d = jax.lax.fori_loop(0, self.cfg.n_substeps, lambda _, x: mjx.step(self.mx, x), d)
+        d = self._fwd(d)
         nan = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
         d = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), d0, d)
 

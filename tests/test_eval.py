@@ -115,3 +115,17 @@ def test_missing_checkpoint(tmp_path, capsys):
     assert cli.main(["--ckpt", str(tmp_path / "nothing"), "--episodes", "2"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     assert cli.main(["--ckpt", str(tmp_path), "--intervals", "0"]) == 2
+
+
+def test_zero_baseline_same_path(tiny_ckpt, tmp_path, monkeypatch, capsys):
+    # The do-nothing baseline runs on the checkpoint's tasks through the same rollout path.
+    z = E.evaluate(tiny_ckpt, episodes=4, env_factory=fake_factory, baseline="zero",
+                   log=lambda *a: None)
+    assert [r["variant"] for r in z] == ["do-nothing"] and z[0]["task"] == "fake"
+    assert z[0]["episodes"] == 4 and z[0]["interval"] == 1
+    with pytest.raises(E.EvalError, match="baseline"):
+        E.evaluate(tiny_ckpt, episodes=2, env_factory=fake_factory, baseline="random")
+    import eval as cli
+    monkeypatch.setattr(E, "_default_env_factory", lambda env_config: fake_factory)
+    assert cli.main(["--ckpt", tiny_ckpt, "--episodes", "2", "--zero", "--speed-calls", "3"]) == 0
+    assert "do-nothing" in capsys.readouterr().out

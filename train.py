@@ -134,11 +134,12 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
     out = os.path.join(run_dir, "eval")
     t0 = time.perf_counter()
     try:
+        # One compiled rollout per task serves every interval and the do-nothing baseline
+        # (schedule arrays and the zero-action flag are traced arguments).
         records = evaluate.evaluate(run_dir, intervals=intervals, episodes=episodes, out_dir=out,
-                                    speed_calls=20)
-        t_pol = time.perf_counter() - t0
-        if baseline:
-            records += evaluate.evaluate(run_dir, episodes=episodes, out_dir=out, baseline="zero")
+                                    speed_calls=20, with_baseline=baseline)
+        t_pol = time.perf_counter() - t0 - sum(r["wall_s"] for r in records
+                                               if r["variant"] == "do-nothing")
         evaluate.write_outputs(records, out, plot=False)
     except Exception as e:  # noqa: BLE001  (training results are saved; report and go on)
         print(f"final evaluation failed: {e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''}")

@@ -230,12 +230,16 @@ def sample_indices(key: jax.Array, target_steps: jax.Array, ep_start: jax.Array,
     return out
 
 
-def gather(arrays: dict, idx: dict, xp=jnp) -> dict:
+def gather(arrays: dict, idx: dict, xp=jnp, views: int = 1) -> dict:
     """Gather a batch. arrays: wrist/front uint8 [N,H,W,3], action f32 [N,4], tokens i32 [E,L]
-    (jnp arrays inside jit, or numpy with xp=np). Returns frames [B,T,H,W,3], frame_mask [B,T],
-    image [B,H,W,3], tokens [B,L], action [B,4]."""
+    (jnp arrays inside jit, or numpy with xp=np). Returns frames [B,T,H,W,3] ([B,T,H,W,6] =
+    [wrist, front] on channels with views=2, the models' `use_front` layout, as the rollout's
+    `policy_image`), frame_mask [B,T], image [B,H,W,3], tokens [B,L], action [B,4]."""
     take = (lambda a, i: xp.take(a, i, axis=0))
-    return {"frames": take(arrays["wrist"], idx["frame_idx"]),
+    frames = take(arrays["wrist"], idx["frame_idx"])
+    if views == 2:
+        frames = xp.concatenate([frames, take(arrays["front"], idx["frame_idx"])], axis=-1)
+    return {"frames": frames,
             "frame_mask": idx["frame_mask"],
             "image": take(arrays["front"], idx["vlm_idx"]),
             "tokens": take(arrays["tokens"], idx["ep"]),
@@ -277,7 +281,8 @@ def augment(key: jax.Array, batch: dict, shift: int, jitter: float) -> dict:
             sh = (B,) + (1,) * extra + (1, 1, 1)
             mean = x.mean(axis=(-3, -2, -1), keepdims=True)
             x = (x - mean) * c.reshape(sh) + mean + b.reshape(sh)
-            x = x * g.reshape((B,) + (1,) * extra + (1, 1, 3))
+            x = x * jnp.tile(g, (1, 1, 1, x.shape[-1] // 3)).reshape(
+                (B,) + (1,) * extra + (1, 1, x.shape[-1]))
             return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)
 
         frames, image = jit_col(frames, 1), jit_col(image, 0)
@@ -295,7 +300,8 @@ class HostLoader:
 
     def __init__(self, arrays: dict, tables_dev: dict, key: jax.Array, batch_size: int,
                  context_len: int, async_sampling: bool, start_step: int,
-                 put: Callable[[dict], dict], prefetch: int = 2):
+                 put: Callable[[dict], dict], prefetch: int = 2, views: int = 1):
+        self.views = views
         self.arrays = arrays              # numpy arrays
         cpu = jax.devices("cpu")[0]
         self._tables = {k: jax.device_put(v, cpu) for k, v in tables_dev.items()}
@@ -313,7 +319,8 @@ class HostLoader:
 
     def host_batch(self, step: int) -> dict:
         idx = jax.device_get(self._sample(self._key, step, self._tables))
-        return gather(self.arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
+        return gather(self.arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np,
+                      views=self.views)
 
     def _run(self):
         s = self.step

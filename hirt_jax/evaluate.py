@@ -188,7 +188,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
              out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
              timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
              env_factory: Callable | None = None, which: str = "best",
-             log: Callable = print, baseline: str | None = None) -> list[dict]:
+             log: Callable = print, baseline: str | None = None,
+             with_baseline: bool = False) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
 
@@ -198,7 +199,13 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     {'vlm_ms', 'policy_ms'}) batch-1 latencies x time_scale, see hirt_jax.rollout.
     videos: GIFs of the first N episodes per setting under out_dir/videos.
     env_factory(task, split) -> env (tests); default: envs_mjx.env.make_env with the
-    checkpoint's env config. Returns a list of records (dicts, JSON-ready).
+    checkpoint's env config. with_baseline: also run the do-nothing baseline (records with
+    variant "do-nothing") on the same episodes through the *same compiled rollout* as the
+    checkpoint (zero_action flag; saves one compile per task). Returns a list of records
+    (dicts, JSON-ready).
+
+    Compilation: one rollout program per (task, schedule length, ring size); the intervals
+    (and the baseline) of a task share it, their schedules being traced arguments.
     """
     intervals = check_intervals(intervals)
     if split not in SPLITS:
@@ -279,21 +286,35 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         texts = _instructions(env, keys_all, seeds)
         tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
         policy = R.expert_policy(env) if agent.policy is None else agent.policy
-        for k in intervals:
-            if latency_mode == "none":
-                sch = R.Schedule.ideal(n_steps, k, latency)
+        settings = [(k, False) for k in intervals]
+        if with_baseline and baseline is None and agent.policy is not None:
+            settings.append((1, True))
+        runs: dict = {}   # (record_frames, length, n_slots) -> rollout (compiled on first use)
+        for k, zero in settings:
+            if zero or latency_mode == "none":
+                sch = R.Schedule.ideal(n_steps, k, 0 if zero else latency)
             else:
                 sch = R.Schedule.latency_aware(n_steps, k, sp["vlm_ms"] / 1e3, sp["policy_ms"] / 1e3,
                                                ctrl_dt=ctrl_dt, mode=latency_mode,
                                                time_scale=time_scale)
+            name_k = "do-nothing" if zero else agent.name
+            sp_k = {**sp, "vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0} if zero else sp
+            mode_k = "none" if zero else latency_mode
             succ, steps = [], []
             n_vlm = n_pol = 0
             n_dev = len(jax.local_devices())
             bsz = -(-min(batch_size, episodes) // n_dev) * n_dev
             nv_first = min(videos, bsz) if vid_dir else 0
-            run_v = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
-                                   record_frames=nv_first, views=agent.views) if nv_first else None
-            run = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context, views=agent.views)
+
+            def get_run(nframes):
+                ck = (nframes, sch.length, sch.n_slots)
+                if ck not in runs:
+                    runs[ck] = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
+                                              record_frames=nframes, views=agent.views)
+                return runs[ck]
+
+            run_v = get_run(nv_first) if nv_first else None
+            run = get_run(0)
             t0 = time.perf_counter()
             compile_s = 0.0
             for c0 in range(0, episodes, bsz):
@@ -301,40 +322,41 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                 n_real = min(bsz, episodes - c0)
                 fn = run_v if (c0 == 0 and run_v is not None) else run
                 tc = time.perf_counter()
-                res = jax.device_get(fn(keys_all[idx], jnp.asarray(tokens_all[idx])))
+                res = jax.device_get(fn(keys_all[idx], jnp.asarray(tokens_all[idx]), sch,
+                                        zero_action=zero))
                 if c0 == 0:
-                    compile_s = time.perf_counter() - tc  # first chunk includes compilation
+                    compile_s = time.perf_counter() - tc  # first chunk includes any compilation
                 succ.append(np.asarray(res.success)[:n_real])
                 steps.append(np.asarray(res.steps)[:n_real])
                 n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
                 if fn is run_v:
                     for i in range(min(nv_first, n_real)):
                         st = int(res.steps[i])
-                        name = (f"{agent.name}_{task.replace('/', '-')}_{split}_k{k}_"
-                                f"d{sch.vlm_delay}_{latency_mode}_ep{i}.gif")
+                        name = (f"{name_k}_{task.replace('/', '-')}_{split}_k{k}_"
+                                f"d{sch.vlm_delay}_{mode_k}_ep{i}.gif")
                         _write_gif(os.path.join(vid_dir, name), np.asarray(res.front[:, i]),
                                    np.asarray(res.wrist[:, i]), st)
             wall = time.perf_counter() - t0
             succ, steps = np.concatenate(succ), np.concatenate(steps)
             s = int(succ.sum())
             lo, hi = wilson_interval(s, episodes)
-            rec = {"variant": agent.name, "ckpt": agent.meta.get("ckpt"),
-                   "ckpt_step": agent.meta.get("step"), "task": task, "split": split,
-                   "interval": int(k), "latency": int(sch.vlm_delay), "latency_mode": latency_mode,
+            rec = {"variant": name_k, "ckpt": "do-nothing" if zero else agent.meta.get("ckpt"),
+                   "ckpt_step": None if zero else agent.meta.get("step"), "task": task, "split": split,
+                   "interval": int(k), "latency": int(sch.vlm_delay), "latency_mode": mode_k,
                    "time_scale": float(time_scale), "episodes": int(episodes), "successes": s,
                    "rate": s / episodes, "ci_low": lo, "ci_high": hi,
                    "mean_steps": float(steps[succ].mean()) if s else None,
                    "mean_steps_all": float(steps.mean()), "episode_length": n_steps,
                    "vlm_calls_per_episode": n_vlm, "policy_calls_per_episode": n_pol,
-                   "vlm_ms": sp["vlm_ms"], "policy_ms": sp["policy_ms"], "step_ms": sp["step_ms"],
-                   "hz_in_turn": speed.effective_hz(sp["policy_ms"], sp["vlm_ms"], k, "in-turn"),
-                   "hz_parallel": speed.effective_hz(sp["policy_ms"], sp["vlm_ms"], k, "parallel"),
+                   "vlm_ms": sp_k["vlm_ms"], "policy_ms": sp_k["policy_ms"], "step_ms": sp_k["step_ms"],
+                   "hz_in_turn": speed.effective_hz(sp_k["policy_ms"], sp_k["vlm_ms"], k, "in-turn"),
+                   "hz_parallel": speed.effective_hz(sp_k["policy_ms"], sp_k["vlm_ms"], k, "parallel"),
                    "device_kind": sp["device_kind"], "cpu": sp["cpu"], "seed": int(seed),
                    "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s_incl_compile": compile_s,
                    "env_steps_per_s": episodes * n_steps / wall}
             records.append(rec)
-            log(f"[eval] {agent.name} {task} {split} k={k} d={sch.vlm_delay} "
-                f"{latency_mode}: {s}/{episodes} = {rec['rate']:.2f} "
+            log(f"[eval] {name_k} {task} {split} k={k} d={sch.vlm_delay} "
+                f"{mode_k}: {s}/{episodes} = {rec['rate']:.2f} "
                 f"[{lo:.2f}, {hi:.2f}] ({wall:.1f}s)")
     return records
 

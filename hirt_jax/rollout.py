@@ -292,11 +292,16 @@ def policy_image(obs, views: tuple[str, ...] = ("wrist",)):
 
 def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, schedule: Schedule,
                        context: int, record_actions: bool = False, record_frames: int = 0,
-                       views: tuple[str, ...] = ("wrist",)):
+                       views: tuple[str, ...] = ("wrist",), xs: dict | None = None,
+                       zero_action=None):
     """Runs one episode from a batched initial State (traceable; see `rollout`).
 
     state0: batched State (leading axis B); tokens int32 [B,L]; views: cameras of the policy's
-    frame history, stacked on channels. Returns RolloutResult.
+    frame history, stacked on channels. xs: the per-tick arrays (default `schedule.xs()`;
+    traced arrays of a schedule with the same length / n_slots may be passed instead, so
+    one compiled program serves several intervals). zero_action: optional traced bool
+    scalar; True applies the zero action every tick (the do-nothing baseline through the
+    same program; the models still run). Returns RolloutResult.
     """
     B = state0.success.shape[0]
     frames, mask = init_history(policy_image(state0.obs, views), context)
@@ -326,6 +331,8 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
             lambda p, pc, n: (*policy.act(pc, st, c["frames"], c["mask"], latent), n + 1),
             lambda p, pc, n: (p, pc, n), c["pending"], c["pcarry"], c["n_policy"])
         applied = jnp.where(x["release"], pending, c["applied"])
+        if zero_action is not None:
+            applied = jnp.where(zero_action, jnp.zeros_like(applied), applied)
         # 3. World.
         nst = step_env(st, applied)
         counting = ~c["finished"]
@@ -343,7 +350,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
                     pending=pending, applied=applied, success=c["success"] | succ_now,
                     finished=finished, steps=steps, n_vlm=n_vlm, n_policy=n_pol), out
 
-    c, ys = jax.lax.scan(tick, carry, schedule.xs())
+    c, ys = jax.lax.scan(tick, carry, schedule.xs() if xs is None else xs)
     front = wrist = None
     if record_frames:
         front = jnp.concatenate([state0.obs["front"][None, :record_frames], ys["front"]], 0)
@@ -355,8 +362,15 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
 def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedule,
                  context: int, record_actions: bool = False, record_frames: int = 0,
                  shard: bool = True, views: tuple[str, ...] = ("wrist",)):
-    """Returns a jitted `run(keys [B,2] or [B] key array, tokens int32 [B,L]) -> RolloutResult`
-    that resets B envs and runs one whole episode (`schedule.length` ticks) in one lax.scan.
+    """Returns `run(keys [B,2] or [B] key array, tokens int32 [B,L], schedule=None,
+    zero_action=False) -> RolloutResult` that resets B envs and runs one whole episode
+    (`schedule.length` ticks) in one lax.scan, jitted once.
+
+    The schedule's per-tick arrays are *traced arguments*, not constants: `run(keys, tokens,
+    other_schedule)` reuses the compiled program for any schedule with the same length and
+    n_slots (e.g. the ideal schedules of every interval k with d = 0). `zero_action=True`
+    (traced too) applies the zero action every tick: the do-nothing baseline on the same
+    program. The conds stay real conditionals (their predicates are unbatched scanned scalars).
 
     With shard=True and several local devices, B is split over a 1-D Mesh ("batch") of all
     local devices (B must then be a multiple of the device count; `rollout` pads for you).
@@ -366,21 +380,40 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
     if not isinstance(policy, Policy):
         policy = from_policy_fn(policy)
 
-    def run(keys, tokens):
+    def run(keys, tokens, xs, zero_action):
         state0 = jax.vmap(env.reset)(keys)
         return rollout_from_state(env, vlm_fn, policy, state0, tokens, schedule, context,
-                                  record_actions, record_frames, tuple(views))
+                                  record_actions, record_frames, tuple(views), xs=xs,
+                                  zero_action=zero_action)
 
     devices = jax.local_devices()
     if shard and len(devices) > 1:
         mesh = Mesh(np.array(devices), ("batch",))
-        in_s = NamedSharding(mesh, P("batch"))
-        jitted = jax.jit(run, in_shardings=(in_s, in_s))
-        run_sharded = lambda keys, tokens: jitted(keys, tokens)  # noqa: E731
-        run_sharded.n_devices = len(devices)
-        return run_sharded
-    fn = jax.jit(run)
-    return fn
+        in_s, repl = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
+        jitted = jax.jit(run, in_shardings=(in_s, in_s, repl, repl))
+    else:
+        jitted = jax.jit(run)
+
+    def call(keys, tokens, sch: Schedule | None = None, zero_action=False):
+        sch = schedule if sch is None else sch
+        if not compatible(sch, schedule):
+            raise ValueError(f"schedule (length {sch.length}, n_slots {sch.n_slots}) does not "
+                             f"fit this rollout (length {schedule.length}, n_slots "
+                             f"{schedule.n_slots}); build another with make_rollout")
+        return jitted(keys, tokens, sch.xs(), jnp.asarray(zero_action, bool))
+
+    call.schedule = schedule
+    call.jitted = jitted
+    call.lower = lambda keys, tokens, sch=None, zero_action=False: jitted.lower(  # noqa: E731
+        keys, tokens, (schedule if sch is None else sch).xs(), jnp.asarray(zero_action, bool))
+    if shard and len(devices) > 1:
+        call.n_devices = len(devices)
+    return call
+
+
+def compatible(a: Schedule, b: Schedule) -> bool:
+    """True when schedule `a` can run on a rollout built for `b` (same traced shapes)."""
+    return a.length == b.length and a.n_slots == b.n_slots
 
 
 def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, keys, tokens, schedule: Schedule,

@@ -318,7 +318,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         if on_device:
             idx = D.sample_indices(D.step_key(key, step, 0), data["targets"], data["ep_start"],
                                    data["step_ep"], B, T, asyn)
-            batch = D.gather(data, idx)
+            batch = D.gather(data, idx, views=int(getattr(mcfg, "num_views", 1)))
         else:
             batch = data
         batch = jax.lax.with_sharding_constraint(batch, shard)
@@ -402,7 +402,8 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
         for i in range(max(tcfg.val_batches, 1)):
             idx = jax.device_get(D.sample_indices(jax.random.fold_in(vkey, i), tables.val_steps,
                                                   tables.ep_start, tables.step_ep, B, T, asyn))
-            hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
+            hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np,
+                          views=int(getattr(mcfg, "num_views", 1)))
             val_batches.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
     return Setup(api, mcfg, tcfg, mesh, tables, stats, on_device, arrays, arrays_dev, fns["tx"], step_fn,
                  eval_fn, val_batches, key, nbytes, fns["init"])
@@ -428,7 +429,8 @@ def host_loader(setup: Setup, start_step: int) -> D.HostLoader:
     return D.HostLoader(setup.arrays_host, tab, setup.key, setup.tcfg.batch_size,
                         int(setup.mcfg.context_len), bool(setup.mcfg.async_sampling), start_step,
                         put=lambda b: jax.tree_util.tree_map(lambda x: _put_global(x, shard), b),
-                        prefetch=setup.tcfg.prefetch)
+                        prefetch=setup.tcfg.prefetch,
+                        views=int(getattr(setup.mcfg, "num_views", 1)))
 
 
 def validate(setup: Setup, params) -> float | None:

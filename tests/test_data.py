@@ -136,3 +136,19 @@ def test_augment_shapes_and_identity():
     # shift only: the centre crop with zero offset reproduces the input
     s = D.augment(jax.random.PRNGKey(1), b, 1, 0.0)
     assert s["frames"].shape == b["frames"].shape
+
+
+def test_gather_two_views_stacks_wrist_then_front_and_augments():
+    # use_front layout: [wrist, front] on the channel axis (as rollout.policy_image).
+    demos = D.synthetic_demos(4, 8, 8, seed=1)
+    tab = D.build_tables(demos, 0.0)
+    arrays = _arrays(demos)
+    idx = D.sample_indices(jax.random.PRNGKey(2), jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start),
+                           jnp.asarray(tab.step_ep), 6, 3, True)
+    one = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
+    two = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=2)
+    assert two["frames"].shape == one["frames"].shape[:-1] + (6,)
+    np.testing.assert_array_equal(two["frames"][..., :3], one["frames"])
+    np.testing.assert_array_equal(two["frames"][..., 3:], arrays["front"][np.asarray(idx["frame_idx"])])
+    aug = D.augment(jax.random.PRNGKey(0), {k: jnp.asarray(v) for k, v in two.items()}, 2, 0.2)
+    assert aug["frames"].shape == two["frames"].shape and aug["frames"].dtype == jnp.uint8

@@ -235,3 +235,24 @@ def test_bad_interval_is_a_clear_error(bad):
         Schedule.ideal(10, 1, -1)
     with pytest.raises(ValueError, match="latency mode"):
         Schedule.latency_aware(10, 1, 0.1, 0.01, mode="sideways")
+
+
+def test_intervals_and_zero_action_share_one_compiled_program():
+    # Schedule arrays and the zero-action flag are traced: k = 1, 2, 4 (d = 0) and the
+    # do-nothing baseline run on one compiled program with the results of separate builds.
+    env = FakeEnv(episode_length=10, tol=0.12)
+    keys, toks = _keys([3, 7, 11, 19]), _tokens(4)
+    run = make_rollout(env, feedback_vlm, feedback_policy, Schedule.ideal(10, 1), T_CTX,
+                       record_actions=True, shard=False)
+    for k in (1, 2, 4):
+        got = run(keys, toks, Schedule.ideal(10, k))
+        ref = rollout(env, feedback_vlm, feedback_policy, keys, toks, Schedule.ideal(10, k), T_CTX,
+                      record_actions=True, shard=False)
+        np.testing.assert_allclose(np.asarray(got.actions), np.asarray(ref.actions), rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(got.steps), np.asarray(ref.steps))
+        assert int(got.n_vlm) == len(range(0, 10, k))
+    z = run(keys, toks, Schedule.ideal(10, 1), zero_action=True)
+    assert not np.asarray(z.actions).any()
+    assert run.jitted._cache_size() == 1
+    with pytest.raises(ValueError, match="does not fit"):
+        run(keys, toks, Schedule.ideal(12, 1))

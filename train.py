@@ -37,7 +37,10 @@ DEFAULT_DATA = os.path.join("demos", "default")
 # Defaults sized for ~15 min wall on 2 shared CPU cores (measured, BENCHMARKS.md "Main job").
 DEFAULT_TASKS = ("reach", "button")   # coloured target / button among distractors
 DEFAULT_EPISODES = 32           # per task, for the default recording (2 batches of 16)
-DEFAULT_STEPS = 300             # tiny HiRT: ~1 s/step at batch 16 on 2 shared CPU cores
+DEFAULT_STEPS = 700             # tiny HiRT: ~0.5-0.75 s/step at batch 16 on 2 shared CPU cores
+# Default overrides of the tiny preset's training (applied before --set, which wins):
+# chosen among a few configs by validation loss (BENCHMARKS.md "Main job").
+DEFAULT_TINY_SETS = ("lr_policy=1e-3", "warmup_steps=50", "aug_shift=4", "policy.use_front=true")
 DEFAULT_BATCH = 16
 DEFAULT_EVAL_EPISODES = 16      # per task (one rollout batch)
 DEFAULT_EVAL_INTERVALS = (1, 4)  # VLM refresh intervals of the final evaluation
@@ -180,7 +183,9 @@ def main(argv=None) -> dict:
     except ImportError as e:
         _fail(f"cannot import hirt_jax.models ({e})")
     try:
-        mcfg, tcfg = TL.make_configs(api, args.preset, args.variant, args.sets, **kw)
+        sets = (list(DEFAULT_TINY_SETS) if args.preset == "tiny" and args.model_api != "toy"
+                else []) + list(args.sets)
+        mcfg, tcfg = TL.make_configs(api, args.preset, args.variant, sets, **kw)
     except TL.TrainError as e:
         _fail(str(e))
     if tcfg.batch_size % jax.device_count():

@@ -82,6 +82,24 @@ def test_get_config_overrides_and_errors():
 
 # ---------------------------------------------------------------- shapes, every variant
 @pytest.mark.parametrize("variant", VARIANTS)
+def test_shapes_dtypes_abstract_every_variant(variant):
+    """Every variant traces under jit with the right shapes/dtypes (jax.eval_shape: no XLA
+    compile, so all six stay cheap; the concrete run of each is the `slow` test below)."""
+    cfg = get_config("tiny", variant)
+    params = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
+    assert set(params) == {"vlm", "policy"}
+    img, tok, fr, fm = _inputs(cfg)
+    lat = jax.eval_shape(jax.jit(functools.partial(vlm_latent, cfg)), params, img, tok)
+    assert lat.shape == (B, cfg.latent_dim) and lat.dtype == jnp.float32
+    dxyz, grip = jax.eval_shape(jax.jit(functools.partial(policy_action, cfg)), params, fr, fm, lat)
+    assert dxyz.shape == (B, 3) and grip.shape == (B,)
+    assert dxyz.dtype == jnp.float32 and grip.dtype == jnp.float32
+    m = trainable_mask(cfg, params)
+    assert jax.tree_util.tree_structure(m) == jax.tree_util.tree_structure(params)
+
+
+@pytest.mark.parametrize("variant", [pytest.param(v, marks=() if v == "hirt" else pytest.mark.slow)
+                                     for v in VARIANTS])
 def test_shapes_dtypes_under_jit(variant):
     cfg, params = _model(variant)
     assert set(params) == {"vlm", "policy"}

@@ -47,7 +47,8 @@ def test_instruction_uses_target_colour():
     assert "yellow" in s and "purple" in s and "red" not in s
 
 
-@pytest.mark.parametrize("task", MINE)
+@pytest.mark.parametrize("task", [pytest.param(t, marks=() if t == "button" else pytest.mark.slow)
+                                  for t in MINE])
 def test_expert_small(task):
     from envs_mjx.check_experts import check_task
     r = check_task(task, "seen", episodes=4, batch=4, seed_base=0)

@@ -58,9 +58,20 @@ def _dummy_inputs(cfg: HiRTConfig):
 
 
 def init_params(cfg: HiRTConfig, key: jax.Array) -> Params:
-    """-> {"vlm": ..., "policy": ...} (param_dtype leaves). Works under jax.eval_shape."""
-    variables = jax.jit(HiRT(cfg).init)(key, *_dummy_inputs(cfg))
+    """-> {"vlm": ..., "policy": ...} (param_dtype leaves). Works under jax.eval_shape.
+
+    Initialisation runs once, so it is compiled with XLA's backend optimisations off: on a
+    2-core CPU that cuts its compile time several-fold for the same random draws."""
+    init = jax.jit(HiRT(cfg).init)
+    args = (key, *_dummy_inputs(cfg))
+    if isinstance(key, jax.core.Tracer):      # under eval_shape / an outer jit
+        variables = init(*args)
+    else:
+        variables = init.lower(*args).compile(compiler_options=_FAST_COMPILE)(*args)
     return dict(variables["params"])
+
+
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def vlm_latent(cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array,

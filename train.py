@@ -64,7 +64,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default=None, help="run directory (default runs/<preset>-<variant>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--seed", type=int, default=0, help="seed of init, sampling and augmentation (default 0)")
-    p.add_argument("--vlm-weights", default=None, help="pretrained VLM weights (not wired yet)")
+    p.add_argument("--vlm-weights", default=None,
+                   help="pretrained VLM: a HF InstructBLIP checkpoint dir or one converted with "
+                        "`python -m hirt_jax.weights`; its config sets the VLM dimensions, LoRA on top")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field (repeatable)")
     p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
@@ -165,9 +167,14 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
 def main(argv=None) -> dict:
     args = parse_args(argv)
     _enable_cache()
+    vlm_sets = []
     if args.vlm_weights is not None:
-        _fail("--vlm-weights is not wired yet (pretrained InstructBLIP loading lands with the "
-              "weights converter); train without it")
+        from hirt_jax.weights import instructblip as W
+        try:
+            overrides, _ = W.read_vlm_config(args.vlm_weights)
+        except (OSError, ValueError, W.WeightConversionError) as e:
+            _fail(f"--vlm-weights {args.vlm_weights}: {str(e).splitlines()[0]}")
+        vlm_sets = [f"{k}={json.dumps(v)}" for k, v in overrides.items()] + [f"vlm_weights={args.vlm_weights}"]
     from hirt_jax import checkpoint as C
     from hirt_jax import data as D
     from hirt_jax import train_lib as TL
@@ -184,7 +191,7 @@ def main(argv=None) -> dict:
         _fail(f"cannot import hirt_jax.models ({e})")
     try:
         sets = (list(DEFAULT_TINY_SETS) if args.preset == "tiny" and args.model_api != "toy"
-                else []) + list(args.sets)
+                else []) + vlm_sets + list(args.sets)
         mcfg, tcfg = TL.make_configs(api, args.preset, args.variant, sets, **kw)
     except TL.TrainError as e:
         _fail(str(e))

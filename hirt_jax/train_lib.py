@@ -68,6 +68,7 @@ class TrainConfig:
     device_data_max_frac: float = 0.5   # 'auto' keeps data on device if it uses < this share
     prefetch: int = 2               # host loader queue depth
     image_size: int = 0             # expected demo image size (0 = take the data's)
+    vlm_weights: str = ""           # pretrained VLM (HF InstructBLIP dir or converted Orbax dir), merged at init
     # bf16 compute: the model config's `compute_dtype` (params stay f32 master weights; the
     # loss casts a bf16 copy, so the gradient flows back to the f32 leaves).
 
@@ -457,6 +458,22 @@ def run_meta(setup: Setup, demos, extra: dict | None = None) -> dict:
     return meta
 
 
+def load_pretrained_vlm(state: dict, path: str) -> dict:
+    """Replace the freshly initialised base VLM weights in `state` by converted pretrained
+    ones (hirt_jax.weights); LoRA leaves keep their init (B = 0), so step 0 equals the
+    pretrained model. The optimiser state depends only on shapes and stays valid."""
+    from hirt_jax.weights import instructblip as W
+
+    try:
+        _, pre = W.load_vlm_weights(path)
+        vlm = W.merge_pretrained(jax.device_get(state["params"]["vlm"]), pre)
+    except (OSError, ValueError, W.WeightConversionError) as e:
+        raise TrainError(f"--vlm-weights {path}: {str(e).splitlines()[0]}") from e
+    repl = NamedSharding(make_mesh(), P())
+    params = dict(state["params"], vlm=jax.device_put(vlm, repl))
+    return dict(state, params=params)
+
+
 def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = False,
           stop_after: int | None = None, meta_extra: dict | None = None, progress: bool = True,
           log=print) -> dict:
@@ -488,6 +505,9 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
         log(f"resumed {run_dir} at step {step}")
     else:
         state, step = init_state(setup), 0
+        if tcfg.vlm_weights:
+            state = load_pretrained_vlm(state, tcfg.vlm_weights)
+            log(f"VLM initialised from {tcfg.vlm_weights} (LoRA, MAP and the policy train on top)")
     jax.block_until_ready(state)
     timing["init_s"] = time.perf_counter() - t_init
     first_step = step

@@ -397,3 +397,32 @@ def test_cli_converts_to_orbax(reference, tmp_path, capsys):
     ov0, p0 = ib.convert_instructblip(ckpt)
     assert ov == ov0
     _assert_trees_equal(p, p0)
+
+
+def test_train_vlm_weights_wiring(reference, tmp_path):
+    """train.py --vlm-weights: the config comes from the checkpoint without reading tensors,
+    and the train state's base VLM leaves become the pretrained ones (LoRA keeps B = 0)."""
+    import jax
+    from flax import traverse_util
+
+    from hirt_jax import train_lib as TL
+    from hirt_jax.models import HiRT, get_config
+
+    _, ckpt = reference
+    overrides, none = ib.read_vlm_config(ckpt)
+    assert none is None and overrides == ib.convert_instructblip(ckpt)[0]
+    with pytest.raises(ib.WeightConversionError, match="neither a Hugging Face"):
+        ib.read_vlm_config(tmp_path)
+    cfg = get_config("tiny", "hirt", **overrides)
+    image, lm_tokens, qf_tokens = _inputs()
+    vlm = HiRT(cfg).init(jax.random.PRNGKey(1), image, lm_tokens, qf_tokens, method=HiRT.encode)["params"]["vlm"]
+    state = {"params": {"vlm": vlm, "policy": {}}, "opt_state": ()}
+    new = TL.load_pretrained_vlm(state, str(ckpt))
+    _, pre = ib.load_vlm_weights(ckpt)
+    got = traverse_util.flatten_dict(jax.device_get(new["params"]["vlm"]))
+    for k, v in traverse_util.flatten_dict(pre).items():
+        np.testing.assert_array_equal(got[k], v)
+    lora_b = [k for k in got if k[-1] == "lora_b"]
+    assert lora_b and all(not np.any(got[k]) for k in lora_b)
+    with pytest.raises(TL.TrainError, match="--vlm-weights"):
+        TL.load_pretrained_vlm(state, str(tmp_path))

@@ -516,6 +516,19 @@ def _load_orbax(path: Path) -> tuple[dict, dict]:
     return dict(meta["overrides"]), params
 
 
+def read_vlm_config(path: str | os.PathLike) -> tuple[dict, None]:
+    """``(vlm_config_overrides, None)`` of a weights directory without reading any tensor
+    (what ``train.py --vlm-weights`` needs before it builds the model config)."""
+    p = Path(path)
+    if (p / _META_FILE).is_file():
+        return dict(json.loads((p / _META_FILE).read_text())["overrides"]), None
+    if (p / "config.json").is_file():
+        return vlm_config_from_hf(read_hf_config(p)), None
+    raise WeightConversionError(
+        f"{p}: neither a Hugging Face InstructBLIP checkpoint (config.json + *.safetensors) nor an "
+        f"Orbax checkpoint written by hirt_jax.weights.convert_instructblip (with {_META_FILE})")
+
+
 def load_vlm_weights(path: str | os.PathLike, dtype: str = "float32") -> tuple[dict, dict]:
     """``(vlm_config_overrides, vlm_params)`` from a HF InstructBLIP checkpoint directory
     (converted on the fly) or an Orbax directory written by ``convert_instructblip(save_to=)``.

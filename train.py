@@ -37,7 +37,7 @@ DEFAULT_DATA = os.path.join("demos", "default")
 # Defaults sized for ~15 min wall on 2 shared CPU cores (measured, BENCHMARKS.md "Main job").
 DEFAULT_TASKS = ("reach", "button")   # coloured target / button among distractors
 DEFAULT_EPISODES = 32           # per task, for the default recording (2 batches of 16)
-DEFAULT_STEPS = 300             # tiny HiRT: ~0.5-0.8 s/step at batch 16 on 2 CPU cores; best val. loss came at ~250 of 700
+DEFAULT_STEPS = 700             # tiny HiRT: ~0.5-0.8 s/step at batch 16 on 2 CPU cores
 # Default overrides of the tiny preset's training (applied before --set, which wins):
 # chosen among a few configs by validation loss (BENCHMARKS.md "Main job").
 DEFAULT_TINY_SETS = ("lr_policy=1e-3", "warmup_steps=50", "aug_shift=4", "policy.use_front=true")

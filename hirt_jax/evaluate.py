@@ -182,6 +182,17 @@ def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: in
     imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
 
 
+def _tasks_and_env_config(ckpt_path, which, tasks, who: str):
+    """(tasks, env config) for a policy-free agent: given tasks win, else the checkpoint's."""
+    env_cfg = {}
+    if ckpt_path is not None:
+        a = load_agent(ckpt_path, which)
+        tasks, env_cfg = tasks or a.tasks, a.env_config
+    if not tasks:
+        raise EvalError(f"{who} needs --tasks (or a checkpoint to take them from)")
+    return tasks, env_cfg
+
+
 def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
              episodes: int = 50, split: str = "seen", latency: int = 0,
              latency_mode: str = "none", seed: int = 0, videos: int = 0,
@@ -220,21 +231,11 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if baseline not in (None, "zero"):
         raise EvalError(f"unknown baseline {baseline!r}; choose zero")
     if baseline == "zero":
-        env_cfg = {}
-        if ckpt_path is not None:
-            a = load_agent(ckpt_path, which)
-            tasks, env_cfg = tasks or a.tasks, a.env_config
-        if not tasks:
-            raise EvalError("the do-nothing baseline needs tasks (or a checkpoint to take them from)")
+        tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "the do-nothing baseline")
         agent = zero_agent(tasks, env_cfg)
         intervals = (1,)
     elif expert or ckpt_path is None:
-        env_cfg = {}
-        if ckpt_path is not None:
-            a = load_agent(ckpt_path, which)
-            tasks, env_cfg = tasks or a.tasks, a.env_config
-        if not tasks:
-            raise EvalError("--expert needs --tasks (or a checkpoint to take them from)")
+        tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "--expert")
         agent = expert_agent(tasks, env_cfg)
     else:
         agent = load_agent(ckpt_path, which)

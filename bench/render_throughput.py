@@ -75,19 +75,18 @@ def load_scene(which="auto"):
 
 
 def batched_data(m, batch, seed=0):
-  """mjx.Data stacked over `batch` random joint configurations."""
+  """mjx.Data of `batch` random joint configurations, built on the device in one vmapped
+  mjx.forward (a host loop of put_data calls takes minutes at 4096 envs on a GPU)."""
   rng = np.random.default_rng(seed)
-  ds = []
-  for _ in range(batch):
-    d = mujoco.MjData(m)
-    lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
-    hinge = (m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE) & (hi > lo)
-    q = d.qpos.copy()
-    q[m.jnt_qposadr[hinge]] = rng.uniform(lo[hinge], hi[hinge]) * 0.5
-    d.qpos[:] = q
-    mujoco.mj_forward(m, d)
-    ds.append(mjx.put_data(m, d))
-  return jax.tree.map(lambda *x: jnp.stack(x), *ds)
+  lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
+  hinge = (m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE) & (hi > lo)
+  qpos = np.tile(m.qpos0, (batch, 1))
+  adr = m.jnt_qposadr[hinge]
+  qpos[:, adr] = rng.uniform(lo[hinge], hi[hinge], (batch, int(hinge.sum()))) * 0.5
+  mx = mjx.put_model(m)
+  d0 = mjx.make_data(mx)
+  fwd = jax.jit(jax.vmap(lambda q: mjx.forward(mx, d0.replace(qpos=q))))
+  return jax.block_until_ready(fwd(jnp.asarray(qpos, jnp.float32)))
 
 
 def _loadavg():

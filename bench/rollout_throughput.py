@@ -73,6 +73,7 @@ def main(argv=None):
         t = float(np.median(ts))
         rows.append({"batch": b, "episode_s": t, "env_steps_per_s": b * a.steps / t,
                      "ms_per_step": 1e3 * t / a.steps, "first_call_s": compile_s})
+        print(json.dumps({"row": rows[-1]}), flush=True)   # partial result if later rows time out
     hw = speed.hardware_info()
     print(f"rollout throughput: task {a.task}, {a.preset}/{a.variant}{' ' + a.ckpt if a.ckpt else ''}, "
           f"k={a.interval}, {a.steps} steps, {a.image_size}px, {hw['n_devices']} x {hw['device_kind']} / {hw['cpu']}")

@@ -1,0 +1,69 @@
+"""Speed protocol, per-module latency at batch 1 (hirt_jax.speed.measure_modules) for a preset.
+
+    python bench/module_latency.py --preset base --n 100 [--ckpt RUN_DIR] [--json PATH]
+
+VLM, policy and a whole agent step (VLM + policy, no physics or rendering), median of --n
+calls after warm-up, random weights of the preset (latency does not depend on the values) or
+a trained checkpoint; then effective control rates for intervals k in turn and in parallel.
+Prints a table and one JSON line.
+"""
+from __future__ import annotations
+
+import hirt_jax  # noqa: F401  (XLA flag before jax)
+
+import argparse
+import functools
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+from hirt_jax import speed
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--variant", default="hirt")
+    p.add_argument("--ckpt", default=None)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--n", type=int, default=speed.MIN_CALLS)
+    p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    t0 = time.perf_counter()
+    if a.ckpt:
+        from hirt_jax.evaluate import load_agent
+        ag = load_agent(a.ckpt)
+        vlm, policy, context, L, views = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len, ag.views
+        n_views = len(views)
+    else:
+        from hirt_jax import models as M
+        cfg = M.get_config(a.preset, variant=a.variant)
+        params = jax.jit(functools.partial(M.init_params, cfg))(jax.random.PRNGKey(0))
+        vlm = functools.partial(M.vlm_latent, cfg, params)
+
+        def policy(frames, mask, z):
+            d, g = M.policy_action(cfg, params, frames, mask, z)
+            return jnp.concatenate([d, (g[:, None] > 0).astype(jnp.float32)], -1)
+        context, L, n_views = cfg.context_len, cfg.max_text_len, cfg.num_views
+    r = speed.measure_modules(vlm, policy, (a.image_size, a.image_size), context, L, n=a.n,
+                              views=n_views)
+    r.update(preset=a.preset, variant=a.variant, ckpt=a.ckpt, image_size=a.image_size,
+             total_s=round(time.perf_counter() - t0, 1),
+             hz=speed.hz_table(r["policy_ms"], r["vlm_ms"], a.intervals))
+    print(f"module latency at batch 1 ({a.preset}/{a.variant}, {a.image_size}px, median of {a.n}, "
+          f"{r['device_kind']}): VLM {r['vlm_ms']:.2f} ms, policy {r['policy_ms']:.2f} ms, "
+          f"agent step {r['step_ms']:.2f} ms")
+    print(f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}")
+    for h in r["hz"]:
+        print(f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}")
+    print(json.dumps(r), flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(r, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -38,15 +38,16 @@ def _time(fn, n: int, warmup: int = 2) -> float:
 
 
 def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_size: int,
-          episodes: int, length: int) -> dict:
+          episodes: int, length: int, sets=(), paths=("device", "host")) -> dict:
     api = TL.model_api(model)
     demos = D.synthetic_demos(episodes, length, image_size)
     res = {"model": model if model == "toy" else f"{preset}/{variant}", "batch_size": batch,
            "image_size": image_size, "steps_timed": steps, "n_steps_data": int(len(demos.action)),
            "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
            "platform": jax.devices()[0].platform}
-    for path in ("device", "host"):
-        mcfg, tcfg = TL.make_configs(api, preset, variant, steps=10_000, batch_size=batch,
+    res["sets"] = list(sets)
+    for path in paths:
+        mcfg, tcfg = TL.make_configs(api, preset, variant, list(sets), steps=10_000, batch_size=batch,
                                      val_fraction=0.0, data_on_device=path)
         s = TL.build(api, mcfg, tcfg, demos)
         res["data_mb"] = round(s.data_bytes / 2 ** 20, 1)
@@ -98,11 +99,15 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--length", type=int, default=50)
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override as in train.py (repeatable)")
+    p.add_argument("--paths", nargs="+", choices=("device", "host"), default=["device", "host"])
     a = p.parse_args(argv)
-    r = bench(a.model, a.preset, a.variant, a.batch_size, a.steps, a.image_size, a.episodes, a.length)
+    r = bench(a.model, a.preset, a.variant, a.batch_size, a.steps, a.image_size, a.episodes, a.length,
+              a.sets, tuple(a.paths))
     print(json.dumps(r))
     print(f"\n{'path':8} {'data only (samples/s)':>22} {'train step (samples/s)':>23} {'step ms':>9}")
-    for path in ("device", "host"):
+    for path in a.paths:
         print(f"{path:8} {r[path + '_data_samples_per_s']:>22.1f} {r[path + '_train_samples_per_s']:>23.1f} "
               f"{r[path + '_train_step_ms']:>9.2f}")
     print(f"({r['model']}, batch {r['batch_size']}, {r['image_size']} px, {r['devices']})")

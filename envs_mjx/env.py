@@ -114,6 +114,7 @@ class Env:
         m.opt.iterations = cfg.solver_iterations
         m.opt.ls_iterations = cfg.ls_iterations
         self.mj_model = m
+        self.family.ctrl_dt = float(cfg.ctrl_dt)
         self.family.bind(m)
         self.mx = mjx.put_model(m)
         self.idx = panda.robot_index(m)

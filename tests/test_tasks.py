@@ -54,3 +54,15 @@ def test_expert_small(task):
     r = check_task(task, "seen", episodes=4, batch=4, seed_base=0)
     assert r["success_rate"] >= 0.75, r
     assert r["mean_length"] < FAMILIES[task].episode_length
+
+
+def test_dynamic_motion_follows_env_ctrl_dt():
+    """Moving targets advance velocity * ctrl_dt per control step at any configured rate."""
+    from envs_mjx.env import EnvConfig, make_env
+    for dt in (0.05, 0.1):
+        env = make_env("dynamic_reach", "seen", EnvConfig(ctrl_dt=dt, n_substeps=10, render=False))
+        fam = env.family
+        assert fam.ctrl_dt == dt
+        info = fam.sample(jax.random.PRNGKey(0), env.args, "seen", env.mj_model)
+        moved = np.asarray(fam._balls(info, 4) - fam._balls(info, 0))
+        np.testing.assert_allclose(moved, np.asarray(info["vel"]) * 4 * dt, rtol=1e-5, atol=1e-7)

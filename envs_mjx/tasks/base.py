@@ -63,6 +63,9 @@ class TaskFamily:
     # multi-geom object) gets COLOURS[colour_ids[i]]. Empty: the env uses the named geoms of
     # `scene_xml()` in document order, one per colour id.
     coloured_geoms: ClassVar[tuple] = ()
+    # Seconds per control step; the env sets it from EnvConfig.ctrl_dt before `bind`, so
+    # time-based task dynamics (moving objects) follow the configured control rate.
+    ctrl_dt: float = 0.05
 
     def scene_xml(self) -> str:
         """MJCF fragment (children of <worldbody>) with this family's objects."""

@@ -7,7 +7,8 @@ dynamic_reach/<colour>: three coloured spheres drift at a constant speed; touch 
 
 Speed is drawn per episode from `speed_range` (m/s, default 1-5 cm/s), direction along ±y
 (pick) or any horizontal direction (reach); subclass and override `speed_range` to
-configure. Objects move kinematically, so the motion is exactly constant speed.
+configure. Positions are start + velocity * t * ctrl_dt (the env's EnvConfig.ctrl_dt), so
+speeds are in m/s at any control rate. Objects move kinematically, so the motion is exactly constant speed.
 """
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ import jax.numpy as jnp
 from envs_mjx.tasks import _common as C
 from envs_mjx.tasks.base import TaskFamily, register
 
-CTRL_DT = 0.05               # EnvConfig.ctrl_dt default; moving markers use t * CTRL_DT
 LIFT = 0.05
 
 
@@ -56,7 +56,7 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
                 "vel": jnp.stack([0.0, sign * speed]).astype(jnp.float32)}
 
     def _distractor(self, data, info, t):
-        p = info["start_xy"][1] + info["vel"] * t * CTRL_DT
+        p = info["start_xy"][1] + info["vel"] * t * self.ctrl_dt
         return self.set_mocap(data, "block1", jnp.concatenate([p, jnp.full(1, C.BLOCK_HALF)]))
 
     def reset_data(self, data, info):
@@ -82,7 +82,7 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
         b = state["block_pos"]
         on_table = b[2] < C.BLOCK_HALF + 0.003
         # Aim where the block will be when the command has taken effect (~2 control steps).
-        lead = jnp.where(on_table, jnp.concatenate([state["block_vel"] * 2 * CTRL_DT, jnp.zeros(1)]), 0.0)
+        lead = jnp.where(on_table, jnp.concatenate([state["block_vel"] * 2 * self.ctrl_dt, jnp.zeros(1)]), 0.0)
         return C.pick_place_expert(state["ee_pos"], state["finger_width"], b, b, expert_state, lead=lead)
 
 
@@ -111,7 +111,7 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
         """info: qpos_objects [0], colour_ids int32 [3], start [3, 3], vel [3, 3] (m/s)."""
         self._ensure(mj_model)
         kc, kp, kz, ks, kd = jax.random.split(key, 5)
-        span = self.episode_length * CTRL_DT
+        span = self.episode_length * self.ctrl_dt
         speed = jax.random.uniform(ks, (N_TARGETS, 1), minval=self.speed_range[0], maxval=self.speed_range[1])
         ang = jax.random.uniform(kd, (N_TARGETS,), minval=0, maxval=2 * jnp.pi)
         vel = jnp.concatenate([jnp.stack([jnp.cos(ang), jnp.sin(ang)], 1) * speed, jnp.zeros((N_TARGETS, 1))], 1)
@@ -123,7 +123,7 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
                 "start": start.astype(jnp.float32), "vel": vel.astype(jnp.float32)}
 
     def _balls(self, info, t):
-        return info["start"] + info["vel"] * t * CTRL_DT
+        return info["start"] + info["vel"] * t * self.ctrl_dt
 
     def _place(self, data, info, t):
         p = self._balls(info, t)
@@ -147,5 +147,5 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
         return {"target_pos": p[0], "target_vel": info["vel"][0], "distractor_pos": p[1:].reshape(-1)}
 
     def expert(self, state, expert_state):
-        goal = state["target_pos"] + state["target_vel"] * 2 * CTRL_DT
+        goal = state["target_pos"] + state["target_vel"] * 2 * self.ctrl_dt
         return jnp.concatenate([C.move_to(state["ee_pos"], goal, 0.02), jnp.zeros(1)]), expert_state

@@ -57,6 +57,7 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_
         import filelock  # noqa: F401  (jax needs it for a size-limited cache)
 
         jax.config.update("jax_compilation_cache_max_size", int(max_size_bytes))
+        _add_missing_atimes(d)
     except ImportError:  # pragma: no cover
         pass
     try:  # jax >= 0.4.36: the cache is otherwise only enabled lazily / on some backends
@@ -72,3 +73,19 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_
     except Exception:  # pragma: no cover - private API moved
         pass
     return str(d)
+
+
+def _add_missing_atimes(d: pathlib.Path) -> None:
+    """jax's size-limited cache reads a `<key>-atime` file for every `<key>-cache` entry on
+    each write, and one missing (an entry written by a process without the size limit) makes
+    every later write fail with a FileNotFoundError warning. Give such entries an atime."""
+    import time
+
+    try:
+        names = {p.name for p in d.iterdir()}
+        stamp = time.time_ns().to_bytes(8, "little")
+        for n in names:
+            if n.endswith("-cache") and n[: -len("cache")] + "atime" not in names:
+                (d / (n[: -len("cache")] + "atime")).write_bytes(stamp)
+    except OSError:  # pragma: no cover - unreadable dir: jax will warn on its own
+        pass

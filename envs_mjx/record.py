@@ -52,21 +52,33 @@ def flatten_state(st: dict, dim: int) -> jax.Array:
     return jnp.pad(v, (0, dim - v.shape[0]))
 
 
-def make_batch_fn(env, state_dim: int):
+def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
     """jit(vmap(episode)): keys [B, 2] -> dict of per-step arrays [B, T, ...], length [B],
-    success [B], and the task info (for instructions)."""
+    success [B], and the task info (for instructions).
+
+    action_noise > 0 (metres): DART-style noise injection (Laskey et al., 2017). The env
+    executes the expert's Δxyz plus Gaussian noise of this std per axis (gripper untouched),
+    but the stored label is the expert's clean action for the state it saw. The reactive
+    expert then corrects the drift, so the demos cover states slightly off the expert's own
+    path: the states a learned policy reaches after small errors."""
     def episode(key):
-        def body(carry, _):
+        k_noise = jax.random.fold_in(key, 1)      # reset keeps `key`: noise 0 = old recordings
+
+        def body(carry, t):
             s, es = carry
             a, es = env.expert(s.obs["state"], es)
             a = jnp.asarray(a, jnp.float32)
-            s2 = env.step(s, a)
+            executed = a
+            if action_noise > 0:
+                eps = jax.random.normal(jax.random.fold_in(k_noise, t), (3,), jnp.float32)
+                executed = a.at[:3].add(action_noise * eps)
+            s2 = env.step(s, executed)
             out = {"front": s.obs["front"], "wrist": s.obs["wrist"], "action": a,
                    "state": flatten_state(s.obs["state"], state_dim), "done": s2.done}
             return (s2, es), out
 
         s0 = env.reset(key)
-        (s, _), traj = jax.lax.scan(body, (s0, env.expert_init()), None, length=env.episode_length)
+        (s, _), traj = jax.lax.scan(body, (s0, env.expert_init()), jnp.arange(env.episode_length))
         length = jnp.where(traj["done"].any(), jnp.argmax(traj["done"]) + 1, env.episode_length)
         return traj, length.astype(jnp.int32), s.success, s.info["task"]
 
@@ -128,8 +140,10 @@ def write_shard(path: str, eps: list[dict], config_hash: str, image_size: int, s
 
 
 def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch: int = 16,
-           seed_base: int = ds.DEMO_SEED_BASE, cfg: EnvConfig | None = None, progress: bool = True) -> dict:
-    """Record (or resume) a dataset; returns the final meta dict."""
+           seed_base: int = ds.DEMO_SEED_BASE, cfg: EnvConfig | None = None, progress: bool = True,
+           action_noise: float = 0.0) -> dict:
+    """Record (or resume) a dataset; returns the final meta dict. action_noise: std (m) of
+    the DART noise added to the executed Δxyz (labels stay clean; see make_batch_fn)."""
     from tqdm import tqdm
 
     cfg = cfg or EnvConfig()
@@ -137,6 +151,8 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
         raise ValueError("record needs EnvConfig(render=True): demos store camera frames")
     if episodes_per_task < 1 or batch < 1:
         raise ValueError("--episodes-per-task and --batch must be >= 1")
+    if not 0.0 <= action_noise <= cfg.max_delta:
+        raise ValueError(f"--action-noise {action_noise} must be in [0, max_delta = {cfg.max_delta}] m")
     max_attempts = episodes_per_task * MAX_ATTEMPTS_FACTOR
     if max_attempts > ds.EVAL_SEED_BASE - ds.DEMO_SEED_BASE or seed_base + max_attempts > ds.EVAL_SEED_BASE:
         raise ValueError(f"demo seeds would reach EVAL_SEED_BASE={ds.EVAL_SEED_BASE}; record fewer episodes")
@@ -156,6 +172,8 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
             "episode_length": {t: e.episode_length for t, e in envs.items()},
             "action": ["dx", "dy", "dz", "grip"], "seed_rule": "episode seed = seed_base + attempt index per task",
             "demo_seed_base": ds.DEMO_SEED_BASE, "eval_seed_base": ds.EVAL_SEED_BASE}
+    if action_noise > 0:          # absent when 0, so noise-free recordings keep their hash
+        meta["action_noise"] = float(action_noise)
     meta["hash_fields"] = sorted(k for k in meta if k != "hash_fields")
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
     mpath = os.path.join(out, ds.META_NAME)
@@ -179,7 +197,7 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
                 with h5py.File(path, "r") as f:
                     n_ep, n_st = int(f.attrs["n_episodes"]), int(f.attrs["n_steps"])
             else:
-                fn = fn or make_batch_fn(env, state_dim)
+                fn = fn or make_batch_fn(env, state_dim, action_noise)
                 seeds = seed_base + j * batch + np.arange(batch)
                 traj, length, success, tinfo = jax.device_get(fn(ds.episode_keys(seeds)))
                 eps = []
@@ -238,6 +256,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed-base", type=int, default=ds.DEMO_SEED_BASE)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--gif", default=None, metavar="DATA_DIR", help="export GIFs of DATA_DIR into --out instead")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -248,7 +268,8 @@ def main(argv=None) -> int:
         tasks = resolve_tasks(a.tasks)
         t0 = time.time()
         meta = record(tasks, a.episodes_per_task, a.split, a.out, a.batch, a.seed_base,
-                      EnvConfig(image_size=a.image_size), progress=not a.no_progress)
+                      EnvConfig(image_size=a.image_size), progress=not a.no_progress,
+                      action_noise=a.action_noise)
     except (ValueError, ds.DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

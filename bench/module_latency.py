@@ -12,12 +12,9 @@ from __future__ import annotations
 import hirt_jax  # noqa: F401  (XLA flag before jax)
 
 import argparse
-import functools
 import json
 import time
 
-import jax
-import jax.numpy as jnp
 
 from hirt_jax import speed
 
@@ -33,23 +30,10 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    if a.ckpt:
-        from hirt_jax.evaluate import load_agent
-        ag = load_agent(a.ckpt)
-        vlm, policy, context, L, views = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len, ag.views
-        n_views = len(views)
-    else:
-        from hirt_jax import models as M
-        cfg = M.get_config(a.preset, variant=a.variant)
-        params = jax.jit(functools.partial(M.init_params, cfg))(jax.random.PRNGKey(0))
-        vlm = functools.partial(M.vlm_latent, cfg, params)
-
-        def policy(frames, mask, z):
-            d, g = M.policy_action(cfg, params, frames, mask, z)
-            return jnp.concatenate([d, (g[:, None] > 0).astype(jnp.float32)], -1)
-        context, L, n_views = cfg.context_len, cfg.max_text_len, cfg.num_views
-    r = speed.measure_modules(vlm, policy, (a.image_size, a.image_size), context, L, n=a.n,
-                              views=n_views)
+    from hirt_jax.evaluate import load_agent, random_agent
+    ag = load_agent(a.ckpt) if a.ckpt else random_agent(a.preset, a.variant)
+    r = speed.measure_modules(ag.vlm_fn, ag.policy, (a.image_size, a.image_size), ag.context,
+                              ag.max_text_len, n=a.n, views=len(ag.views))
     r.update(preset=a.preset, variant=a.variant, ckpt=a.ckpt, image_size=a.image_size,
              total_s=round(time.perf_counter() - t0, 1),
              hz=speed.hz_table(r["policy_ms"], r["vlm_ms"], a.intervals))

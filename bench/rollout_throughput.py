@@ -13,7 +13,6 @@ from __future__ import annotations
 import hirt_jax  # noqa: F401  (XLA flag before jax)
 
 import argparse
-import functools
 import json
 import time
 
@@ -39,21 +38,9 @@ def main(argv=None):
     a = p.parse_args(argv)
 
     from envs_mjx.env import EnvConfig, make_env
-    if a.ckpt:
-        from hirt_jax.evaluate import load_agent
-        ag = load_agent(a.ckpt)
-        vlm, policy, context, L, views = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len, ag.views
-    else:
-        from hirt_jax import models as M
-        cfg = M.get_config(a.preset, variant=a.variant)
-        params = M.init_params(cfg, jax.random.PRNGKey(0))
-        vlm = functools.partial(M.vlm_latent, cfg, params)
-
-        def policy(frames, mask, z):
-            d, g = M.policy_action(cfg, params, frames, mask, z)
-            return jnp.concatenate([d, (g[:, None] > 0).astype(jnp.float32)], -1)
-        context, L = cfg.context_len, cfg.max_text_len
-        views = ("wrist", "front") if cfg.num_views == 2 else ("wrist",)
+    from hirt_jax.evaluate import load_agent, random_agent
+    ag = load_agent(a.ckpt) if a.ckpt else random_agent(a.preset, a.variant)
+    vlm, policy, context, L, views = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len, ag.views
     env = make_env(a.task, "seen", EnvConfig(image_size=a.image_size, episode_length=a.steps))
     sch = R.Schedule.ideal(a.steps, a.interval)
     rows = []

@@ -85,7 +85,8 @@ def _add_missing_atimes(d: pathlib.Path) -> None:
         names = {p.name for p in d.iterdir()}
         stamp = time.time_ns().to_bytes(8, "little")
         for n in names:
-            if n.endswith("-cache") and n[: -len("cache")] + "atime" not in names:
-                (d / (n[: -len("cache")] + "atime")).write_bytes(stamp)
+            atime = n.removesuffix("-cache") + "-atime"
+            if n.endswith("-cache") and atime not in names:
+                (d / atime).write_bytes(stamp)
     except OSError:  # pragma: no cover - unreadable dir: jax will warn on its own
         pass

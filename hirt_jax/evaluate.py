@@ -136,8 +136,33 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
                  max_text_len=int(cfg.max_text_len), tokenize=api.tokenize,
                  tasks=tuple(meta.get("tasks") or ()), env_config=dict(meta.get("env_config") or {}),
                  vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
-                 views=("wrist", "front") if getattr(cfg, "num_views", 1) == 2 else ("wrist",),
-                 meta={**meta, "ckpt": os.path.abspath(ckpt_path)})
+                 views=_policy_views(cfg), meta={**meta, "ckpt": os.path.abspath(ckpt_path)})
+
+
+def _policy_views(cfg) -> tuple[str, ...]:
+    return ("wrist", "front") if getattr(cfg, "num_views", 1) == 2 else ("wrist",)
+
+
+def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0) -> Agent:
+    """A preset with freshly initialised weights as an Agent (for timing: latency and
+    throughput do not depend on the weights). Actions are the raw normalised outputs."""
+    from hirt_jax import models as M
+    from hirt_jax.text import tokenize
+    cfg = M.get_config(preset, variant=variant)
+    params = M.init_params(cfg, jax.random.PRNGKey(seed))
+
+    def vlm_fn(image, tokens):
+        return M.vlm_latent(cfg, params, image, tokens).astype(jnp.float32)
+
+    def policy_fn(frames, mask, latent):
+        dxyz, logit = M.policy_action(cfg, params, frames, mask, latent)
+        return jnp.concatenate([dxyz, (logit[:, None] > 0).astype(jnp.float32)], -1)
+
+    return Agent(name=f"{variant} ({preset}, random init)", vlm_fn=vlm_fn, policy=policy_fn,
+                 context=int(cfg.context_len), max_text_len=int(cfg.max_text_len),
+                 tokenize=tokenize, tasks=(), env_config={},
+                 vlm_every_step=bool(cfg.vlm_every_step), views=_policy_views(cfg),
+                 meta={"ckpt": None, "preset": preset, "variant": variant})
 
 
 def expert_agent(tasks, env_config=None) -> Agent:

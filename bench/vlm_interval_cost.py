@@ -15,7 +15,6 @@ from __future__ import annotations
 import hirt_jax  # noqa: F401  (XLA flag before jax)
 
 import argparse
-import functools
 import json
 import time
 
@@ -94,15 +93,9 @@ def main(argv=None):
 
     context = 3
     if a.vlm == "model":
-        from hirt_jax import models as M
-        cfg = M.get_config(a.preset, variant=a.variant)
-        params = M.init_params(cfg, jax.random.PRNGKey(0))
-        vlm = functools.partial(M.vlm_latent, cfg, params)
-
-        def policy(frames, mask, z):
-            d, g = M.policy_action(cfg, params, frames, mask, z)
-            return jnp.concatenate([d, g[:, None]], -1)
-        context, L = cfg.context_len, cfg.max_text_len
+        from hirt_jax.evaluate import random_agent
+        ag = random_agent(a.preset, a.variant)      # params bound as jit arguments
+        vlm, policy, context, L = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len
     else:
         vlm, policy = synthetic(a.width, a.depth)
         L = 16

@@ -13,6 +13,7 @@ The same episodes are used for every interval and every checkpoint (paired compa
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import time
@@ -21,6 +22,7 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.tree_util import Partial
 
 from hirt_jax import rollout as R
 from hirt_jax import speed
@@ -110,8 +112,8 @@ class Agent:
 
 
 def load_agent(ckpt_path: str, which: str = "best") -> Agent:
-    """Checkpoint -> Agent with vlm_fn / policy_fn closed over params (policy de-normalises:
-    Δxyz = out * std + mean, grip = 1 if logit > 0 else 0)."""
+    """Checkpoint -> Agent whose vlm_fn / policy_fn are Partials bound to its params (policy
+    de-normalises: Δxyz = out * std + mean, grip = 1 if logit > 0 else 0)."""
     from hirt_jax import checkpoint, train_lib
     if not os.path.exists(ckpt_path):
         raise EvalError(f"no checkpoint at {ckpt_path!r}")
@@ -122,14 +124,7 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     api = train_lib.model_api(meta.get("model_api", "hirt_jax.models"))
     mean = jnp.asarray(stats["mean"], jnp.float32)
     std = jnp.asarray(stats["std"], jnp.float32)
-
-    def vlm_fn(image, tokens):
-        return api.vlm_latent(cfg, params, image, tokens).astype(jnp.float32)
-
-    def policy_fn(frames, mask, latent):
-        dxyz, logit = api.policy_action(cfg, params, frames, mask, latent)
-        grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
-        return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[:, None]], -1)
+    vlm_fn, policy_fn = _bound_model_fns(api.vlm_latent, api.policy_action, cfg, params, mean, std)
 
     name = f"{meta.get('variant', 'hirt')}"
     return Agent(name=name, vlm_fn=vlm_fn, policy=policy_fn, context=int(cfg.context_len),
@@ -137,6 +132,26 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
                  tasks=tuple(meta.get("tasks") or ()), env_config=dict(meta.get("env_config") or {}),
                  vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
                  views=_policy_views(cfg), meta={**meta, "ckpt": os.path.abspath(ckpt_path)})
+
+
+def _vlm_apply(vlm_latent, cfg, params, image, tokens):
+    return vlm_latent(cfg, params, image, tokens).astype(jnp.float32)
+
+
+def _policy_apply(policy_action, cfg, params, mean, std, frames, mask, latent):
+    dxyz, logit = policy_action(cfg, params, frames, mask, latent)
+    grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
+    return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[:, None]], -1)
+
+
+def _bound_model_fns(vlm_latent, policy_action, cfg, params, mean, std):
+    """vlm_fn(image, tokens), policy_fn(frames, mask, latent) as `jax.tree_util.Partial`s
+    with params / action statistics as their leaves, so jitted rollouts take the weights as
+    arguments instead of baking them in as constants (`rollout.as_jit_arg`). Policy outputs
+    are de-normalised: Δxyz = out * std + mean, grip = 1 if logit > 0 else 0."""
+    vlm = Partial(functools.partial(_vlm_apply, vlm_latent, cfg), params)
+    pol = Partial(functools.partial(_policy_apply, policy_action, cfg), params, mean, std)
+    return vlm, pol
 
 
 def _policy_views(cfg) -> tuple[str, ...]:
@@ -150,13 +165,8 @@ def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0) -> 
     from hirt_jax.text import tokenize
     cfg = M.get_config(preset, variant=variant)
     params = M.init_params(cfg, jax.random.PRNGKey(seed))
-
-    def vlm_fn(image, tokens):
-        return M.vlm_latent(cfg, params, image, tokens).astype(jnp.float32)
-
-    def policy_fn(frames, mask, latent):
-        dxyz, logit = M.policy_action(cfg, params, frames, mask, latent)
-        return jnp.concatenate([dxyz, (logit[:, None] > 0).astype(jnp.float32)], -1)
+    vlm_fn, policy_fn = _bound_model_fns(M.vlm_latent, M.policy_action, cfg, params,
+                                         jnp.zeros(3, jnp.float32), jnp.ones(3, jnp.float32))
 
     return Agent(name=f"{variant} ({preset}, random init)", vlm_fn=vlm_fn, policy=policy_fn,
                  context=int(cfg.context_len), max_text_len=int(cfg.max_text_len),

@@ -63,6 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.tree_util import Partial
 
 VlmFn = Callable[[jax.Array, jax.Array], jax.Array]
 PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -248,6 +249,17 @@ def expert_policy(env) -> Policy:
     return Policy(init, act)
 
 
+def as_jit_arg(fn: Callable | None) -> Partial | None:
+    """`fn` as a `jax.tree_util.Partial`, a pytree whose bound arguments (model params) are its
+    leaves, so it can be passed *as an argument* of a jitted function. Arrays a jitted
+    function merely closes over are baked into the program as constants: for the `base`
+    preset's 1.8 GB of weights XLA then compiles for minutes and holds a second copy.
+    Bind params with `Partial(apply_fn, params)`; a plain function becomes a leafless Partial."""
+    if fn is None or isinstance(fn, Partial):
+        return fn
+    return Partial(fn)
+
+
 def null_vlm(image, tokens):
     """A VLM stand-in for policies that need no latent (experts): zeros [B, 1]."""
     return jnp.zeros((image.shape[0], 1), jnp.float32)
@@ -380,9 +392,15 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
     if not isinstance(policy, Policy):
         policy = from_policy_fn(policy)
 
-    def run(keys, tokens, xs, zero_action):
+    # The models travel as traced arguments (Partials whose leaves are their params), never
+    # as constants closed over by the jitted program (see `as_jit_arg`).
+    fns = (as_jit_arg(vlm_fn), None if isinstance(policy, Policy) else as_jit_arg(policy))
+
+    def run(keys, tokens, xs, zero_action, fns):
+        vlm_p, pol_p = fns
+        pol = policy if pol_p is None else from_policy_fn(pol_p)
         state0 = jax.vmap(env.reset)(keys)
-        return rollout_from_state(env, vlm_fn, policy, state0, tokens, schedule, context,
+        return rollout_from_state(env, vlm_p, pol, state0, tokens, schedule, context,
                                   record_actions, record_frames, tuple(views), xs=xs,
                                   zero_action=zero_action)
 
@@ -390,22 +408,25 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
     if shard and len(devices) > 1:
         mesh = Mesh(np.array(devices), ("batch",))
         in_s, repl = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
-        jitted = jax.jit(run, in_shardings=(in_s, in_s, repl, repl))
+        jitted = jax.jit(run, in_shardings=(in_s, in_s, repl, repl, repl))
     else:
         jitted = jax.jit(run)
 
-    def call(keys, tokens, sch: Schedule | None = None, zero_action=False):
+    def args(keys, tokens, sch, zero_action):
         sch = schedule if sch is None else sch
         if not compatible(sch, schedule):
             raise ValueError(f"schedule (length {sch.length}, n_slots {sch.n_slots}) does not "
                              f"fit this rollout (length {schedule.length}, n_slots "
                              f"{schedule.n_slots}); build another with make_rollout")
-        return jitted(keys, tokens, sch.xs(), jnp.asarray(zero_action, bool))
+        return keys, tokens, sch.xs(), jnp.asarray(zero_action, bool), fns
+
+    def call(keys, tokens, sch: Schedule | None = None, zero_action=False):
+        return jitted(*args(keys, tokens, sch, zero_action))
 
     call.schedule = schedule
     call.jitted = jitted
     call.lower = lambda keys, tokens, sch=None, zero_action=False: jitted.lower(  # noqa: E731
-        keys, tokens, (schedule if sch is None else sch).xs(), jnp.asarray(zero_action, bool))
+        *args(keys, tokens, sch, zero_action))
     if shard and len(devices) > 1:
         call.n_devices = len(devices)
     return call

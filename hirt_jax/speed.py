@@ -87,20 +87,22 @@ def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     wrist = frames[:, -1]
     mask = jnp.ones((1, context), bool)
     tokens = jnp.ones((1, token_len), jnp.int32)
-    vlm = jax.jit(vlm_fn)
-    pol = jax.jit(policy_fn)
-    latent = vlm(image, tokens)
+    from hirt_jax.rollout import as_jit_arg
+    vlm_p, pol_p = as_jit_arg(vlm_fn), as_jit_arg(policy_fn)   # params as arguments, not constants
+    apply = jax.jit(lambda f, *a: f(*a))
+    latent = apply(vlm_p, image, tokens)
 
     @jax.jit
-    def agent_step(frames, mask, image, wrist, tokens):
-        z = vlm_fn(image, tokens)
+    def agent_step(vlm_p, pol_p, frames, mask, image, wrist, tokens):
+        z = vlm_p(image, tokens)
         frames = jnp.concatenate([frames[:, 1:], wrist[:, None]], 1)
         mask = jnp.concatenate([mask[:, 1:], jnp.ones_like(mask[:, :1])], 1)
-        return policy_fn(frames, mask, z), frames, mask
+        return pol_p(frames, mask, z), frames, mask
 
     out = {"n": n}
-    for name, fn, args in (("vlm", vlm, (image, tokens)), ("policy", pol, (frames, mask, latent)),
-                           ("step", agent_step, (frames, mask, image, wrist, tokens))):
+    for name, fn, args in (("vlm", apply, (vlm_p, image, tokens)),
+                           ("policy", apply, (pol_p, frames, mask, latent)),
+                           ("step", agent_step, (vlm_p, pol_p, frames, mask, image, wrist, tokens))):
         r = time_calls(fn, *args, n=n)
         out[f"{name}_ms"] = r["median_ms"]
         out[f"{name}_p10_ms"] = r["p10_ms"]

@@ -256,3 +256,31 @@ def test_intervals_and_zero_action_share_one_compiled_program():
     assert run.jitted._cache_size() == 1
     with pytest.raises(ValueError, match="does not fit"):
         run(keys, toks, Schedule.ideal(12, 1))
+
+
+def _linear_vlm(w, image, tokens):
+    return image[:, 0, 0].astype(jnp.float32) @ w                # [B,3] @ [3,D]
+
+
+def test_bound_params_are_jit_arguments_not_constants():
+    # Weights bound in a Partial travel as traced arguments: the program holds no copy of
+    # them (a closed-over array would appear as a dense constant of that size) and new
+    # weights of the same shape reuse the compiled program.
+    from jax.tree_util import Partial
+    env = FakeEnv(episode_length=4)
+    keys, toks = _keys([1, 2, 3, 4]), _tokens(4)
+    w1 = jax.random.normal(jax.random.PRNGKey(0), (3, 4096))
+    run = make_rollout(env, Partial(_linear_vlm, w1), lambda f, m, z: z[:, :4] * 0.0,
+                       Schedule.ideal(4, 1), T_CTX, shard=False)
+    n_hlo = len(run.lower(keys, toks).as_text())
+    run(keys, toks)
+    vlm2 = Partial(_linear_vlm, w1 * 2.0)
+    run2 = make_rollout(env, vlm2, lambda f, m, z: z[:, :4], Schedule.ideal(4, 1), T_CTX,
+                        shard=False)
+    closed = make_rollout(env, lambda im, tk: _linear_vlm(w1 * 2.0, im, tk),
+                          lambda f, m, z: z[:, :4], Schedule.ideal(4, 1), T_CTX, shard=False)
+    n_closed = len(closed.lower(keys, toks).as_text())
+    assert n_closed > n_hlo + 3 * 4096 * 4, (n_closed, n_hlo)    # 12,288 floats baked in vs none
+    np.testing.assert_array_equal(np.asarray(run2(keys, toks).steps),
+                                  np.asarray(closed(keys, toks).steps))
+    assert run.jitted._cache_size() == 1

@@ -206,6 +206,26 @@ def _instructions(env, keys, seeds) -> list[str]:
     return out
 
 
+def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
+    """AOT-compiles every planned rollout program for the chunk shape of `keys` [B, 2],
+    `workers` at a time (threads: lowering traces in Python, XLA compiles outside the GIL).
+    Returns the wall seconds."""
+    from concurrent.futures import ThreadPoolExecutor
+    jobs = [(run, jnp.asarray(tokens_all[np.minimum(np.arange(len(keys)), len(tokens_all) - 1)]))
+            for tokens_all, _, runs in plans.values() for run in runs.values()]
+    n = max(1, min(len(jobs), workers or os.cpu_count() or 1))
+    t0 = time.perf_counter()
+    if n == 1:
+        for run, tok in jobs:
+            run.precompile(keys, tok)
+    else:
+        with ThreadPoolExecutor(n) as ex:
+            list(ex.map(lambda j: j[0].precompile(keys, j[1]), jobs))
+    dt = time.perf_counter() - t0
+    log(f"[eval] compiled {len(jobs)} rollout program(s) in {dt:.1f}s ({n} at a time)")
+    return dt
+
+
 def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: int, fps: int = 10):
     import imageio.v2 as imageio
     frames = front[: steps + 1]
@@ -235,7 +255,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
              timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
              env_factory: Callable | None = None, which: str = "best",
              log: Callable = print, baseline: str | None = None,
-             with_baseline: bool = False) -> list[dict]:
+             with_baseline: bool = False, compile_workers: int | None = None,
+             agent: "Agent | None" = None) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
 
@@ -251,7 +272,12 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     (dicts, JSON-ready).
 
     Compilation: one rollout program per (task, schedule length, ring size); the intervals
-    (and the baseline) of a task share it, their schedules being traced arguments.
+    (and the baseline) of a task share it, their schedules being traced arguments. All
+    programs are compiled before the first episode runs, `compile_workers` at a time
+    (default: one per task up to the CPU count; XLA compiles outside the GIL), so a sweep
+    over many tasks pays about one compile of wall time instead of one per task.
+    agent: evaluate this Agent (e.g. `random_agent("base")` for timing) instead of a
+    checkpoint; `tasks` must then be given.
     """
     intervals = check_intervals(intervals)
     if split not in SPLITS:
@@ -269,6 +295,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "the do-nothing baseline")
         agent = zero_agent(tasks, env_cfg)
         intervals = (1,)
+    elif agent is not None:
+        pass
     elif expert or ckpt_path is None:
         tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "--expert")
         agent = expert_agent(tasks, env_cfg)
@@ -314,45 +342,58 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         vid_dir = os.path.join(out_dir, "videos")
         os.makedirs(vid_dir, exist_ok=True)
 
-    records = []
+    n_dev = len(jax.local_devices())
+    bsz = -(-min(batch_size, episodes) // n_dev) * n_dev
+    nv_first = min(videos, bsz) if vid_dir else 0
+    keys_all = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2 ** 32), jnp.uint32))
+
+    def schedule(env, k, zero):
+        n_steps = int(env.episode_length)
+        if zero or latency_mode == "none":
+            return R.Schedule.ideal(n_steps, k, 0 if zero else latency)
+        return R.Schedule.latency_aware(n_steps, k, sp["vlm_ms"] / 1e3, sp["policy_ms"] / 1e3,
+                                        ctrl_dt=ctrl_dt, mode=latency_mode, time_scale=time_scale)
+
+    # Plan every task's settings and rollout programs first: one program per (record_frames,
+    # schedule length, ring size), shared by the intervals and the baseline of a task.
+    plans = {}
     for task in tasks:
         env = envs[task]
-        n_steps = int(env.episode_length)
-        keys_all = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2 ** 32), jnp.uint32))
         texts = _instructions(env, keys_all, seeds)
         tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
         policy = R.expert_policy(env) if agent.policy is None else agent.policy
         settings = [(k, False) for k in intervals]
         if with_baseline and baseline is None and agent.policy is not None:
             settings.append((1, True))
-        runs: dict = {}   # (record_frames, length, n_slots) -> rollout (compiled on first use)
-        for k, zero in settings:
-            if zero or latency_mode == "none":
-                sch = R.Schedule.ideal(n_steps, k, 0 if zero else latency)
-            else:
-                sch = R.Schedule.latency_aware(n_steps, k, sp["vlm_ms"] / 1e3, sp["policy_ms"] / 1e3,
-                                               ctrl_dt=ctrl_dt, mode=latency_mode,
-                                               time_scale=time_scale)
+        settings = [(k, zero, schedule(env, k, zero)) for k, zero in settings]
+        runs: dict = {}
+        # GIFs come from the first chunk's program; the plain one serves the other chunks.
+        frame_counts = ([nv_first] if nv_first else []) + ([0] if not nv_first or episodes > bsz else [])
+        for _, _, sch in settings:
+            for nframes in frame_counts:
+                ck = (nframes, sch.length, sch.n_slots)
+                if ck not in runs:
+                    runs[ck] = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
+                                              record_frames=nframes, views=agent.views)
+        plans[task] = (tokens_all, settings, runs)
+    compile_s = _precompile(plans, keys_all[np.minimum(np.arange(bsz), episodes - 1)],
+                            compile_workers, log)
+
+    records = []
+    for task in tasks:
+        env = envs[task]
+        n_steps = int(env.episode_length)
+        tokens_all, settings, runs = plans[task]
+        for k, zero, sch in settings:
             name_k = "do-nothing" if zero else agent.name
             sp_k = {**sp, "vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0} if zero else sp
             mode_k = "none" if zero else latency_mode
             succ, steps = [], []
             n_vlm = n_pol = 0
-            n_dev = len(jax.local_devices())
-            bsz = -(-min(batch_size, episodes) // n_dev) * n_dev
-            nv_first = min(videos, bsz) if vid_dir else 0
-
-            def get_run(nframes):
-                ck = (nframes, sch.length, sch.n_slots)
-                if ck not in runs:
-                    runs[ck] = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
-                                              record_frames=nframes, views=agent.views)
-                return runs[ck]
-
-            run_v = get_run(nv_first) if nv_first else None
-            run = get_run(0)
+            run_v = runs[(nv_first, sch.length, sch.n_slots)] if nv_first else None
+            run = runs.get((0, sch.length, sch.n_slots))
             t0 = time.perf_counter()
-            compile_s = 0.0
+            first_s = 0.0
             for c0 in range(0, episodes, bsz):
                 idx = np.minimum(np.arange(c0, c0 + bsz), episodes - 1)  # pad the last chunk
                 n_real = min(bsz, episodes - c0)
@@ -361,7 +402,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                 res = jax.device_get(fn(keys_all[idx], jnp.asarray(tokens_all[idx]), sch,
                                         zero_action=zero))
                 if c0 == 0:
-                    compile_s = time.perf_counter() - tc  # first chunk includes any compilation
+                    first_s = time.perf_counter() - tc  # first chunk (compiled beforehand)
                 succ.append(np.asarray(res.success)[:n_real])
                 steps.append(np.asarray(res.steps)[:n_real])
                 n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
@@ -388,7 +429,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                    "hz_in_turn": speed.effective_hz(sp_k["policy_ms"], sp_k["vlm_ms"], k, "in-turn"),
                    "hz_parallel": speed.effective_hz(sp_k["policy_ms"], sp_k["vlm_ms"], k, "parallel"),
                    "device_kind": sp["device_kind"], "cpu": sp["cpu"], "seed": int(seed),
-                   "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s_incl_compile": compile_s,
+                   "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
+                   "compile_s_all_tasks": compile_s,
                    "env_steps_per_s": episodes * n_steps / wall}
             records.append(rec)
             log(f"[eval] {name_k} {task} {split} k={k} d={sch.vlm_delay} "

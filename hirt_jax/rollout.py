@@ -420,11 +420,29 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
                              f"{schedule.n_slots}); build another with make_rollout")
         return keys, tokens, sch.xs(), jnp.asarray(zero_action, bool), fns
 
+    compiled: dict = {}    # argument shapes -> AOT executable (`precompile`)
+    sharded = shard and len(devices) > 1
+
+    def shapes(a):
+        return tuple((x.shape, str(x.dtype)) for x in a[:2])
+
     def call(keys, tokens, sch: Schedule | None = None, zero_action=False):
-        return jitted(*args(keys, tokens, sch, zero_action))
+        a = args(keys, tokens, sch, zero_action)
+        exe = compiled.get(shapes(a))
+        return exe(*a) if exe is not None else jitted(*a)
+
+    def precompile(keys, tokens) -> None:
+        """Compiles ahead of time for the shapes of (keys, tokens); later calls with those
+        shapes run the executable. Thread-safe, so several rollouts can compile at once.
+        (Sharded over several devices the jitted function compiles on first call instead.)"""
+        if sharded:
+            return
+        a = args(keys, tokens, None, False)
+        compiled[shapes(a)] = jitted.lower(*a).compile()
 
     call.schedule = schedule
     call.jitted = jitted
+    call.precompile = precompile
     call.lower = lambda keys, tokens, sch=None, zero_action=False: jitted.lower(  # noqa: E731
         *args(keys, tokens, sch, zero_action))
     if shard and len(devices) > 1:

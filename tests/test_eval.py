@@ -6,6 +6,7 @@ import os
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -129,3 +130,31 @@ def test_zero_baseline_same_path(tiny_ckpt, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(E, "_default_env_factory", lambda env_config: fake_factory)
     assert cli.main(["--ckpt", tiny_ckpt, "--episodes", "2", "--zero", "--speed-calls", "3"]) == 0
     assert "do-nothing" in capsys.readouterr().out
+
+
+def test_concurrent_precompile_gives_the_same_records(tiny_ckpt):
+    # Two tasks' rollouts compiled in two threads, then run: the same results as compiling
+    # one at a time; every chunk runs the ahead-of-time executable (no jit-cache compile).
+    kw = dict(tasks=["fake", "fake2"], intervals=(1, 2), episodes=6, batch_size=4,
+              env_factory=fake_factory, speed_calls=3, log=lambda *a: None, with_baseline=True)
+    keep = ("task", "variant", "interval", "successes", "mean_steps_all", "vlm_calls_per_episode")
+    one = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, compile_workers=1, **kw)]
+    two = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, compile_workers=2, **kw)]
+    assert one == two
+    assert [(r["task"], r["variant"], r["interval"]) for r in one] == [
+        ("fake", "hirt", 1), ("fake", "hirt", 2), ("fake", "do-nothing", 1),
+        ("fake2", "hirt", 1), ("fake2", "hirt", 2), ("fake2", "do-nothing", 1)]
+
+
+def test_precompiled_rollout_skips_the_jit_cache():
+    from hirt_jax import rollout as R
+    env = FakeEnv(episode_length=5)
+    run = R.make_rollout(env, R.null_vlm, lambda f, m, z: jnp.zeros((f.shape[0], 4)),
+                         R.Schedule.ideal(5, 1), 1, shard=False)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    toks = jnp.ones((3, 4), jnp.int32)
+    run.precompile(keys, toks)
+    run(keys, toks, R.Schedule.ideal(5, 2))
+    assert run.jitted._cache_size() == 0          # served by the AOT executable
+    run(jax.random.split(jax.random.PRNGKey(0), 2), toks[:2])   # other shapes: jit path
+    assert run.jitted._cache_size() == 1

@@ -1,0 +1,80 @@
+"""Wall time of a whole evaluation sweep (issue: "a full default sweep, all tasks x 5 intervals
+x 50 episodes, in under 5 minutes on one H100"), through `hirt_jax.evaluate.evaluate`, the
+code path of eval.py: every task's rollout compiled first (concurrently), then every
+(task, interval) setting run in chunks of --batch-size envs.
+
+    python bench/eval_sweep.py --preset base --episodes 50 --intervals 1 2 4 6 8
+    python bench/eval_sweep.py --ckpt RUN_DIR          # a trained checkpoint instead
+
+Random weights of a preset by default (speed does not depend on the values; success rates of
+random weights are meaningless and not printed). Prints phase times, a table per task and
+one JSON line.
+"""
+from __future__ import annotations
+
+import hirt_jax  # noqa: F401  (XLA flag before jax)
+
+import argparse
+import json
+import time
+
+from hirt_jax import speed
+
+
+def main(argv=None):
+    from envs_mjx.tasks import FAMILIES
+    p = argparse.ArgumentParser()
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--variant", default="hirt")
+    p.add_argument("--ckpt", default=None)
+    p.add_argument("--tasks", nargs="+", default=sorted(FAMILIES), help="default: every family")
+    p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--split", default="seen")
+    p.add_argument("--compile-workers", type=int, default=None)
+    p.add_argument("--speed-calls", type=int, default=speed.MIN_CALLS)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+
+    from hirt_jax import evaluate as E
+    t0 = time.perf_counter()
+    agent = None if a.ckpt else E.random_agent(a.preset, a.variant)
+    t_init = time.perf_counter() - t0
+    logs = []
+
+    def log(msg):
+        logs.append(msg)
+        print(f"  {time.perf_counter() - t0:7.1f}s {msg}", flush=True)
+
+    recs = E.evaluate(a.ckpt, tasks=a.tasks, intervals=a.intervals, episodes=a.episodes,
+                      batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
+                      compile_workers=a.compile_workers, agent=agent, log=log)
+    total = time.perf_counter() - t0
+    compile_s = recs[0]["compile_s_all_tasks"] if recs else 0.0
+    run_s = sum(r["wall_s"] for r in recs)
+    env_steps = sum(r["episodes"] * r["episode_length"] for r in recs)
+    hw = speed.hardware_info()
+    print(f"eval sweep: {a.ckpt or a.preset + '/' + a.variant + ' (random init)'}, "
+          f"{len(a.tasks)} tasks x {len(a.intervals)} intervals x {a.episodes} episodes, "
+          f"batch {a.batch_size}, {hw['n_devices']} x {hw['device_kind']} / {hw['cpu']}")
+    print(f"{'task':14s} {'k':>3s} {'wall s':>8s} {'env steps/s':>12s}")
+    for r in recs:
+        print(f"{r['task']:14s} {r['interval']:3d} {r['wall_s']:8.2f} {r['env_steps_per_s']:12.0f}")
+    print(f"total {total:.1f} s = init {t_init:.1f} + compile {compile_s:.1f} (all tasks, concurrent) "
+          f"+ episodes {run_s:.1f} + speed probe / setup {total - t_init - compile_s - run_s:.1f}; "
+          f"{env_steps} env steps, {env_steps / run_s:.0f} env steps/s while running")
+    out = {"bench": "eval_sweep", "preset": a.preset, "variant": a.variant, "ckpt": a.ckpt,
+           "tasks": a.tasks, "intervals": a.intervals, "episodes": a.episodes,
+           "batch_size": a.batch_size, "total_s": total, "init_s": t_init, "compile_s": compile_s,
+           "episodes_s": run_s, "env_steps": env_steps,
+           "rows": [{k: r[k] for k in ("task", "interval", "wall_s", "env_steps_per_s",
+                                       "vlm_ms", "policy_ms")} for r in recs], **hw}
+    print(json.dumps(out), flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

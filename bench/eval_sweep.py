@@ -70,6 +70,15 @@ def main(argv=None):
            "episodes_s": run_s, "env_steps": env_steps,
            "rows": [{k: r[k] for k in ("task", "interval", "wall_s", "env_steps_per_s",
                                        "vlm_ms", "policy_ms")} for r in recs], **hw}
+    if recs:
+        r0 = recs[0]
+        out["speed"] = {"vlm_ms": r0["vlm_ms"], "policy_ms": r0["policy_ms"], "step_ms": r0["step_ms"],
+                        "hz": speed.hz_table(r0["policy_ms"], r0["vlm_ms"], a.intervals)}
+        print(f"speed protocol (batch 1, median of {a.speed_calls}): VLM {r0['vlm_ms']:.2f} ms, "
+              f"policy {r0['policy_ms']:.2f} ms, agent step {r0['step_ms']:.2f} ms")
+        print(f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}")
+        for h in out["speed"]["hz"]:
+            print(f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}")
     print(json.dumps(out), flush=True)
     if a.json:
         with open(a.json, "w") as f:

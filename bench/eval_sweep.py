@@ -27,7 +27,8 @@ def main(argv=None):
     p.add_argument("--preset", default="tiny")
     p.add_argument("--variant", default="hirt")
     p.add_argument("--ckpt", default=None)
-    p.add_argument("--tasks", nargs="+", default=sorted(FAMILIES), help="default: every family")
+    p.add_argument("--tasks", nargs="+", default=None,
+                   help="default: every family (random weights) or the checkpoint's tasks")
     p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--batch-size", type=int, default=64)
@@ -40,6 +41,7 @@ def main(argv=None):
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
     agent = None if a.ckpt else E.random_agent(a.preset, a.variant)
+    tasks = a.tasks or (None if a.ckpt else sorted(FAMILIES))
     t_init = time.perf_counter() - t0
     logs = []
 
@@ -47,16 +49,19 @@ def main(argv=None):
         logs.append(msg)
         print(f"  {time.perf_counter() - t0:7.1f}s {msg}", flush=True)
 
-    recs = E.evaluate(a.ckpt, tasks=a.tasks, intervals=a.intervals, episodes=a.episodes,
+    recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
                       compile_workers=a.compile_workers, agent=agent, log=log)
+    if not recs:
+        raise SystemExit("eval sweep: no records")
     total = time.perf_counter() - t0
-    compile_s = recs[0]["compile_s_all_tasks"] if recs else 0.0
+    tasks = sorted({r["task"] for r in recs}, key=[r["task"] for r in recs].index)
+    compile_s = recs[0]["compile_s_all_tasks"]
     run_s = sum(r["wall_s"] for r in recs)
     env_steps = sum(r["episodes"] * r["episode_length"] for r in recs)
     hw = speed.hardware_info()
     print(f"eval sweep: {a.ckpt or a.preset + '/' + a.variant + ' (random init)'}, "
-          f"{len(a.tasks)} tasks x {len(a.intervals)} intervals x {a.episodes} episodes, "
+          f"{len(tasks)} tasks x {len(a.intervals)} intervals x {a.episodes} episodes, "
           f"batch {a.batch_size}, {hw['n_devices']} x {hw['device_kind']} / {hw['cpu']}")
     print(f"{'task':14s} {'k':>3s} {'wall s':>8s} {'env steps/s':>12s}")
     for r in recs:
@@ -64,21 +69,20 @@ def main(argv=None):
     print(f"total {total:.1f} s = init {t_init:.1f} + compile {compile_s:.1f} (all tasks, concurrent) "
           f"+ episodes {run_s:.1f} + speed probe / setup {total - t_init - compile_s - run_s:.1f}; "
           f"{env_steps} env steps, {env_steps / run_s:.0f} env steps/s while running")
-    out = {"bench": "eval_sweep", "preset": a.preset, "variant": a.variant, "ckpt": a.ckpt,
-           "tasks": a.tasks, "intervals": a.intervals, "episodes": a.episodes,
-           "batch_size": a.batch_size, "total_s": total, "init_s": t_init, "compile_s": compile_s,
+    out = {"bench": "eval_sweep", "preset": None if a.ckpt else a.preset,
+           "variant": None if a.ckpt else a.variant, "ckpt": a.ckpt, "tasks": tasks,
+           "intervals": a.intervals, "episodes": a.episodes, "batch_size": a.batch_size, "total_s": total, "init_s": t_init, "compile_s": compile_s,
            "episodes_s": run_s, "env_steps": env_steps,
            "rows": [{k: r[k] for k in ("task", "interval", "wall_s", "env_steps_per_s",
                                        "vlm_ms", "policy_ms")} for r in recs], **hw}
-    if recs:
-        r0 = recs[0]
-        out["speed"] = {"vlm_ms": r0["vlm_ms"], "policy_ms": r0["policy_ms"], "step_ms": r0["step_ms"],
-                        "hz": speed.hz_table(r0["policy_ms"], r0["vlm_ms"], a.intervals)}
-        print(f"speed protocol (batch 1, median of {a.speed_calls}): VLM {r0['vlm_ms']:.2f} ms, "
-              f"policy {r0['policy_ms']:.2f} ms, agent step {r0['step_ms']:.2f} ms")
-        print(f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}")
-        for h in out["speed"]["hz"]:
-            print(f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}")
+    r0 = recs[0]
+    out["speed"] = {"vlm_ms": r0["vlm_ms"], "policy_ms": r0["policy_ms"], "step_ms": r0["step_ms"],
+                    "hz": speed.hz_table(r0["policy_ms"], r0["vlm_ms"], a.intervals)}
+    print(f"speed protocol (batch 1, median of {a.speed_calls}): VLM {r0['vlm_ms']:.2f} ms, "
+          f"policy {r0['policy_ms']:.2f} ms, agent step {r0['step_ms']:.2f} ms")
+    print(f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}")
+    for h in out["speed"]["hz"]:
+        print(f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}")
     print(json.dumps(out), flush=True)
     if a.json:
         with open(a.json, "w") as f:

@@ -12,7 +12,11 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, mujoco; print(jax.__version__, mujoco.__version__, jax.devices())" 2>&1 | grep -v warp
 T=${T:-100}
-run() { echo "### $* ($(date +%T))" | tee -a "$OUT/suite.log"; timeout "${T:-100}" python3 "$@" 2>&1 | grep -v -E "warp|^$" | tee -a "$OUT/suite.log" | tail -8; }
+run() {
+  echo "### $* ($(date +%T), cap ${T:-100} s)" | tee -a "$OUT/suite.log"
+  timeout "${T:-100}" python3 "$@" 2>&1 | grep -v -E "warp|^$" | tee -a "$OUT/suite.log" | tail -8
+  echo "### rc=${PIPESTATUS[0]} (124: hit the cap)" | tee -a "$OUT/suite.log"
+}
 part_parity() {
 run bench/render_parity.py --save "$OUT/render_gpu.npz" --n 16 --size 64
 }
@@ -49,7 +53,7 @@ part_models() {
 run bench/train_throughput.py --preset base --batch-size 256 --steps 20
 run bench/vlm_interval_cost.py --vlm model --preset base --batch 256
 }
-ALL="parity render env env4096 env16k latency speed sweep record models"
+ALL="parity render env env16k speed sweep record models"   # env4096 / latency: subsets of env / speed
 for p in ${*:-all}; do
   if [[ $p == all ]]; then for q in $ALL; do "part_$q"; done
   elif declare -F "part_$p" >/dev/null; then "part_$p"

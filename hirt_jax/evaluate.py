@@ -206,6 +206,9 @@ def _instructions(env, keys, seeds) -> list[str]:
     return out
 
 
+MAX_COMPILE_WORKERS = 8   # default bound on concurrent compiles (host memory of big presets)
+
+
 def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     """AOT-compiles every planned rollout program for the chunk shape of `keys` [B, 2],
     `workers` at a time (threads: lowering traces in Python, XLA compiles outside the GIL).
@@ -213,7 +216,7 @@ def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     from concurrent.futures import ThreadPoolExecutor
     jobs = [(run, jnp.asarray(tokens_all[np.minimum(np.arange(len(keys)), len(tokens_all) - 1)]))
             for tokens_all, _, runs in plans.values() for run in runs.values()]
-    n = max(1, min(len(jobs), workers or os.cpu_count() or 1))
+    n = max(1, min(len(jobs), workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
     t0 = time.perf_counter()
     if n == 1:
         for run, tok in jobs:
@@ -274,8 +277,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     Compilation: one rollout program per (task, schedule length, ring size); the intervals
     (and the baseline) of a task share it, their schedules being traced arguments. All
     programs are compiled before the first episode runs, `compile_workers` at a time
-    (default: one per task up to the CPU count; XLA compiles outside the GIL), so a sweep
-    over many tasks pays about one compile of wall time instead of one per task.
+    (default: one per program, at most min(CPU count, 8); XLA compiles outside the GIL), so
+    a sweep over many tasks pays about one compile of wall time instead of one per task.
     agent: evaluate this Agent (e.g. `random_agent("base")` for timing) instead of a
     checkpoint; `tasks` must then be given.
     """
@@ -289,6 +292,10 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if time_scale <= 0:
         raise EvalError(f"time scale must be > 0, got {time_scale}")
     seeds = episode_seeds(episodes, seed)
+    if agent is not None and (ckpt_path is not None or expert or baseline is not None):
+        raise EvalError("give either agent= or a checkpoint / expert / baseline, not both")
+    if agent is not None and not tasks:
+        raise EvalError("agent= needs tasks")
     if baseline not in (None, "zero"):
         raise EvalError(f"unknown baseline {baseline!r}; choose zero")
     if baseline == "zero":

@@ -389,11 +389,9 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
     """
     if context < 1:
         raise ValueError(f"context (frames) must be >= 1, got {context}")
-    if not isinstance(policy, Policy):
-        policy = from_policy_fn(policy)
-
-    # The models travel as traced arguments (Partials whose leaves are their params), never
-    # as constants closed over by the jitted program (see `as_jit_arg`).
+    # Learned models travel as traced arguments (Partials whose leaves are their params),
+    # never as constants closed over by the jitted program (see `as_jit_arg`). A `Policy`
+    # (the scripted experts: no weights) is closed over.
     fns = (as_jit_arg(vlm_fn), None if isinstance(policy, Policy) else as_jit_arg(policy))
 
     def run(keys, tokens, xs, zero_action, fns):
@@ -409,6 +407,7 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
         mesh = Mesh(np.array(devices), ("batch",))
         in_s, repl = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
         jitted = jax.jit(run, in_shardings=(in_s, in_s, repl, repl, repl))
+        fns = jax.device_put(fns, repl)   # weights replicated once, not re-sent every call
     else:
         jitted = jax.jit(run)
 
@@ -421,7 +420,6 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
         return keys, tokens, sch.xs(), jnp.asarray(zero_action, bool), fns
 
     compiled: dict = {}    # argument shapes -> AOT executable (`precompile`)
-    sharded = shard and len(devices) > 1
 
     def shapes(a):
         return tuple((x.shape, str(x.dtype)) for x in a[:2])
@@ -433,10 +431,7 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
 
     def precompile(keys, tokens) -> None:
         """Compiles ahead of time for the shapes of (keys, tokens); later calls with those
-        shapes run the executable. Thread-safe, so several rollouts can compile at once.
-        (Sharded over several devices the jitted function compiles on first call instead.)"""
-        if sharded:
-            return
+        shapes run the executable. Thread-safe, so several rollouts can compile at once."""
         a = args(keys, tokens, None, False)
         compiled[shapes(a)] = jitted.lower(*a).compile()
 

@@ -88,7 +88,10 @@ def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     mask = jnp.ones((1, context), bool)
     tokens = jnp.ones((1, token_len), jnp.int32)
     from hirt_jax.rollout import as_jit_arg
-    vlm_p, pol_p = as_jit_arg(vlm_fn), as_jit_arg(policy_fn)   # params as arguments, not constants
+    # Params as arguments, not constants (as in the rollout): each timed call includes the
+    # host-side flattening of the parameter pytree (microseconds; inside the rollout's scan
+    # it is paid once per episode).
+    vlm_p, pol_p = as_jit_arg(vlm_fn), as_jit_arg(policy_fn)
     apply = jax.jit(lambda f, *a: f(*a))
     latent = apply(vlm_p, image, tokens)
 

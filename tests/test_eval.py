@@ -132,18 +132,35 @@ def test_zero_baseline_same_path(tiny_ckpt, tmp_path, monkeypatch, capsys):
     assert "do-nothing" in capsys.readouterr().out
 
 
-def test_concurrent_precompile_gives_the_same_records(tiny_ckpt):
+def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):
     # Two tasks' rollouts compiled in two threads, then run: the same results as compiling
-    # one at a time; every chunk runs the ahead-of-time executable (no jit-cache compile).
+    # one at a time and as plain jit (precompile disabled); with precompile every chunk runs
+    # the ahead-of-time executable, so no rollout's jit cache ever compiles.
+    from hirt_jax import rollout as R
     kw = dict(tasks=["fake", "fake2"], intervals=(1, 2), episodes=6, batch_size=4,
               env_factory=fake_factory, speed_calls=3, log=lambda *a: None, with_baseline=True)
     keep = ("task", "variant", "interval", "successes", "mean_steps_all", "vlm_calls_per_episode")
+    built = []
+    make = R.make_rollout
+
+    def spy(*a, **k):
+        built.append(make(*a, **k))
+        return built[-1]
+    monkeypatch.setattr(R, "make_rollout", spy)
     one = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, compile_workers=1, **kw)]
     two = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, compile_workers=2, **kw)]
-    assert one == two
+    assert len(built) == 4 and all(r.jitted._cache_size() == 0 for r in built)
+    monkeypatch.setattr(R, "make_rollout", lambda *a, **k: _no_precompile(make(*a, **k)))
+    plain = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, **kw)]
+    assert one == two == plain
     assert [(r["task"], r["variant"], r["interval"]) for r in one] == [
         ("fake", "hirt", 1), ("fake", "hirt", 2), ("fake", "do-nothing", 1),
         ("fake2", "hirt", 1), ("fake2", "hirt", 2), ("fake2", "do-nothing", 1)]
+
+
+def _no_precompile(run):
+    run.precompile = lambda keys, tokens: None
+    return run
 
 
 def test_precompiled_rollout_skips_the_jit_cache():

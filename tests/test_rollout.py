@@ -259,28 +259,34 @@ def test_intervals_and_zero_action_share_one_compiled_program():
 
 
 def _linear_vlm(w, image, tokens):
-    return image[:, 0, 0].astype(jnp.float32) @ w                # [B,3] @ [3,D]
+    return image[:, 0, 0].astype(jnp.float32) @ w                # [B,3] @ [3,D] -> [B,D]
+
+
+def _linear_policy(w, frames, mask, latent):
+    return 0.01 * jnp.tanh(latent @ w)                           # [B,D] @ [D,4] -> [B,4]
 
 
 def test_bound_params_are_jit_arguments_not_constants():
-    # Weights bound in a Partial travel as traced arguments: the program holds no copy of
-    # them (a closed-over array would appear as a dense constant of that size) and new
-    # weights of the same shape reuse the compiled program.
+    # Weights bound in Partials (VLM and policy) travel as traced arguments: the program
+    # holds no copy of them, whereas closed-over weights appear as dense constants.
     from jax.tree_util import Partial
     env = FakeEnv(episode_length=4)
     keys, toks = _keys([1, 2, 3, 4]), _tokens(4)
-    w1 = jax.random.normal(jax.random.PRNGKey(0), (3, 4096))
-    run = make_rollout(env, Partial(_linear_vlm, w1), lambda f, m, z: z[:, :4] * 0.0,
-                       Schedule.ideal(4, 1), T_CTX, shard=False)
-    n_hlo = len(run.lower(keys, toks).as_text())
-    run(keys, toks)
-    vlm2 = Partial(_linear_vlm, w1 * 2.0)
-    run2 = make_rollout(env, vlm2, lambda f, m, z: z[:, :4], Schedule.ideal(4, 1), T_CTX,
-                        shard=False)
-    closed = make_rollout(env, lambda im, tk: _linear_vlm(w1 * 2.0, im, tk),
-                          lambda f, m, z: z[:, :4], Schedule.ideal(4, 1), T_CTX, shard=False)
-    n_closed = len(closed.lower(keys, toks).as_text())
-    assert n_closed > n_hlo + 3 * 4096 * 4, (n_closed, n_hlo)    # 12,288 floats baked in vs none
-    np.testing.assert_array_equal(np.asarray(run2(keys, toks).steps),
-                                  np.asarray(closed(keys, toks).steps))
-    assert run.jitted._cache_size() == 1
+    wv = jax.random.normal(jax.random.PRNGKey(0), (3, 2048))
+    wp = jax.random.normal(jax.random.PRNGKey(1), (2048, 4))
+    sch = Schedule.ideal(4, 1)
+
+    def hlo_chars(vlm, pol):
+        return len(make_rollout(env, vlm, pol, sch, T_CTX, shard=False).lower(keys, toks).as_text())
+
+    bound = hlo_chars(Partial(_linear_vlm, wv), Partial(_linear_policy, wp))
+    vlm_closed = hlo_chars(lambda im, tk: _linear_vlm(wv, im, tk), Partial(_linear_policy, wp))
+    pol_closed = hlo_chars(Partial(_linear_vlm, wv), lambda f, m, z: _linear_policy(wp, f, m, z))
+    assert vlm_closed > bound + 6144 * 4 and pol_closed > bound + 8192 * 4, (bound, vlm_closed, pol_closed)
+    # and the bound rollout computes what the closed-over one does
+    a = make_rollout(env, Partial(_linear_vlm, wv), Partial(_linear_policy, wp), sch, T_CTX,
+                     record_actions=True, shard=False)(keys, toks)
+    b = make_rollout(env, lambda im, tk: _linear_vlm(wv, im, tk),
+                     lambda f, m, z: _linear_policy(wp, f, m, z), sch, T_CTX,
+                     record_actions=True, shard=False)(keys, toks)
+    np.testing.assert_allclose(np.asarray(a.actions), np.asarray(b.actions), rtol=1e-5, atol=1e-7)

@@ -42,7 +42,7 @@ DEFAULT_STEPS = 700             # tiny HiRT: ~0.5-0.8 s/step at batch 16 on 2 CP
 # chosen among a few configs by validation loss (BENCHMARKS.md "Main job").
 DEFAULT_TINY_SETS = ("lr_policy=1e-3", "warmup_steps=50", "aug_shift=4", "policy.use_front=true")
 DEFAULT_BATCH = 16
-DEFAULT_EVAL_EPISODES = 16      # per task (one rollout batch)
+DEFAULT_EVAL_EPISODES = 32      # per task (one rollout batch; 64 per setting over the 2 tasks)
 DEFAULT_EVAL_INTERVALS = (1, 4)  # VLM refresh intervals of the final evaluation
 
 

@@ -36,6 +36,8 @@ def parse_args(argv=None):
     p.add_argument("--zero", action="store_true",
                    help="also evaluate the do-nothing baseline (zero action) on the same episodes")
     p.add_argument("--speed-calls", type=int, default=100)
+    p.add_argument("--compile-workers", type=int, default=None,
+                   help="rollout programs compiled at once (default: min(CPU count, 8))")
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
     return p.parse_args(argv)
 
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     common = dict(intervals=a.intervals, episodes=a.episodes, split=a.split, latency=a.latency,
                   latency_mode=a.latency_mode, seed=a.seed, videos=a.videos, out_dir=a.out,
                   time_scale=a.time_scale, batch_size=a.batch_size, speed_calls=a.speed_calls,
-                  timings_ms=timings or None)
+                  timings_ms=timings or None, compile_workers=a.compile_workers)
     records = []
     try:
         for ck in a.ckpt:

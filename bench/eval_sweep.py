@@ -43,10 +43,8 @@ def main(argv=None):
     agent = None if a.ckpt else E.random_agent(a.preset, a.variant)
     tasks = a.tasks or (None if a.ckpt else sorted(FAMILIES))
     t_init = time.perf_counter() - t0
-    logs = []
 
     def log(msg):
-        logs.append(msg)
         print(f"  {time.perf_counter() - t0:7.1f}s {msg}", flush=True)
 
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
@@ -55,7 +53,7 @@ def main(argv=None):
     if not recs:
         raise SystemExit("eval sweep: no records")
     total = time.perf_counter() - t0
-    tasks = sorted({r["task"] for r in recs}, key=[r["task"] for r in recs].index)
+    tasks = list(dict.fromkeys(r["task"] for r in recs))
     compile_s = recs[0]["compile_s_all_tasks"]
     run_s = sum(r["wall_s"] for r in recs)
     env_steps = sum(r["episodes"] * r["episode_length"] for r in recs)
@@ -71,8 +69,9 @@ def main(argv=None):
           f"{env_steps} env steps, {env_steps / run_s:.0f} env steps/s while running")
     out = {"bench": "eval_sweep", "preset": None if a.ckpt else a.preset,
            "variant": None if a.ckpt else a.variant, "ckpt": a.ckpt, "tasks": tasks,
-           "intervals": a.intervals, "episodes": a.episodes, "batch_size": a.batch_size, "total_s": total, "init_s": t_init, "compile_s": compile_s,
-           "episodes_s": run_s, "env_steps": env_steps,
+           "intervals": a.intervals, "episodes": a.episodes, "batch_size": a.batch_size,
+           "total_s": total, "init_s": t_init, "compile_s": compile_s, "episodes_s": run_s,
+           "env_steps": env_steps,
            "rows": [{k: r[k] for k in ("task", "interval", "wall_s", "env_steps_per_s",
                                        "vlm_ms", "policy_ms")} for r in recs], **hw}
     r0 = recs[0]
@@ -80,9 +79,7 @@ def main(argv=None):
                     "hz": speed.hz_table(r0["policy_ms"], r0["vlm_ms"], a.intervals)}
     print(f"speed protocol (batch 1, median of {a.speed_calls}): VLM {r0['vlm_ms']:.2f} ms, "
           f"policy {r0['policy_ms']:.2f} ms, agent step {r0['step_ms']:.2f} ms")
-    print(f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}")
-    for h in out["speed"]["hz"]:
-        print(f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}")
+    print(speed.format_hz_table(out["speed"]["hz"]))
     print(json.dumps(out), flush=True)
     if a.json:
         with open(a.json, "w") as f:

@@ -40,9 +40,7 @@ def main(argv=None):
     print(f"module latency at batch 1 ({a.preset}/{a.variant}, {a.image_size}px, median of {a.n}, "
           f"{r['device_kind']}): VLM {r['vlm_ms']:.2f} ms, policy {r['policy_ms']:.2f} ms, "
           f"agent step {r['step_ms']:.2f} ms")
-    print(f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}")
-    for h in r["hz"]:
-        print(f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}")
+    print(speed.format_hz_table(r["hz"]))
     print(json.dumps(r), flush=True)
     if a.json:
         with open(a.json, "w") as f:

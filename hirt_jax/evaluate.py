@@ -302,12 +302,10 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "the do-nothing baseline")
         agent = zero_agent(tasks, env_cfg)
         intervals = (1,)
-    elif agent is not None:
-        pass
-    elif expert or ckpt_path is None:
+    elif agent is None and (expert or ckpt_path is None):
         tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "--expert")
         agent = expert_agent(tasks, env_cfg)
-    else:
+    elif agent is None:
         agent = load_agent(ckpt_path, which)
     tasks = tuple(tasks or agent.tasks)
     if not tasks:
@@ -375,7 +373,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         settings = [(k, zero, schedule(env, k, zero)) for k, zero in settings]
         runs: dict = {}
         # GIFs come from the first chunk's program; the plain one serves the other chunks.
-        frame_counts = ([nv_first] if nv_first else []) + ([0] if not nv_first or episodes > bsz else [])
+        frame_counts = [nv_first] if nv_first else []
+        if not nv_first or episodes > bsz:
+            frame_counts.append(0)
         for _, _, sch in settings:
             for nframes in frame_counts:
                 ck = (nframes, sch.length, sch.n_slots)

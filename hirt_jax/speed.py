@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hirt_jax.rollout import as_jit_arg
+
 MIN_CALLS = 100
 
 
@@ -87,7 +89,6 @@ def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     wrist = frames[:, -1]
     mask = jnp.ones((1, context), bool)
     tokens = jnp.ones((1, token_len), jnp.int32)
-    from hirt_jax.rollout import as_jit_arg
     # Params as arguments, not constants (as in the rollout): each timed call includes the
     # host-side flattening of the parameter pytree (microseconds; inside the rollout's scan
     # it is paid once per episode).
@@ -118,3 +119,10 @@ def hz_table(t_policy_ms: float, t_vlm_ms: float, intervals) -> list[dict]:
     """[{'interval', 'hz_in_turn', 'hz_parallel'}] for each k."""
     return [{"interval": int(k), "hz_in_turn": effective_hz(t_policy_ms, t_vlm_ms, k, "in-turn"),
              "hz_parallel": effective_hz(t_policy_ms, t_vlm_ms, k, "parallel")} for k in intervals]
+
+
+def format_hz_table(rows: list[dict]) -> str:
+    """`hz_table` rows as the text table the benches print."""
+    lines = [f"{'k':>3s} {'Hz in turn':>11s} {'Hz parallel':>12s}"]
+    lines += [f"{h['interval']:3d} {h['hz_in_turn']:11.1f} {h['hz_parallel']:12.1f}" for h in rows]
+    return "\n".join(lines)

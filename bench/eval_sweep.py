@@ -47,6 +47,8 @@ def main(argv=None):
     def log(msg):
         print(f"  {time.perf_counter() - t0:7.1f}s {msg}", flush=True)
 
+    log(f"agent ready ({a.ckpt or a.preset + ' random weights'})")
+
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
                       compile_workers=a.compile_workers, agent=agent, log=log)

@@ -159,12 +159,13 @@ def _policy_views(cfg) -> tuple[str, ...]:
 
 
 def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0) -> Agent:
-    """A preset with freshly initialised weights as an Agent (for timing: latency and
-    throughput do not depend on the weights). Actions are the raw normalised outputs."""
+    """A preset with random weights as an Agent (for timing: latency and throughput do not
+    depend on the weights). Weights from `models.random_params` (host-filled, no init
+    program to compile). Actions are the raw normalised outputs."""
     from hirt_jax import models as M
     from hirt_jax.text import tokenize
     cfg = M.get_config(preset, variant=variant)
-    params = M.init_params(cfg, jax.random.PRNGKey(seed))
+    params = M.random_params(cfg, seed)
     vlm_fn, policy_fn = _bound_model_fns(M.vlm_latent, M.policy_action, cfg, params,
                                          jnp.zeros(3, jnp.float32), jnp.ones(3, jnp.float32))
 
@@ -217,13 +218,22 @@ def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     jobs = [(run, jnp.asarray(tokens_all[np.minimum(np.arange(len(keys)), len(tokens_all) - 1)]))
             for tokens_all, _, runs in plans.values() for run in runs.values()]
     n = max(1, min(len(jobs), workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
+    log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time")
     t0 = time.perf_counter()
+    done = []
+
+    def compile_one(job):
+        job[0].precompile(keys, job[1])
+        done.append(job)   # list.append is atomic under the GIL
+        if len(jobs) > 1:
+            log(f"[eval]   {len(done)}/{len(jobs)} compiled at {time.perf_counter() - t0:.1f}s")
+
     if n == 1:
-        for run, tok in jobs:
-            run.precompile(keys, tok)
+        for job in jobs:
+            compile_one(job)
     else:
         with ThreadPoolExecutor(n) as ex:
-            list(ex.map(lambda j: j[0].precompile(keys, j[1]), jobs))
+            list(ex.map(compile_one, jobs))
     dt = time.perf_counter() - t0
     log(f"[eval] compiled {len(jobs)} rollout program(s) in {dt:.1f}s ({n} at a time)")
     return dt
@@ -335,6 +345,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if agent.policy is None or baseline is not None:
         sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info()}
     else:
+        log(f"[eval] {agent.name}: timing the modules at batch 1 ({speed_calls} calls each)")
         sp = speed.measure_modules(agent.vlm_fn, agent.policy, (H, W), agent.context,
                                    agent.max_text_len, n=speed_calls, views=len(agent.views))
     if timings_ms:

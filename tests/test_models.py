@@ -13,7 +13,7 @@ from flax import traverse_util
 
 from hirt_jax import text
 from hirt_jax.models import (VARIANTS, HiRT, MAPHead, count_params, get_config, init_params, policy_action,
-                             trainable_mask, vlm_latent)
+                             random_params, trainable_mask, vlm_latent)
 from hirt_jax.models.film_cnn import FiLM, FiLMEfficientNet
 from hirt_jax.models.layers import LORA_LEAVES
 from hirt_jax.models.llm import LlamaModel
@@ -48,6 +48,28 @@ def _perturb(tree, key, scale=0.1):
     keys = jax.random.split(key, len(leaves))
     return jax.tree_util.tree_unflatten(
         td, [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)])
+
+
+def test_random_params_match_the_init_tree_and_run():
+    # The host-filled timing weights: init_params' tree, shapes and dtypes; deterministic in
+    # the seed; a forward pass gives finite outputs.
+    cfg, params = _model()
+    r0, r0b, r1 = random_params(cfg, 0), random_params(cfg, 0), random_params(cfg, 1)
+    assert jax.tree_util.tree_structure(r0) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree_util.tree_leaves(r0), jax.tree_util.tree_leaves(params)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    same = [bool((a == b).all()) for a, b in zip(jax.tree_util.tree_leaves(r0), jax.tree_util.tree_leaves(r0b))]
+    assert all(same)
+    differ = [bool((a != b).any()) for a, b in zip(jax.tree_util.tree_leaves(r0), jax.tree_util.tree_leaves(r1))
+              if a.ndim >= 2]
+    assert differ and all(differ)
+    scales = [x for p, x in traverse_util.flatten_dict(r0).items() if p[-1] == "scale"]
+    assert scales and all(bool((x == 1).all()) for x in scales)
+    img, tok, fr, fm = _inputs(cfg)
+    vlm, pol = _fns(cfg)
+    z = vlm(r0, img, tok)
+    dxyz, grip = pol(r0, fr, fm, z)
+    assert np.isfinite(np.asarray(z)).all() and np.isfinite(np.asarray(dxyz)).all()
 
 
 # ---------------------------------------------------------------- text / config

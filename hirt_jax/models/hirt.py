@@ -1,6 +1,7 @@
 """HiRT model and the pure functions the trainer and rollout call.
 
   params = init_params(cfg, key)                           # {"vlm": ..., "policy": ...}
+  params = random_params(cfg, seed)                        # same tree, host-filled (timing only)
   latent = vlm_latent(cfg, params, image, tokens)          # uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]
   latent = vlm_latent(cfg, params, image, tokens, qformer_tokens)   # + Q-Former ids int32 [B,Lq]
   dxyz, grip = policy_action(cfg, params, frames, frame_mask, latent)
@@ -13,11 +14,14 @@ touches only its own subtree, so ``params["vlm"]`` alone suffices for vlm_latent
 """
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+import numpy as np
 from flax import traverse_util
 
 from hirt_jax.models.config import HiRTConfig
@@ -69,6 +73,27 @@ def init_params(cfg: HiRTConfig, key: jax.Array) -> Params:
     else:
         variables = init.lower(*args).compile(compiler_options=_FAST_COMPILE)(*args)
     return dict(variables["params"])
+
+
+def random_params(cfg: HiRTConfig, seed: int = 0) -> Params:
+    """init_params' tree (shapes, dtypes) filled on the host by numpy: no XLA program.
+
+    For timing only (speed does not depend on the values): the base preset's init program
+    compiles for ~2 min and runs for over a minute on 2 CPU cores. Values: leaves of rank >= 2
+    N(0, 1/fan_in) with fan_in = prod(shape[:-1]), 1-D leaves named "scale" 1, other 1-D 0.
+    Not the model's initialisation; deterministic in ``seed``."""
+    abstract = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        shape = tuple(leaf.shape)
+        if len(shape) >= 2:
+            x = rng.standard_normal(shape, dtype=np.float32) / math.sqrt(math.prod(shape[:-1]))
+        else:
+            x = np.full(shape, 1.0 if getattr(path[-1], "key", None) == "scale" else 0.0, np.float32)
+        return jnp.asarray(x, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(fill, abstract)
 
 
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}

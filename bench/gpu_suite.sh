@@ -3,7 +3,7 @@
 # parts in the order given (default all). Results land in $OUT: suite.log (every JSON line
 # and table), render_gpu.npz (parity: compare here with bench/render_parity.py --compare),
 # sweep_base.json.
-#   usage (device tool): bash bench/gpu_suite.sh [parity] [render] [env] [env4096] [env16k] [latency] [speed] [sweep] [record] [models] | all
+#   usage (device tool): bash bench/gpu_suite.sh [parity] [render] [render_cull] [env] [env4096] [env16k] [latency] [speed] [sweep] [record] [models] | all
 #   with .whl carried; each run is capped at $T seconds (default 100; TR, TE, TS, TREC per part)
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
@@ -25,6 +25,10 @@ T=${TR:-45} run bench/render_throughput.py --batch 4096 --size 64 --scene panda 
 T=${TR:-45} run bench/render_throughput.py --batch 1024 --size 64 --scene panda --seconds 3
 T=${TR:-45} run bench/render_throughput.py --batch 1024 --size 128 --scene panda --seconds 3
 T=${TR:-45} run bench/render_throughput.py --batch 4096 --size 128 --scene panda --seconds 3
+}
+part_render_cull() {
+T=${TR:-45} run bench/render_throughput.py --batch 4096 --size 64 --scene panda --seconds 3 --cull-tile 8
+T=${TR:-45} run bench/render_throughput.py --batch 4096 --size 128 --scene panda --seconds 3 --cull-tile 8
 }
 part_env() {
 run bench/env_throughput.py --batch 4096 --steps 20

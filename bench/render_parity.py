@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 
-def render_states(n: int, size: int, seed: int, shadows: bool) -> np.ndarray:
+def render_states(n: int, size: int, seed: int, shadows: bool, cull_tile: int = 0) -> np.ndarray:
     import mujoco
     from mujoco import mjx
 
@@ -26,7 +26,8 @@ def render_states(n: int, size: int, seed: int, shadows: bool) -> np.ndarray:
 
     env = make_env("reach", "seen", EnvConfig(image_size=size, render=False))
     m = env.mj_model
-    renderer = make_renderer(m, camera_names=("front", "wrist"), height=size, width=size, shadows=shadows)
+    renderer = make_renderer(m, camera_names=("front", "wrist"), height=size, width=size, shadows=shadows,
+                             cull_tile=cull_tile)
     rng = np.random.default_rng(seed)
     lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
     datas = []
@@ -53,6 +54,7 @@ def main(argv=None):
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shadows", action="store_true")
+    p.add_argument("--cull-tile", type=int, default=0, help="tile culling tile size (0 = off)")
     a = p.parse_args(argv)
     if a.compare:
         x, y = (np.load(f)["rgb"] for f in a.compare)
@@ -65,7 +67,7 @@ def main(argv=None):
         return out
     if not a.save:
         sys.exit("render_parity: give --save PATH or --compare A B")
-    rgb = render_states(a.n, a.size, a.seed, a.shadows)
+    rgb = render_states(a.n, a.size, a.seed, a.shadows, a.cull_tile)
     np.savez_compressed(a.save, rgb=rgb, backend=jax.default_backend(), device=jax.devices()[0].device_kind)
     print(json.dumps({"saved": a.save, "shape": list(rgb.shape), "backend": jax.default_backend()}))
 

@@ -106,10 +106,12 @@ def main():
   ap.add_argument("--seconds", type=float, default=3.0)
   ap.add_argument("--json", default="")
   ap.add_argument("--scene", choices=("auto", "panda", "builtin"), default="auto")
+  ap.add_argument("--cull-tile", type=int, default=0, help="tile culling tile size (0 = off)")
   args = ap.parse_args()
 
   m, scene = load_scene(args.scene)
-  renderer = make_renderer(m, ("front", "wrist"), args.size, args.size, shadows=args.shadows)
+  renderer = make_renderer(m, ("front", "wrist"), args.size, args.size, shadows=args.shadows,
+                           cull_tile=args.cull_tile)
   data = batched_data(m, args.batch)
   rgba = jnp.broadcast_to(jnp.asarray(renderer.geom_rgba), (args.batch, m.ngeom, 4))
   fn = jax.jit(jax.vmap(renderer.render))
@@ -132,6 +134,7 @@ def main():
   n_cams = len(renderer.cam_ids)
   res = dict(scene=scene, backend=jax.default_backend(), device=str(jax.devices()[0]),
              batch=args.batch, size=args.size, shadows=args.shadows, n_cams=n_cams,
+             cull_tile=args.cull_tile, cull_slots=list(renderer.cull_slots),
              n_geoms_drawn=int(drawn_geoms(m).sum()), ngeom=int(m.ngeom),
              seconds_per_call=dt, images_per_s=args.batch * n_cams / dt,
              env_frames_per_s=args.batch / dt, compile_s=compile_s, iters=n,

@@ -23,8 +23,19 @@ Performance notes (XLA:CPU, measured with bench/render_throughput.py):
   per-(camera, geom) frame (exact). Shadow rays still use the per-pair mask (optional path).
 - Per-pixel work is structure-of-arrays ([C, R] per component); [..., 3] minor axes and
   per-pixel 3x3 einsums (tiny batched dots) were several times slower.
-- Bounding-sphere culling is not done: with static shapes a cull can only mask work, not skip
-  it, under vmap (lax.cond becomes select), so it would not change the cost.
+- Tile culling (optional, `cull_tile` px tiles, off by default): each tile of each camera is a cone holding its
+  pixel rays; a drawn geom is a candidate for the tile when its bounding sphere meets the
+  cone (conservative, with margin). Camera rays are traced only against K candidate slots per
+  geom type group ([C, T, K, P] instead of [C, G, R]); K per group is calibrated in
+  `make_renderer` on seeded random joint configurations (the smallest K with at most
+  `cull_target` of tiles over it). Tiles with more candidates than slots are traced against all
+  geoms (a static budget of `cull_budget` of the batch's tiles, gathered batch-wide); a batch
+  that exceeds the budget is traced in full (`lax.cond`). So the pixels are those of the full
+  trace, up to float rounding: the [C, T, K, P] layout fuses differently from [C, G, R], so hit
+  distances can differ in the last bits (measured <= 1.2e-5 m) and a pixel in ~10^5 may round
+  to a neighbouring colour; the winning geom never changed. Under vmap a per-env `lax.cond` would become a select and run both branches, so the
+  trace is a `jax.custom_batching.custom_vmap` whose batching rule makes that decision once for
+  the whole (flattened) batch. Shadow rays are not culled. Measured speed: BENCHMARKS.md.
 
 Conventions / choices:
 - Camera: MuJoCo convention, looks along -z of cam_xmat, +y up, vertical field of view
@@ -51,6 +62,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 from typing import Sequence
 
@@ -58,6 +70,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.custom_batching import custom_vmap
 
 _PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 _SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -216,6 +229,15 @@ class Renderer:
   light_shadow: np.ndarray   # bool [L]
   head_ambient: np.ndarray   # float32 [3] (zeros if the headlight is off)
   head_diffuse: np.ndarray   # float32 [3]
+  # tile culling (cull_tile 0 = off): T tiles of P = cull_tile^2 pixels per camera
+  cull_tile: int = 0
+  cull_slots: tuple[int, ...] = ()    # candidate slots K per entry of `groups`
+  cull_budget: float = 0.1            # fraction of a batch's tiles that may be traced in full
+  geom_radius: np.ndarray | None = None   # float32 [Gd] bounding-sphere radius (inf: planes)
+  tile_uv: np.ndarray | None = None       # float32 [C, T, P, 2] ray_uv in tile order
+  tile_axis: np.ndarray | None = None     # float32 [C, T, 3] unit cone axis (camera frame)
+  tile_half_angle: np.ndarray | None = None  # float32 [C, T] cone half angle incl. margin
+  tile_inverse: np.ndarray | None = None  # int32 [H*W]: ray r is element tile_inverse[r] of T*P
 
   # -- geometry --------------------------------------------------------------------------
 
@@ -276,7 +298,20 @@ class Renderer:
       basis = jnp.where(alive[None, :, None, None], basis, jnp.eye(3, dtype=basis.dtype))
       o_loc = jnp.where(alive[None, :, None], o_loc,
                         jnp.asarray([0.0, 0.0, -1e6], o_loc.dtype))
-    u, v = self.ray_uv[:, None, :, 0], self.ray_uv[:, None, :, 1]        # [C, 1, R]
+    if self.cull_tile:
+      w = _einsum("cji,cgj->cgi", cam_mat, pos[None] - cam_pos[:, None, :])  # [C, Gd, 3] cam frame
+      alive_ = jnp.ones(len(self.geom_ids), bool) if alive is None else alive
+      t, idx = self._culled_trace(basis, o_loc, w, alive_)
+    else:
+      t, idx = self._full_trace(basis, o_loc, self.ray_uv)
+    t = t * self.ray_norm                                                 # -> metres
+    dirs = _einsum("cij,crj->cri", cam_mat, self.rays_cam)             # [C, R, 3] unit
+    return t, idx, dirs, cam_pos, cam_mat
+
+  def _full_trace(self, basis, o_loc, uv):
+    """Camera rays (u, v, -1) against every drawn geom. basis [C, Gd, 3, 3], o_loc [C, Gd, 3]
+    (camera in the geom frames), uv [C, R, 2] -> t [C, R] (units of |(u, v, -1)|), idx [C, R]."""
+    u, v = uv[:, None, :, 0], uv[:, None, :, 1]                           # [C, 1, R]
 
     def local_rays(start, stop):
       bs, oo = basis[:, start:stop, :, :, None], o_loc[:, start:stop, :, None]
@@ -284,10 +319,125 @@ class Renderer:
       d = tuple(u * bs[:, :, 0, i] + v * bs[:, :, 1, i] - bs[:, :, 2, i] for i in range(3))
       return o, d
 
-    t, idx = self._trace(local_rays, None)
-    t = t * self.ray_norm                                                 # -> metres
-    dirs = _einsum("cij,crj->cri", cam_mat, self.rays_cam)             # [C, R, 3] unit
-    return t, idx, dirs, cam_pos, cam_mat
+    return self._trace(local_rays, None)
+
+  # -- tile culling ------------------------------------------------------------------------
+
+  def _candidates(self, w, alive):
+    """One env. w [C, Gd, 3] geom centres in the camera frames, alive [Gd] ->
+    slots int32 [C, T, K] (indices into geom_ids, ascending per group), valid bool [C, T, K],
+    overflow bool [C, T] (some group has more candidates than slots)."""
+    axis = jnp.asarray(self.tile_axis)                                    # [C, T, 3]
+    dist = jnp.sqrt(jnp.sum(w * w, -1))                                   # [C, Gd]
+    cos_part = _einsum("ctk,cgk->ctg", axis, w)                           # [C, T, Gd]
+    cross = jnp.cross(axis[:, :, None, :], w[:, None, :, :])
+    phi = jnp.arctan2(jnp.sqrt(jnp.sum(cross * cross, -1)), cos_part)     # angle to the axis
+    rad = jnp.asarray(self.geom_radius)
+    alpha = jnp.arcsin(jnp.clip(rad / jnp.maximum(dist, 1e-12), 0.0, 1.0))   # angular radius
+    cand = ((dist <= rad)[:, None, :]
+            | (phi <= jnp.asarray(self.tile_half_angle)[:, :, None] + alpha[:, None, :]))
+    cand = cand & alive[None, None, :]
+    slots, valid, over = [], [], []
+    for (_, start, stop), k in zip(self.groups, self.cull_slots):
+      c = cand[..., start:stop]
+      n = stop - start
+      score = jnp.where(c, n - jnp.arange(n, dtype=jnp.int32), 0)       # lower index first
+      val, i = jax.lax.top_k(score, k)
+      slots.append(i.astype(jnp.int32) + start)
+      valid.append(val > 0)
+      over.append(jnp.sum(c, -1) > k)
+    return (jnp.concatenate(slots, -1), jnp.concatenate(valid, -1),
+            functools.reduce(jnp.logical_or, over))
+
+  def _slot_trace(self, basis, o_loc, slots, valid):
+    """One env, culled: tile rays against their candidate slots only.
+    -> t [C, T, P], idx [C, T, P] (as `_full_trace` would give when no tile overflows)."""
+    C = basis.shape[0]
+    ci = jnp.arange(C)[:, None, None]
+    b = jnp.where(valid[..., None, None], basis[ci, slots], jnp.eye(3, dtype=basis.dtype))
+    o = jnp.where(valid[..., None], o_loc[ci, slots],                     # empty slot: the
+                  jnp.asarray([0.0, 0.0, -1e6], o_loc.dtype))             # hidden-geom trick
+    size = jnp.asarray(self.geom_size)[slots]                             # [C, T, K, 3]
+    uv = jnp.asarray(self.tile_uv)
+    u, v = uv[:, :, None, :, 0], uv[:, :, None, :, 1]                     # [C, T, 1, P]
+    best_t, best_i = None, None
+    k0 = 0
+    for (gtype, _, _), k in zip(self.groups, self.cull_slots):
+      sl = slice(k0, k0 + k)
+      k0 += k
+      bs = b[:, :, sl, :, :, None]                                        # [C, T, K, 3, 3, 1]
+      oo = tuple(o[:, :, sl, i, None] for i in range(3))                  # [C, T, K, 1]
+      d = tuple(u * bs[:, :, :, 0, i] + v * bs[:, :, :, 1, i] - bs[:, :, :, 2, i] for i in range(3))
+      t = _HIT[gtype](oo, d, [size[:, :, sl, i, None] for i in range(3)])  # [C, T, K, P]
+      tmin = jnp.min(t, -2)
+      gi = slots[:, :, sl, None]
+      imin = jnp.min(jnp.where(t == tmin[..., None, :], gi, jnp.int32(2 ** 30)), -2)
+      if best_t is None:
+        best_t, best_i = tmin, imin
+      else:   # groups are in geom_ids order: a tie goes to the earlier group, as in _trace
+        better = tmin < best_t
+        best_t = jnp.where(better, tmin, best_t)
+        best_i = jnp.where(better, imin, best_i)
+    return best_t, best_i
+
+  def _trace_batch(self, basis, o_loc, w, alive):
+    """N envs: basis [N, C, Gd, 3, 3], o_loc [N, C, Gd, 3], w [N, C, Gd, 3], alive [N, Gd]
+    -> t [N, C, R], idx [N, C, R], equal to vmap(_full_trace)."""
+    N, C = basis.shape[:2]
+    T, P = self.tile_uv.shape[1:3]
+    slots, valid, over = jax.vmap(self._candidates)(w, alive)
+    budget = max(1, math.ceil(self.cull_budget * N * C * T))
+    uv_rays = jnp.asarray(self.ray_uv)
+    inverse = jnp.asarray(self.tile_inverse)
+
+    def culled(_):
+      t, idx = jax.vmap(self._slot_trace)(basis, o_loc, slots, valid)   # [N, C, T, P]
+      flat = over.reshape(-1)
+      pick = jnp.nonzero(flat, size=budget, fill_value=N * C * T)[0]     # overflowing tiles
+      pick_c = jnp.minimum(pick, N * C * T - 1)
+      n_i, c_i, t_i = pick_c // (C * T), (pick_c // T) % C, pick_c % T
+      tf, idf = self._full_trace(basis[n_i, c_i], o_loc[n_i, c_i],
+                                 jnp.asarray(self.tile_uv)[c_i, t_i])     # [M, P]
+      t = t.reshape(N * C * T, P).at[pick].set(tf, mode="drop")
+      idx = idx.reshape(N * C * T, P).at[pick].set(idf, mode="drop")
+      t, idx = t.reshape(N, C, T * P), idx.reshape(N, C, T * P)
+      return t[..., inverse], idx[..., inverse]
+
+    def full(_):
+      return jax.vmap(lambda b, o: self._full_trace(b, o, uv_rays))(basis, o_loc)
+
+    return jax.lax.cond(jnp.sum(over) > budget, full, culled, None)
+
+  @functools.cached_property
+  def _culled_trace(self):
+    """custom_vmap'd per-env trace (basis, o_loc, w, alive) -> (t [C, R], idx [C, R]): any
+    number of nested vmaps reach `_trace_batch` once, over the flattened batch."""
+
+    def lead(axis_size, in_batched, args):
+      return [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+              for a, b in zip(args, in_batched)]
+
+    @custom_vmap
+    def batch(basis, o_loc, w, alive):
+      return self._trace_batch(basis, o_loc, w, alive)
+
+    @batch.def_vmap
+    def _batch_rule(axis_size, in_batched, *args):
+      args = lead(axis_size, in_batched, args)
+      n = args[0].shape[1]
+      t, i = batch(*[a.reshape((axis_size * n,) + a.shape[2:]) for a in args])
+      return (t.reshape((axis_size, n) + t.shape[1:]), i.reshape((axis_size, n) + i.shape[1:])), (True, True)
+
+    @custom_vmap
+    def one(basis, o_loc, w, alive):
+      t, i = batch(basis[None], o_loc[None], w[None], alive[None])
+      return t[0], i[0]
+
+    @one.def_vmap
+    def _one_rule(axis_size, in_batched, *args):
+      return batch(*lead(axis_size, in_batched, args)), (True, True)
+
+    return one
 
   # -- public ------------------------------------------------------------------------------
 
@@ -454,9 +604,91 @@ def drawn_geoms(mj_model: mujoco.MjModel) -> np.ndarray:
   return (rgba[:, 3] > 0) & (np.asarray(mj_model.geom_group) < _VISIBLE_GROUPS) & ok_type
 
 
+_CULL_ANGLE_MARGIN = 1e-3    # rad added to each tile cone (f32 angle error is ~1e-6)
+_CULL_RADIUS_MARGIN = 1e-3   # relative, plus 1e-4 m, added to each bounding sphere
+
+
+def geom_bounding_radius(gtype: int, size: np.ndarray) -> float:
+  """Radius of a sphere about the geom centre holding the geom (inf for infinite planes)."""
+  if gtype == _PLANE:
+    return float(np.hypot(size[0], size[1])) if size[0] > 0 and size[1] > 0 else math.inf
+  if gtype == _SPHERE:
+    return float(size[0])
+  if gtype == _CAPSULE:
+    return float(size[0] + size[1])
+  if gtype == _CYLINDER:
+    return float(np.hypot(size[0], size[1]))
+  if gtype == _ELLIPSOID:
+    return float(np.max(size))
+  return float(np.linalg.norm(size))   # box (and meshes drawn as their aabb box)
+
+
+def _tile_cones(rays: np.ndarray, height: int, width: int, tile: int):
+  """rays [C, H*W, 3] -> tile order [H*W] (ray index per slot), inverse [H*W], axis [C, T, 3],
+  half angle [C, T] (exact over the tile's pixel rays, plus margin)."""
+  ty, tx = height // tile, width // tile
+  order = np.arange(height * width).reshape(ty, tile, tx, tile).transpose(0, 2, 1, 3).reshape(-1)
+  inverse = np.argsort(order).astype(np.int32)
+  r = rays.astype(np.float64)[:, order].reshape(rays.shape[0], ty * tx, tile * tile, 3)
+  axis = r.mean(2)
+  axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+  cos = np.clip(np.sum(r * axis[:, :, None], -1), -1.0, 1.0)
+  half = np.arccos(cos).max(-1) + _CULL_ANGLE_MARGIN
+  return order, inverse, axis.astype(np.float32), half.astype(np.float32)
+
+
+def _calibrate_slots(mj_model, cam_ids, geom_ids, offset, groups, radius, axis, half,
+                     target: float, n_states: int = 32, seed: int = 0,
+                     joint_noise: float = 0.6) -> tuple[int, ...]:
+  """Slot count K per type group: the smallest total sum(K) with at most `target` of tiles
+  overflowing (some group with more candidates than its K), over `n_states` seeded joint
+  configurations (qpos0 plus uniform +-joint_noise rad/m on limited hinge/slide joints, host
+  MuJoCo). Only speed depends on it: overflowing tiles are traced in full."""
+  rng = np.random.default_rng(seed)
+  m = mj_model
+  d = mujoco.MjData(m)
+  counts = [[] for _ in groups]
+  moving = [j for j in range(m.njnt) if m.jnt_limited[j]
+            and m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE)]
+  for _ in range(n_states):
+    d.qpos[:] = m.qpos0
+    for j in moving:
+      a = m.jnt_qposadr[j]
+      d.qpos[a] = np.clip(m.qpos0[a] + rng.uniform(-joint_noise, joint_noise), *m.jnt_range[j])
+    mujoco.mj_forward(m, d)
+    pos = d.geom_xpos[geom_ids] + np.einsum("gij,gj->gi", d.geom_xmat[geom_ids].reshape(-1, 3, 3), offset)
+    for c, cam in enumerate(cam_ids):
+      w = (pos - d.cam_xpos[cam]) @ d.cam_xmat[cam].reshape(3, 3)       # [Gd, 3] camera frame
+      dist = np.linalg.norm(w, axis=-1)
+      phi = np.arccos(np.clip(w @ axis[c].T.astype(np.float64) / np.maximum(dist, 1e-12)[:, None], -1, 1))
+      alpha = np.arcsin(np.clip(radius / np.maximum(dist, 1e-12), 0, 1))
+      cand = (dist <= radius)[:, None] | (phi <= half[c][None, :] + alpha[:, None])   # [Gd, T]
+      for gi, (_, start, stop) in enumerate(groups):
+        counts[gi].append(cand[start:stop].sum(0))
+  counts = np.stack([np.concatenate(c) for c in counts])                  # [groups, tiles]
+  sizes = [stop - start for _, start, stop in groups]
+  if math.prod(sizes) > 20000:   # many type groups: each group on its own share of the target
+    return tuple(next(k for k in range(1, n + 1) if np.mean(c > k) <= target / len(sizes))
+                 for n, c in zip(sizes, counts))
+  best = tuple(sizes)
+  for ks in itertools.product(*[range(1, n + 1) for n in sizes]):
+    if sum(ks) < sum(best) and np.mean(np.any(counts > np.asarray(ks)[:, None], 0)) <= target:
+      best = ks
+  return tuple(int(k) for k in best)
+
+
 def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("front", "wrist"),
-                  height: int = 64, width: int = 64, shadows: bool = False) -> Renderer:
-  """Precompute everything model-dependent (see the module docstring)."""
+                  height: int = 64, width: int = 64, shadows: bool = False, cull_tile: int = 0,
+                  cull_target: float = 0.05, cull_budget: float = 0.1) -> Renderer:
+  """Precompute everything model-dependent (see the module docstring).
+
+  cull_tile: tile side in pixels for tile culling (0, the default, = trace every ray against
+  every geom; 8 is a good tile); must divide height and width. cull_target: calibration target (fraction of tiles whose
+  candidates may exceed a group's slots). cull_budget: fraction of a batch's tiles that may
+  overflow before the batch is traced in full. None of them changes the pixels."""
+  if cull_tile and (height % cull_tile or width % cull_tile):
+    raise ValueError(f"render: cull_tile {cull_tile} must divide the image size {height}x{width}; "
+                     f"pick a divisor or cull_tile=0 (no culling)")
   cam_ids = []
   for name in camera_names:
     cid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
@@ -484,6 +716,18 @@ def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("fron
       ids.extend(sel.tolist())
   ids = np.asarray(ids, np.int32)
   checker = np.where(types[ids] == _PLANE, size[ids, 2], 0.0).astype(np.float32)
+  cull = {}
+  if cull_tile and len(ids):
+    radius = np.array([geom_bounding_radius(types[g], size[g]) for g in ids], np.float64)
+    radius = radius * (1 + _CULL_RADIUS_MARGIN) + 1e-4
+    order, inverse, axis, half = _tile_cones(rays, height, width, cull_tile)
+    slots = _calibrate_slots(mj_model, cam_ids, ids, offset[ids], groups, radius, axis, half,
+                             cull_target)
+    T = axis.shape[1]
+    cull = dict(cull_tile=int(cull_tile), cull_slots=slots, cull_budget=float(cull_budget),
+                geom_radius=radius.astype(np.float32),
+                tile_uv=uv[:, order].reshape(len(cam_ids), T, cull_tile * cull_tile, 2),
+                tile_axis=axis, tile_half_angle=half, tile_inverse=inverse)
 
   vis = mj_model.vis.headlight
   head_on = bool(vis.active)
@@ -508,4 +752,5 @@ def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("fron
       light_exponent=f32(mj_model.light_exponent)[li],
       light_shadow=np.asarray(mj_model.light_castshadow, bool)[li],
       head_ambient=f32(vis.ambient) * head_on, head_diffuse=f32(vis.diffuse) * head_on,
+      **cull,
   )

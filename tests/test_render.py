@@ -171,3 +171,64 @@ def test_jit_vmap_scan_and_rgba_override():
   np.testing.assert_allclose(depth[0, 1], ref_depth, atol=1e-5)
   assert not np.array_equal(rgb[1, 0], ref_rgb)
   assert np.any(depth[2, 0] > ref_depth + 1e-3)                   # hidden box: see the floor
+
+
+def _hits(r):
+  """jit(vmap) of the primary trace: (t [N, C, R], winner geom id [N, C, R], -1 = miss)."""
+  def one(data, rgba):
+    pos, mat = r._geom_frames(data)
+    alive = rgba[jnp.asarray(r.geom_ids), 3] > 0
+    t, idx = r._primary_hits(data, pos, mat, alive)[:2]
+    return t, jnp.where(jnp.isfinite(t), jnp.asarray(r.geom_ids)[idx], -1)
+  return jax.jit(jax.vmap(one))
+
+
+def test_tile_culling_keeps_the_winners(seed=1):
+  # Culled trace == full trace (winning geom per pixel, distance to float rounding, rgb), in
+  # all three branches of the batch-level decision: culled with no overflow budget used,
+  # overflowing tiles traced in full, and the whole batch traced in full; plus a hidden geom
+  # and nested vmap. Random 12-primitive scenes, 32x32, tile 8.
+  import dataclasses
+  rng = np.random.default_rng(seed)
+  m = mujoco.MjModel.from_xml_string(random_scene_xml(rng, 12))
+  full = make_renderer(m, ("front", "wrist"), 32, 32)
+  cull = make_renderer(m, ("front", "wrist"), 32, 32, cull_tile=8)
+  assert full.cull_tile == 0 and cull.cull_tile == 8 and len(cull.cull_slots) == len(cull.groups)
+  base = mjx.put_data(m, _forward(m))     # static bodies: move the geoms in the data directly
+  datas = [base.replace(geom_xpos=base.geom_xpos + rng.normal(0, 0.05, base.geom_xpos.shape)
+                        .astype(np.float32) * (i > 0)) for i in range(4)]
+  batch = jax.tree.map(lambda *x: jnp.stack(x), *datas)
+  rgba = jnp.broadcast_to(jnp.asarray(full.geom_rgba), (4, m.ngeom, 4))
+  rgba = rgba.at[1, int(full.geom_ids[-1]), 3].set(0.0)                      # hidden in env 1
+  t_ref, id_ref = (np.asarray(x) for x in _hits(full)(batch, rgba))
+  rgb_ref = np.asarray(jax.jit(jax.vmap(full.render))(batch, rgba)[0])
+  assert (id_ref >= 0).mean() > 0.2
+  sizes = tuple(b - a for _, a, b in cull.groups)
+  variants = {"calibrated": cull,
+              "overflow tiles": dataclasses.replace(cull, cull_slots=(1,) * len(sizes), cull_budget=1.0),
+              "whole batch": dataclasses.replace(cull, cull_slots=(1,) * len(sizes), cull_budget=1e-6)}
+  for name, r in variants.items():
+    t, ids = (np.asarray(x) for x in _hits(r)(batch, rgba))
+    np.testing.assert_array_equal(ids, id_ref, err_msg=name)
+    fin = id_ref >= 0
+    np.testing.assert_allclose(t[fin], t_ref[fin], rtol=1e-4, atol=1e-5, err_msg=name)
+    rgb = np.asarray(jax.jit(jax.vmap(r.render))(batch, rgba)[0])
+    assert np.all(rgb == rgb_ref, -1).mean() >= 0.999, name
+  # the calibrated slots really cull (fewer slots than geoms in some group) on this scene
+  w = jax.vmap(lambda d: jnp.einsum(
+      "cji,cgj->cgi", d.cam_xmat[cull.cam_ids].reshape(-1, 3, 3),
+      cull._geom_frames(d)[0][None] - d.cam_xpos[cull.cam_ids][:, None]))(batch)
+  _, valid, _ = jax.vmap(cull._candidates)(w, jnp.ones((4, len(cull.geom_ids)), bool))
+  assert np.asarray(valid).sum(-1).min() < len(cull.geom_ids)
+  # nested vmap (2 x 2 envs) and a single unbatched env give the same images
+  nested = jax.jit(jax.vmap(jax.vmap(cull.render)))(
+      jax.tree.map(lambda x: x.reshape((2, 2) + x.shape[1:]), batch), rgba.reshape(2, 2, m.ngeom, 4))[0]
+  np.testing.assert_array_equal(np.asarray(nested).reshape(rgb_ref.shape),
+                                np.asarray(jax.jit(jax.vmap(cull.render))(batch, rgba)[0]))
+  np.testing.assert_array_equal(np.asarray(jax.jit(cull.render)(datas[0], rgba[0])[0]),
+                                np.asarray(jax.jit(jax.vmap(cull.render))(batch, rgba)[0])[0])
+
+
+def test_cull_tile_must_divide_the_image():
+  with pytest.raises(ValueError, match="must divide"):
+    make_renderer(golden_scene(), ("front", "wrist"), 30, 30, cull_tile=8)

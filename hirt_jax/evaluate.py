@@ -372,8 +372,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
 
     # Plan every task's settings and rollout programs first: one program per (record_frames,
     # schedule length, ring size), shared by the intervals and the baseline of a task.
-    plans = {}
-    for task in tasks:
+    def plan(task):
         env = envs[task]
         texts = _instructions(env, keys_all, seeds)
         tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
@@ -393,7 +392,16 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                 if ck not in runs:
                     runs[ck] = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
                                               record_frames=nframes, views=agent.views)
-        plans[task] = (tokens_all, settings, runs)
+        return tokens_all, settings, runs
+
+    # Tasks planned in threads: each compiles its env's reset (for the instructions) outside
+    # the GIL; on a GPU host that is seconds per task.
+    from concurrent.futures import ThreadPoolExecutor
+    n_plan = max(1, min(len(tasks), compile_workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
+    t_plan = time.perf_counter()
+    with ThreadPoolExecutor(n_plan) as ex:
+        plans = dict(zip(tasks, ex.map(plan, tasks)))
+    log(f"[eval] planned {len(tasks)} task(s) in {time.perf_counter() - t_plan:.1f}s")
     compile_s = _precompile(plans, keys_all[np.minimum(np.arange(bsz), episodes - 1)],
                             compile_workers, log)
 

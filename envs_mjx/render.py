@@ -23,19 +23,22 @@ Performance notes (XLA:CPU, measured with bench/render_throughput.py):
   per-(camera, geom) frame (exact). Shadow rays still use the per-pair mask (optional path).
 - Per-pixel work is structure-of-arrays ([C, R] per component); [..., 3] minor axes and
   per-pixel 3x3 einsums (tiny batched dots) were several times slower.
-- Tile culling (optional, `cull_tile` px tiles, off by default): each tile of each camera is a cone holding its
-  pixel rays; a drawn geom is a candidate for the tile when its bounding sphere meets the
-  cone (conservative, with margin). Camera rays are traced only against K candidate slots per
-  geom type group ([C, T, K, P] instead of [C, G, R]); K per group is calibrated in
-  `make_renderer` on seeded random joint configurations (the smallest K with at most
-  `cull_target` of tiles over it). Tiles with more candidates than slots are traced against all
-  geoms (a static budget of `cull_budget` of the batch's tiles, gathered batch-wide); a batch
-  that exceeds the budget is traced in full (`lax.cond`). So the pixels are those of the full
-  trace, up to float rounding: the [C, T, K, P] layout fuses differently from [C, G, R], so hit
-  distances can differ in the last bits (measured <= 1.2e-5 m) and a pixel in ~10^5 may round
-  to a neighbouring colour; the winning geom never changed. Under vmap a per-env `lax.cond` would become a select and run both branches, so the
-  trace is a `jax.custom_batching.custom_vmap` whose batching rule makes that decision once for
-  the whole (flattened) batch. Shadow rays are not culled. Measured speed: BENCHMARKS.md.
+- Tile culling (optional, `cull_tile` px tiles, off by default): each tile of each camera is a
+  cone holding its pixel rays; a drawn geom is a candidate for the tile when its bounding
+  sphere meets the cone (conservative, with margin). Camera rays are traced only against K
+  candidate slots per geom type group ([C, T, K, P] instead of [C, G, R]); the Ks are
+  calibrated in `make_renderer` on seeded joint configurations around qpos0 (the smallest
+  total with at most `cull_target` of tiles overflowing). Overflowing tiles are traced against
+  all geoms (a static budget of `cull_budget` of the batch's tiles, gathered across the
+  batch); a batch over the budget is traced in full (`lax.cond`). So the pixels are those of
+  the full trace, up to float rounding: the [C, T, K, P] layout fuses differently from [C, G,
+  R], so hit distances can differ in the last bits (measured <= 1.2e-5 m) and a pixel in ~10^5
+  may round to a neighbouring colour; the winning geom never changed. Under vmap a per-env
+  `lax.cond` would become a select and run both branches, so the trace is a
+  `jax.custom_batching.custom_vmap` whose batching rule makes that decision once for the whole
+  (flattened) batch. Shadow rays are not culled. On the Panda scene the calibration keeps 17
+  of 22 geoms as slots (the wrist camera sits inside the hand) and culling is not faster
+  (BENCHMARKS.md), hence off by default.
 
 Conventions / choices:
 - Camera: MuJoCo convention, looks along -z of cam_xmat, +y up, vertical field of view

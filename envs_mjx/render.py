@@ -36,9 +36,9 @@ Performance notes (XLA:CPU, measured with bench/render_throughput.py):
   may round to a neighbouring colour; the winning geom never changed. Under vmap a per-env
   `lax.cond` would become a select and run both branches, so the trace is a
   `jax.custom_batching.custom_vmap` whose batching rule makes that decision once for the whole
-  (flattened) batch. Shadow rays are not culled. On the Panda scene the calibration keeps 17
-  of 22 geoms as slots (the wrist camera sits inside the hand) and culling is not faster
-  (BENCHMARKS.md), hence off by default.
+  (flattened) batch. Shadow rays are not culled. On the Panda scene the calibration keeps 16
+  of 22 geoms as slots (the wrist camera sits inside the hand) and culling is within noise of
+  the full trace on CPU (BENCHMARKS.md), hence off by default.
 
 Conventions / choices:
 - Camera: MuJoCo convention, looks along -z of cam_xmat, +y up, vertical field of view
@@ -354,7 +354,8 @@ class Renderer:
 
   def _slot_trace(self, basis, o_loc, slots, valid):
     """One env, culled: tile rays against their candidate slots only.
-    -> t [C, T, P], idx [C, T, P] (as `_full_trace` would give when no tile overflows)."""
+    -> t [C, T, P], idx [C, T, P] (`_full_trace`'s winners where t is finite, for tiles that
+    do not overflow; idx is arbitrary where t is inf)."""
     C = basis.shape[0]
     ci = jnp.arange(C)[:, None, None]
     b = jnp.where(valid[..., None, None], basis[ci, slots], jnp.eye(3, dtype=basis.dtype))
@@ -385,7 +386,8 @@ class Renderer:
 
   def _trace_batch(self, basis, o_loc, w, alive):
     """N envs: basis [N, C, Gd, 3, 3], o_loc [N, C, Gd, 3], w [N, C, Gd, 3], alive [N, Gd]
-    -> t [N, C, R], idx [N, C, R], equal to vmap(_full_trace)."""
+    -> t [N, C, R], idx [N, C, R]: vmap(_full_trace)'s winners (idx where t is finite), t up
+    to float rounding."""
     N, C = basis.shape[:2]
     T, P = self.tile_uv.shape[1:3]
     slots, valid, over = jax.vmap(self._candidates)(w, alive)
@@ -646,13 +648,15 @@ def _calibrate_slots(mj_model, cam_ids, geom_ids, offset, groups, radius, axis, 
   """Slot count K per type group: the smallest total sum(K) with at most `target` of tiles
   overflowing (some group with more candidates than its K), over `n_states` seeded joint
   configurations (qpos0 plus uniform +-joint_noise rad/m on limited hinge/slide joints, host
-  MuJoCo). Only speed depends on it: overflowing tiles are traced in full."""
+  MuJoCo); with many groups (over 20,000 combinations) each group gets its own K at
+  target / n_groups instead. Only speed depends on it: overflowing tiles are traced in full."""
   rng = np.random.default_rng(seed)
   m = mj_model
   d = mujoco.MjData(m)
   counts = [[] for _ in groups]
+  # int(): `np.int32 in (mjtJoint, ...)` compares enum == np.int32, which is always False
   moving = [j for j in range(m.njnt) if m.jnt_limited[j]
-            and m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE)]
+            and int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE))]
   for _ in range(n_states):
     d.qpos[:] = m.qpos0
     for j in moving:
@@ -688,7 +692,8 @@ def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str] = ("fron
   cull_tile: tile side in pixels for tile culling (0, the default, = trace every ray against
   every geom; 8 is a good tile); must divide height and width. cull_target: calibration target (fraction of tiles whose
   candidates may exceed a group's slots). cull_budget: fraction of a batch's tiles that may
-  overflow before the batch is traced in full. None of them changes the pixels."""
+  overflow before the batch is traced in full. None of them changes which geom a pixel shows;
+  culled hit distances may differ from the full trace's in the last bits."""
   if cull_tile and (height % cull_tile or width % cull_tile):
     raise ValueError(f"render: cull_tile {cull_tile} must divide the image size {height}x{width}; "
                      f"pick a divisor or cull_tile=0 (no culling)")

@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import math
 import os
+import threading
 import time
 from typing import Any, Callable, Sequence
 
@@ -220,13 +221,15 @@ def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     n = max(1, min(len(jobs), workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
     log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time")
     t0 = time.perf_counter()
-    done = []
+    done = [0]
+    lock = threading.Lock()   # one count and one log call at a time
 
     def compile_one(job):
         job[0].precompile(keys, job[1])
-        done.append(job)   # list.append is atomic under the GIL
-        if len(jobs) > 1:
-            log(f"[eval]   {len(done)}/{len(jobs)} compiled at {time.perf_counter() - t0:.1f}s")
+        with lock:
+            done[0] += 1
+            if len(jobs) > 1:
+                log(f"[eval]   {done[0]}/{len(jobs)} compiled at {time.perf_counter() - t0:.1f}s")
 
     if n == 1:
         for job in jobs:
@@ -289,6 +292,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     programs are compiled before the first episode runs, `compile_workers` at a time
     (default: one per program, at most min(CPU count, 8); XLA compiles outside the GIL), so
     a sweep over many tasks pays about one compile of wall time instead of one per task.
+    Tasks are planned (env resets compiled for the instructions) the same number at a time.
+    Planning and compiling run in worker threads, which call `log` (serialised by a lock
+    while compiling) and do not see the caller's thread-local jax config contexts.
     agent: evaluate this Agent (e.g. `random_agent("base")` for timing) instead of a
     checkpoint; `tasks` must then be given.
     """

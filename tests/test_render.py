@@ -219,6 +219,7 @@ def test_tile_culling_keeps_the_winners(seed=1):
       "cji,cgj->cgi", d.cam_xmat[cull.cam_ids].reshape(-1, 3, 3),
       cull._geom_frames(d)[0][None] - d.cam_xpos[cull.cam_ids][:, None]))(batch)
   _, valid, _ = jax.vmap(cull._candidates)(w, jnp.ones((4, len(cull.geom_ids)), bool))
+  assert sum(cull.cull_slots) < len(cull.geom_ids)
   assert np.asarray(valid).sum(-1).min() < len(cull.geom_ids)
   # nested vmap (2 x 2 envs) and a single unbatched env give the same images
   nested = jax.jit(jax.vmap(jax.vmap(cull.render)))(

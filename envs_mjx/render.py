@@ -330,15 +330,8 @@ class Renderer:
     """One env. w [C, Gd, 3] geom centres in the camera frames, alive [Gd] ->
     slots int32 [C, T, K] (indices into geom_ids, ascending per group), valid bool [C, T, K],
     overflow bool [C, T] (some group has more candidates than slots)."""
-    axis = jnp.asarray(self.tile_axis)                                    # [C, T, 3]
-    dist = jnp.sqrt(jnp.sum(w * w, -1))                                   # [C, Gd]
-    cos_part = _einsum("ctk,cgk->ctg", axis, w)                           # [C, T, Gd]
-    cross = jnp.cross(axis[:, :, None, :], w[:, None, :, :])
-    phi = jnp.arctan2(jnp.sqrt(jnp.sum(cross * cross, -1)), cos_part)     # angle to the axis
-    rad = jnp.asarray(self.geom_radius)
-    alpha = jnp.arcsin(jnp.clip(rad / jnp.maximum(dist, 1e-12), 0.0, 1.0))   # angular radius
-    cand = ((dist <= rad)[:, None, :]
-            | (phi <= jnp.asarray(self.tile_half_angle)[:, :, None] + alpha[:, None, :]))
+    cand = _sphere_meets_cone(w, jnp.asarray(self.geom_radius), jnp.asarray(self.tile_axis),
+                              jnp.asarray(self.tile_half_angle), jnp)     # [C, T, Gd]
     cand = cand & alive[None, None, :]
     slots, valid, over = [], [], []
     for (_, start, stop), k in zip(self.groups, self.cull_slots):
@@ -628,6 +621,19 @@ def geom_bounding_radius(gtype: int, size: np.ndarray) -> float:
   return float(np.linalg.norm(size))   # box (and meshes drawn as their aabb box)
 
 
+def _sphere_meets_cone(w, radius, axis, half, xp):
+  """Bounding spheres (centres w [..., G, 3] in the camera frame, radii [G]) against tile
+  cones (unit axes [..., T, 3], half angles [..., T]) -> bool [..., T, G]: a ray of the cone
+  may hit the sphere (the camera is inside it, or its angle to the axis is at most the half
+  angle plus its angular radius). xp: numpy (calibration) or jax.numpy (render)."""
+  dist = xp.sqrt(xp.sum(w * w, -1))                                       # [..., G]
+  a, c = axis[..., :, None, :], w[..., None, :, :]
+  cross = xp.cross(a, c)
+  phi = xp.arctan2(xp.sqrt(xp.sum(cross * cross, -1)), xp.sum(a * c, -1))   # [..., T, G]
+  alpha = xp.arcsin(xp.clip(radius / xp.maximum(dist, 1e-12), 0.0, 1.0))   # angular radius
+  return (dist <= radius)[..., None, :] | (phi <= half[..., :, None] + alpha[..., None, :])
+
+
 def _tile_cones(rays: np.ndarray, height: int, width: int, tile: int):
   """rays [C, H*W, 3] -> tile order [H*W] (ray index per slot), inverse [H*W], axis [C, T, 3],
   half angle [C, T] (exact over the tile's pixel rays, plus margin)."""
@@ -666,12 +672,9 @@ def _calibrate_slots(mj_model, cam_ids, geom_ids, offset, groups, radius, axis, 
     pos = d.geom_xpos[geom_ids] + np.einsum("gij,gj->gi", d.geom_xmat[geom_ids].reshape(-1, 3, 3), offset)
     for c, cam in enumerate(cam_ids):
       w = (pos - d.cam_xpos[cam]) @ d.cam_xmat[cam].reshape(3, 3)       # [Gd, 3] camera frame
-      dist = np.linalg.norm(w, axis=-1)
-      phi = np.arccos(np.clip(w @ axis[c].T.astype(np.float64) / np.maximum(dist, 1e-12)[:, None], -1, 1))
-      alpha = np.arcsin(np.clip(radius / np.maximum(dist, 1e-12), 0, 1))
-      cand = (dist <= radius)[:, None] | (phi <= half[c][None, :] + alpha[:, None])   # [Gd, T]
+      cand = _sphere_meets_cone(w, radius, axis[c].astype(np.float64), half[c], np)   # [T, Gd]
       for gi, (_, start, stop) in enumerate(groups):
-        counts[gi].append(cand[start:stop].sum(0))
+        counts[gi].append(cand[:, start:stop].sum(1))
   counts = np.stack([np.concatenate(c) for c in counts])                  # [groups, tiles]
   sizes = [stop - start for _, start, stop in groups]
   if math.prod(sizes) > 20000:   # many type groups: each group on its own share of the target

@@ -18,6 +18,7 @@ import math
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Sequence
 
 import jax
@@ -211,14 +212,18 @@ def _instructions(env, keys, seeds) -> list[str]:
 MAX_COMPILE_WORKERS = 8   # default bound on concurrent compiles (host memory of big presets)
 
 
+def _n_workers(n_jobs: int, workers: int | None) -> int:
+    """Threads for n_jobs: `workers`, default min(CPU count, MAX_COMPILE_WORKERS), at most n_jobs."""
+    return max(1, min(n_jobs, workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
+
+
 def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     """AOT-compiles every planned rollout program for the chunk shape of `keys` [B, 2],
     `workers` at a time (threads: lowering traces in Python, XLA compiles outside the GIL).
     Returns the wall seconds."""
-    from concurrent.futures import ThreadPoolExecutor
     jobs = [(run, jnp.asarray(tokens_all[np.minimum(np.arange(len(keys)), len(tokens_all) - 1)]))
             for tokens_all, _, runs in plans.values() for run in runs.values()]
-    n = max(1, min(len(jobs), workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
+    n = _n_workers(len(jobs), workers)
     log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time")
     t0 = time.perf_counter()
     done = [0]
@@ -402,10 +407,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
 
     # Tasks planned in threads: each compiles its env's reset (for the instructions) outside
     # the GIL; on a GPU host that is seconds per task.
-    from concurrent.futures import ThreadPoolExecutor
-    n_plan = max(1, min(len(tasks), compile_workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
     t_plan = time.perf_counter()
-    with ThreadPoolExecutor(n_plan) as ex:
+    with ThreadPoolExecutor(_n_workers(len(tasks), compile_workers)) as ex:
         plans = dict(zip(tasks, ex.map(plan, tasks)))
     log(f"[eval] planned {len(tasks)} task(s) in {time.perf_counter() - t_plan:.1f}s")
     compile_s = _precompile(plans, keys_all[np.minimum(np.arange(bsz), episodes - 1)],

@@ -44,6 +44,8 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    from envs_mjx._cache import enable_compilation_cache
+    enable_compilation_cache()   # a repeated sweep loads its programs (HIRT_JAX_CACHE_DIR=off: none)
     from hirt_jax import evaluate as E
     if not a.ckpt and not a.expert and not a.zero:
         print("eval.py: error: give --ckpt RUN_DIR (or --expert / --zero --tasks ...)", file=sys.stderr)

@@ -38,6 +38,8 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
 
+    from envs_mjx._cache import enable_compilation_cache
+    enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
     agent = None if a.ckpt else E.random_agent(a.preset, a.variant)

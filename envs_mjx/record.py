@@ -260,6 +260,8 @@ def main(argv=None) -> int:
                    help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    from envs_mjx._cache import enable_compilation_cache
+    enable_compilation_cache()   # a second recording reuses the compiled expert rollouts
     try:
         if a.gif:
             for path in export_gifs(a.gif, a.out):

@@ -295,8 +295,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     Compilation: one rollout program per (task, schedule length, ring size); the intervals
     (and the baseline) of a task share it, their schedules being traced arguments. All
     programs are compiled before the first episode runs, `compile_workers` at a time
-    (default: one per program, at most min(CPU count, 8); XLA compiles outside the GIL), so
-    a sweep over many tasks pays about one compile of wall time instead of one per task.
+    (default: one per program, at most min(CPU count, 8)). XLA compiles outside the GIL, so
+    those overlap; tracing and lowering (~16 s a program on 2 CPU cores, see
+    bench/compile_phases.py) hold it and run one after another.
     Tasks are planned (env resets compiled for the instructions) the same number at a time.
     Planning and compiling run in worker threads, which call `log` (serialised by a lock
     while compiling) and do not see the caller's thread-local jax config contexts.

@@ -24,15 +24,6 @@ import hirt_jax  # noqa: F401  (XLA flags before jax)
 
 T_START = time.perf_counter()
 
-
-def _enable_cache() -> None:
-    """JAX's persistent compilation cache (envs_mjx._cache; HIRT_JAX_CACHE_DIR=off disables)."""
-    try:
-        from envs_mjx._cache import enable_compilation_cache
-    except ImportError:
-        return
-    enable_compilation_cache()
-
 DEFAULT_DATA = os.path.join("demos", "default")
 # Defaults sized for ~15 min wall on 2 shared CPU cores (measured, BENCHMARKS.md "Main job").
 DEFAULT_TASKS = ("reach", "button")   # coloured target / button among distractors
@@ -166,7 +157,8 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    _enable_cache()
+    from envs_mjx._cache import enable_compilation_cache
+    enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
     vlm_sets = []
     if args.vlm_weights is not None:
         from hirt_jax.weights import instructblip as W

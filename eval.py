@@ -12,7 +12,11 @@ from __future__ import annotations
 import hirt_jax  # noqa: F401  (sets the XLA flag before jax initialises)
 
 import argparse
+import os
 import sys
+
+# Evaluation worker processes share the accelerator with this one: allocate as needed.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 def parse_args(argv=None):
@@ -38,6 +42,8 @@ def parse_args(argv=None):
     p.add_argument("--speed-calls", type=int, default=100)
     p.add_argument("--compile-workers", type=int, default=None,
                    help="rollout programs compiled at once (default: min(CPU count, 8))")
+    p.add_argument("--processes", type=int, default=None,
+                   help="worker processes, one group of tasks each (default: min(tasks, CPU count // 2, 8))")
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
     return p.parse_args(argv)
 
@@ -54,7 +60,8 @@ def main(argv=None) -> int:
     common = dict(intervals=a.intervals, episodes=a.episodes, split=a.split, latency=a.latency,
                   latency_mode=a.latency_mode, seed=a.seed, videos=a.videos, out_dir=a.out,
                   time_scale=a.time_scale, batch_size=a.batch_size, speed_calls=a.speed_calls,
-                  timings_ms=timings or None, compile_workers=a.compile_workers)
+                  timings_ms=timings or None, compile_workers=a.compile_workers,
+                  processes=a.processes)
     records = []
     try:
         for ck in a.ckpt:

@@ -16,7 +16,10 @@ import hirt_jax  # noqa: F401  (XLA flag before jax)
 
 import argparse
 import json
+import os
 import time
+
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")   # workers share the device
 
 from hirt_jax import speed
 
@@ -34,6 +37,8 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--split", default="seen")
     p.add_argument("--compile-workers", type=int, default=None)
+    p.add_argument("--processes", type=int, default=None,
+                   help="worker processes (default: min(tasks, CPU count // 2, 8))")
     p.add_argument("--speed-calls", type=int, default=speed.MIN_CALLS)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -53,12 +58,15 @@ def main(argv=None):
 
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
-                      compile_workers=a.compile_workers, agent=agent, log=log)
+                      compile_workers=a.compile_workers, processes=a.processes, agent=agent,
+                      log=log)
     if not recs:
         raise SystemExit("eval sweep: no records")
     total = time.perf_counter() - t0
     tasks = list(dict.fromkeys(r["task"] for r in recs))
-    compile_s = recs[0]["compile_s_all_tasks"]
+    # In one process, compile_s_all_tasks is one number for all tasks; with worker processes
+    # each worker reports its own, and their compiles and episodes overlap in time.
+    compile_s = max(r["compile_s_all_tasks"] for r in recs)
     run_s = sum(r["wall_s"] for r in recs)
     env_steps = sum(r["episodes"] * r["episode_length"] for r in recs)
     hw = speed.hardware_info()
@@ -68,9 +76,9 @@ def main(argv=None):
     print(f"{'task':14s} {'k':>3s} {'wall s':>8s} {'env steps/s':>12s}")
     for r in recs:
         print(f"{r['task']:14s} {r['interval']:3d} {r['wall_s']:8.2f} {r['env_steps_per_s']:12.0f}")
-    print(f"total {total:.1f} s = init {t_init:.1f} + compile {compile_s:.1f} (all tasks, concurrent) "
-          f"+ episodes {run_s:.1f} + speed probe / setup {total - t_init - compile_s - run_s:.1f}; "
-          f"{env_steps} env steps, {env_steps / run_s:.0f} env steps/s while running")
+    print(f"total {total:.1f} s wall: agent {t_init:.1f}, rollout compile {compile_s:.1f} (longest "
+          f"process), episodes {run_s:.1f} summed over settings (worker processes overlap); "
+          f"{env_steps} env steps, {env_steps / (total - t_init):.0f} env steps/s over the sweep")
     out = {"bench": "eval_sweep", "preset": None if a.ckpt else a.preset,
            "variant": None if a.ckpt else a.variant, "ckpt": a.ckpt, "tasks": tasks,
            "intervals": a.intervals, "episodes": a.episodes, "batch_size": a.batch_size,

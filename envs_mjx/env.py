@@ -141,6 +141,7 @@ class Env:
         # trace instead of re-tracing MJX (seconds of Python each). XLA inlines them.
         self._reset_jit = jax.jit(self._reset)
         self._step_jit = jax.jit(self._step)
+        self._sample_task_jit = jax.jit(self._sample_task)
 
     # -- setup helpers -----------------------------------------------------------------------
 
@@ -194,9 +195,19 @@ class Env:
         """key: PRNG key (one env) -> State."""
         return self._reset_jit(key)
 
+    def sample_task(self, key: jax.Array) -> dict:
+        """key: PRNG key (one env) -> the task layout `reset(key)` puts in `info["task"]`, without
+        physics or rendering: a small program, enough for `instruction` (evaluation plans
+        its instructions with it instead of compiling a whole reset)."""
+        return self._sample_task_jit(key)
+
+    def _sample_task(self, key: jax.Array) -> dict:
+        k_task = jax.random.split(key, 3)[0]      # the first of `_reset`'s three keys
+        return self.family.sample(k_task, self.args, self.split, self.mj_model)
+
     def _reset(self, key: jax.Array) -> State:
-        k_task, k_ee, k_scene = jax.random.split(key, 3)
-        tinfo = self.family.sample(k_task, self.args, self.split, self.mj_model)
+        _, k_ee, k_scene = jax.random.split(key, 3)
+        tinfo = self._sample_task(key)
         if "qpos_objects" not in tinfo or "colour_ids" not in tinfo:
             raise ValueError(f"task {self.args.family!r}: sample() must return 'qpos_objects' and 'colour_ids'")
         qobj = jnp.asarray(tinfo["qpos_objects"], jnp.float32).reshape(-1)

@@ -175,7 +175,8 @@ def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0) -> 
                  context=int(cfg.context_len), max_text_len=int(cfg.max_text_len),
                  tokenize=tokenize, tasks=(), env_config={},
                  vlm_every_step=bool(cfg.vlm_every_step), views=_policy_views(cfg),
-                 meta={"ckpt": None, "preset": preset, "variant": variant})
+                 meta={"ckpt": None, "preset": preset, "variant": variant,
+                       "random_agent": {"preset": preset, "variant": variant, "seed": seed}})
 
 
 def expert_agent(tasks, env_config=None) -> Agent:
@@ -201,8 +202,13 @@ def zero_agent(tasks, env_config=None) -> Agent:
 
 # ----------------------------------------------------------------------------- running
 def _instructions(env, keys, seeds) -> list[str]:
-    st = jax.jit(jax.vmap(env.reset))(keys)
-    info = jax.tree_util.tree_map(np.asarray, st.info)
+    """One instruction per episode, from the task layouts alone when the env can draw them
+    without a reset (`sample_task`: a small program instead of a whole reset's compile)."""
+    if hasattr(env, "sample_task"):
+        info = jax.jit(jax.vmap(env.sample_task))(keys)
+    else:
+        info = jax.jit(jax.vmap(env.reset))(keys).info
+    info = jax.tree_util.tree_map(np.asarray, info)
     out = []
     for i, s in enumerate(seeds):
         out.append(env.instruction(jax.tree_util.tree_map(lambda x: x[i], info), int(s)))
@@ -269,6 +275,129 @@ def _tasks_and_env_config(ckpt_path, which, tasks, who: str):
     return tasks, env_cfg
 
 
+def _image_hw(env) -> tuple[int, int]:
+    """(H, W) of the env's wrist images, from its config or else from a traced reset."""
+    size = getattr(getattr(env, "cfg", None), "image_size", None)
+    if size:
+        return int(size), int(size)
+    st = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 1))
+    return tuple(st.obs["wrist"].shape[1:3])
+
+
+def _speed_fields(sp: dict, k: int, zero: bool = False) -> dict:
+    """A record's speed-protocol fields for interval k (zeros for the do-nothing baseline)."""
+    v, p, s = (0.0, 0.0, 0.0) if zero else (sp["vlm_ms"], sp["policy_ms"], sp["step_ms"])
+    return {"vlm_ms": v, "policy_ms": p, "step_ms": s,
+            "hz_in_turn": speed.effective_hz(p, v, k, "in-turn"),
+            "hz_parallel": speed.effective_hz(p, v, k, "parallel"),
+            "device_kind": sp["device_kind"], "cpu": sp["cpu"]}
+
+
+def _import_path(fn) -> str | None:
+    """"module:qualname" of a module-level function (a child process can import it), else None."""
+    mod, qual = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
+    if not mod or mod == "__main__" or "<" in qual:
+        return None
+    return f"{mod}:{qual}"
+
+
+def _import_object(path: str):
+    import importlib
+    mod, qual = path.split(":", 1)
+    obj = importlib.import_module(mod)
+    for part in qual.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory) -> int:
+    """Worker processes for an evaluation: see `evaluate`. rebuildable: a worker can build
+    the same agent (from the checkpoint / expert / baseline arguments or a random_agent spec)."""
+    if processes is None:
+        if not rebuildable or user_factory is not None:
+            return 1
+        return max(1, min(n_tasks, (os.cpu_count() or 1) // 2, MAX_COMPILE_WORKERS))
+    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+        raise EvalError(f"processes must be an integer >= 1, got {processes!r}")
+    if processes > 1 and n_tasks > 1:
+        if not rebuildable:
+            raise EvalError("processes > 1 needs an agent a worker can rebuild (a checkpoint, "
+                            "the expert, the baseline or random_agent); use processes=1")
+        if user_factory is not None and _import_path(user_factory) is None:
+            raise EvalError("processes > 1 needs env_factory to be a module-level function "
+                            "(workers import it); use processes=1")
+    return min(processes, n_tasks)
+
+
+def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
+    """Runs one worker's share of an evaluation (`hirt_jax.eval_worker`): `spec` is the JSON
+    that `evaluate` wrote for it (agent, env factory, keyword arguments, its tasks)."""
+    agent = random_agent(**spec["random_agent"]) if spec.get("random_agent") else None
+    factory = _import_object(spec["env_factory"]) if spec.get("env_factory") else None
+    return evaluate(None if agent is not None else spec["ckpt"], which=spec["which"],
+                    expert=spec["expert"], baseline=spec["baseline"], agent=agent,
+                    env_factory=factory, processes=1, log=log, **spec["kwargs"])
+
+
+def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> list[dict]:
+    """Starts one `python -m hirt_jax.eval_worker` per (tasks, spec) job, relays their "[eval]"
+    lines to `log`, waits for all and returns their records in job order. A failed worker
+    raises EvalError with its last line of output; the others are stopped."""
+    import collections
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    tmp = tempfile.mkdtemp(prefix="hirt_eval_")
+    cache = jax.config.jax_compilation_cache_dir
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",   # share the device
+           "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
+           "HIRT_JAX_CACHE_DIR": str(cache) if cache else "off"}
+    procs, readers, tails = [], [], []
+
+    def relay(i, names, stream, tail):
+        for line in stream:
+            line = line.rstrip()
+            if line:
+                tail.append(line)
+            if line.startswith("[eval]"):
+                log(f"[worker {i}: {','.join(names)}]{line[6:]}")
+
+    try:
+        for i, (names, spec) in enumerate(jobs):
+            spec_path = os.path.join(tmp, f"spec{i}.json")
+            with open(spec_path, "w") as f:
+                json.dump(spec, f)
+            p = subprocess.Popen([sys.executable, "-m", "hirt_jax.eval_worker", spec_path,
+                                  os.path.join(tmp, f"out{i}.json")], stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True, env=env)
+            tails.append(collections.deque(maxlen=1))
+            readers.append(threading.Thread(target=relay, args=(i, names, p.stdout, tails[-1]),
+                                            daemon=True))
+            readers[-1].start()
+            procs.append(p)
+        for p in procs:
+            p.wait()
+        for t in readers:
+            t.join()
+        for i, ((names, _), p) in enumerate(zip(jobs, procs)):
+            if p.returncode != 0:
+                last = tails[i][-1] if tails[i] else "(no output)"
+                raise EvalError(f"evaluation worker {i} ({', '.join(names)}) exited with code "
+                                f"{p.returncode}: {last}")
+        records = []
+        for i in range(len(jobs)):
+            with open(os.path.join(tmp, f"out{i}.json")) as f:
+                records += json.load(f)["records"]
+        return records
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        import shutil
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
              episodes: int = 50, split: str = "seen", latency: int = 0,
              latency_mode: str = "none", seed: int = 0, videos: int = 0,
@@ -277,7 +406,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
              env_factory: Callable | None = None, which: str = "best",
              log: Callable = print, baseline: str | None = None,
              with_baseline: bool = False, compile_workers: int | None = None,
-             agent: "Agent | None" = None) -> list[dict]:
+             agent: "Agent | None" = None, processes: int | None = None,
+             _measured: dict | None = None) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
 
@@ -298,11 +428,20 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     (default: one per program, at most min(CPU count, 8)). XLA compiles outside the GIL, so
     those overlap; tracing and lowering (~16 s a program on 2 CPU cores, see
     bench/compile_phases.py) hold it and run one after another.
-    Tasks are planned (env resets compiled for the instructions) the same number at a time.
+    Tasks are planned (task layouts drawn for the instructions) the same number at a time.
     Planning and compiling run in worker threads, which call `log` (serialised by a lock
     while compiling) and do not see the caller's thread-local jax config contexts.
     agent: evaluate this Agent (e.g. `random_agent("base")` for timing) instead of a
     checkpoint; `tasks` must then be given.
+
+    processes: evaluate the tasks in this many worker processes (`hirt_jax.eval_worker`, one
+    group of tasks each), so that their tracing, which holds the GIL, runs in parallel too.
+    Default: min(tasks, CPU count // 2, 8) when the agent and envs can be rebuilt in a child
+    process (a checkpoint, the expert, the baseline or a `random_agent`, default envs), else 1.
+    Workers share the device; this process compiles the speed probe meanwhile and times it
+    after they finish, on a quiet machine (latency-aware modes time it first: their
+    schedules need it), and writes its timings into every record. Per-setting `wall_s` and
+    `env_steps_per_s` then include the sharing of the device with the other workers.
     """
     intervals = check_intervals(intervals)
     if split not in SPLITS:
@@ -314,6 +453,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if time_scale <= 0:
         raise EvalError(f"time scale must be > 0, got {time_scale}")
     seeds = episode_seeds(episodes, seed)
+    rebuildable = agent is None or agent.meta.get("random_agent") is not None
     if agent is not None and (ckpt_path is not None or expert or baseline is not None):
         raise EvalError("give either agent= or a checkpoint / expert / baseline, not both")
     if agent is not None and not tasks:
@@ -332,6 +472,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     tasks = tuple(tasks or agent.tasks)
     if not tasks:
         raise EvalError("no tasks given and the checkpoint names none")
+    user_factory = env_factory
     if env_factory is None:
         env_factory = _default_env_factory(agent.env_config)
     ctrl_dt = getattr(env_factory, "ctrl_dt", 0.05)
@@ -350,20 +491,51 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         except ValueError as e:
             raise EvalError(str(e)) from None
 
-    # Speed protocol at batch 1 on this hardware (the expert costs nothing by definition).
-    first = envs[tasks[0]]
-    st0 = jax.vmap(first.reset)(jax.random.split(jax.random.PRNGKey(0), 1))
-    H, W = st0.obs["wrist"].shape[1:3]
-    if agent.policy is None or baseline is not None:
-        sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info()}
-    else:
-        log(f"[eval] {agent.name}: timing the modules at batch 1 ({speed_calls} calls each)")
-        sp = speed.measure_modules(agent.vlm_fn, agent.policy, (H, W), agent.context,
-                                   agent.max_text_len, n=speed_calls, views=len(agent.views))
-    if timings_ms:
-        sp = {**sp, **{k: float(v) for k, v in timings_ms.items()}, "timings_given": True}
-    log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
-        f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})")
+    # Speed protocol at batch 1 on this hardware (the expert costs nothing by definition):
+    # its three programs compile in the background while the rollouts are planned and
+    # compiled; the timed calls run once those compiles are done.
+    pool, probe = None, None
+    if agent.policy is not None and baseline is None and _measured is None:
+        log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
+        pool = ThreadPoolExecutor(1)
+        probe = pool.submit(speed.compile_modules, agent.vlm_fn, agent.policy,
+                            _image_hw(envs[tasks[0]]), agent.context, agent.max_text_len,
+                            views=len(agent.views))
+
+    def finish_probe() -> dict:
+        sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(),
+              **(_measured or {})}
+        if probe is not None:
+            log(f"[eval] {agent.name}: timing the modules at batch 1 ({speed_calls} calls each)")
+            sp = speed.time_modules(probe.result(), n=speed_calls)
+            pool.shutdown()
+        if timings_ms:
+            sp = {**sp, **{k: float(v) for k, v in timings_ms.items()}, "timings_given": True}
+        if _measured is None:
+            log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
+                f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})")
+        return sp
+
+    sp = finish_probe() if latency_mode != "none" else None   # their schedules need it now
+
+    n_proc = _n_processes(processes, len(tasks), rebuildable, user_factory)
+    if n_proc > 1:
+        groups = [tasks[i::n_proc] for i in range(n_proc)]
+        kwargs = dict(intervals=list(intervals), episodes=episodes, split=split, latency=latency,
+                      latency_mode=latency_mode, seed=seed, videos=videos, out_dir=out_dir,
+                      time_scale=time_scale, timings_ms=timings_ms, batch_size=batch_size,
+                      with_baseline=with_baseline, compile_workers=compile_workers,
+                      _measured={k: sp[k] for k in ("vlm_ms", "policy_ms", "step_ms")} if sp else {})
+        spec = {"ckpt": ckpt_path, "which": which, "expert": expert, "baseline": baseline,
+                "random_agent": agent.meta.get("random_agent"),
+                "env_factory": None if user_factory is None else _import_path(user_factory)}
+        log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
+        recs = _run_workers([(g, {**spec, "kwargs": {**kwargs, "tasks": list(g)}}) for g in groups],
+                            log)
+        sp = sp or finish_probe()
+        by_task = {t: [r for r in recs if r["task"] == t] for t in tasks}
+        return [{**r, **_speed_fields(sp, r["interval"], r["variant"] == "do-nothing")}
+                for t in tasks for r in by_task[t]]
 
     vid_dir = None
     if videos and out_dir:
@@ -414,6 +586,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     log(f"[eval] planned {len(tasks)} task(s) in {time.perf_counter() - t_plan:.1f}s")
     compile_s = _precompile(plans, keys_all[np.minimum(np.arange(bsz), episodes - 1)],
                             compile_workers, log)
+    sp = sp or finish_probe()
 
     records = []
     for task in tasks:
@@ -422,7 +595,6 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         tokens_all, settings, runs = plans[task]
         for k, zero, sch in settings:
             name_k = "do-nothing" if zero else agent.name
-            sp_k = {**sp, "vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0} if zero else sp
             mode_k = "none" if zero else latency_mode
             succ, steps = [], []
             n_vlm = n_pol = 0
@@ -461,10 +633,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                    "mean_steps": float(steps[succ].mean()) if s else None,
                    "mean_steps_all": float(steps.mean()), "episode_length": n_steps,
                    "vlm_calls_per_episode": n_vlm, "policy_calls_per_episode": n_pol,
-                   "vlm_ms": sp_k["vlm_ms"], "policy_ms": sp_k["policy_ms"], "step_ms": sp_k["step_ms"],
-                   "hz_in_turn": speed.effective_hz(sp_k["policy_ms"], sp_k["vlm_ms"], k, "in-turn"),
-                   "hz_parallel": speed.effective_hz(sp_k["policy_ms"], sp_k["vlm_ms"], k, "parallel"),
-                   "device_kind": sp["device_kind"], "cpu": sp["cpu"], "seed": int(seed),
+                   **_speed_fields(sp, k, zero), "seed": int(seed),
                    "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
                    "compile_s_all_tasks": compile_s,
                    "env_steps_per_s": episodes * n_steps / wall}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import platform
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
 import jax
@@ -73,17 +74,16 @@ def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-tu
     return float("inf") if t <= 0 else 1e3 / t
 
 
-def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
-                    context: int, token_len: int, n: int = MIN_CALLS, key: Any = None,
-                    views: int = 1) -> dict:
-    """Latency (ms) at batch 1 of the VLM, the policy and the whole agent step (no physics,
-    no rendering). vlm_fn(image [1,H,W,3] u8, tokens [1,L]) -> latent [1,D];
-    policy_fn(frames [1,T,H,W,3*views] u8, mask [1,T], latent [1,D]) -> action [1,4].
-    Returns {'vlm_ms', 'policy_ms', 'step_ms', '*_p10_ms', '*_p90_ms', 'n', **hardware_info()}.
-    """
+def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
+                    context: int, token_len: int, key: Any = None, views: int = 1,
+                    workers: int = 3) -> list[tuple[str, Callable, tuple]]:
+    """Ahead-of-time compiles the three programs `measure_modules` times, `workers` at a time
+    (threads: XLA compiles outside the GIL), so a caller can compile them while it compiles
+    other programs and time them later (`time_modules`) on a quiet machine.
+    Returns [(name, executable, args)] for "vlm", "policy" and "step"."""
     H, W = image_hw
     key = jax.random.PRNGKey(0) if key is None else key
-    k1, k2 = jax.random.split(key)
+    k1, k2, k3 = jax.random.split(key, 3)
     image = jax.random.randint(k1, (1, H, W, 3), 0, 256).astype(jnp.uint8)
     frames = jax.random.randint(k2, (1, context, H, W, 3 * views), 0, 256).astype(jnp.uint8)
     wrist = frames[:, -1]
@@ -93,26 +93,56 @@ def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     # host-side flattening of the parameter pytree (microseconds; inside the rollout's scan
     # it is paid once per episode).
     vlm_p, pol_p = as_jit_arg(vlm_fn), as_jit_arg(policy_fn)
-    apply = jax.jit(lambda f, *a: f(*a))
-    latent = apply(vlm_p, image, tokens)
 
-    @jax.jit
+    def apply(f, *a):
+        return f(*a)
+
+    z = jax.eval_shape(apply, vlm_p, image, tokens)     # the latent's shape: no VLM compile
+    latent = jax.random.normal(k3, z.shape).astype(z.dtype)
+
     def agent_step(vlm_p, pol_p, frames, mask, image, wrist, tokens):
         z = vlm_p(image, tokens)
         frames = jnp.concatenate([frames[:, 1:], wrist[:, None]], 1)
         mask = jnp.concatenate([mask[:, 1:], jnp.ones_like(mask[:, :1])], 1)
         return pol_p(frames, mask, z), frames, mask
 
+    jobs = (("vlm", apply, (vlm_p, image, tokens)),
+            ("policy", apply, (pol_p, frames, mask, latent)),
+            ("step", agent_step, (vlm_p, pol_p, frames, mask, image, wrist, tokens)))
+
+    def build(job):
+        name, fn, args = job
+        return name, jax.jit(fn).lower(*args).compile(), args
+
+    if workers <= 1:
+        return [build(j) for j in jobs]
+    with ThreadPoolExecutor(min(workers, len(jobs))) as ex:
+        return list(ex.map(build, jobs))
+
+
+def time_modules(compiled: list[tuple[str, Callable, tuple]], n: int = MIN_CALLS) -> dict:
+    """Median / p10 / p90 latency (ms) of each `compile_modules` program at batch 1.
+    Returns {'vlm_ms', 'policy_ms', 'step_ms', '*_p10_ms', '*_p90_ms', 'n', **hardware_info()}."""
     out = {"n": n}
-    for name, fn, args in (("vlm", apply, (vlm_p, image, tokens)),
-                           ("policy", apply, (pol_p, frames, mask, latent)),
-                           ("step", agent_step, (vlm_p, pol_p, frames, mask, image, wrist, tokens))):
+    for name, fn, args in compiled:
         r = time_calls(fn, *args, n=n)
         out[f"{name}_ms"] = r["median_ms"]
         out[f"{name}_p10_ms"] = r["p10_ms"]
         out[f"{name}_p90_ms"] = r["p90_ms"]
     out.update(hardware_info())
     return out
+
+
+def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
+                    context: int, token_len: int, n: int = MIN_CALLS, key: Any = None,
+                    views: int = 1) -> dict:
+    """Latency (ms) at batch 1 of the VLM, the policy and the whole agent step (no physics,
+    no rendering). vlm_fn(image [1,H,W,3] u8, tokens [1,L]) -> latent [1,D];
+    policy_fn(frames [1,T,H,W,3*views] u8, mask [1,T], latent [1,D]) -> action [1,4].
+    Returns {'vlm_ms', 'policy_ms', 'step_ms', '*_p10_ms', '*_p90_ms', 'n', **hardware_info()}.
+    """
+    return time_modules(compile_modules(vlm_fn, policy_fn, image_hw, context, token_len, key=key,
+                                        views=views), n=n)
 
 
 def hz_table(t_policy_ms: float, t_vlm_ms: float, intervals) -> list[dict]:

@@ -81,6 +81,10 @@ def test_splits_change_scene_colours_and_instruction():
     r_unseen = jax.vmap(lambda k: unseen._geom_rgba(k, jnp.zeros(3, jnp.int32)))(keys)
     np.testing.assert_allclose(r_seen[:, g], np.broadcast_to(SEEN_SCENE, (4, 3, 4)))
     assert not np.any(np.all(np.isclose(r_unseen[:, g], SEEN_SCENE), axis=(1, 2)))
+    # sample_task (what evaluation plans instructions with) = the layout reset draws
+    tinfo = jax.vmap(unseen.sample_task)(keys)
+    reset_task = jax.jit(jax.vmap(unseen.reset))(keys).info["task"]
+    jax.tree_util.tree_map(np.testing.assert_array_equal, tinfo, reset_task)
     info = {"task": {"colour_ids": np.array([2, 0, 1])}}
     text = seen.instruction(info, np.random.default_rng(0))
     assert "blue" in text and "red" not in text

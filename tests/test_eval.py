@@ -153,6 +153,13 @@ def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):
     monkeypatch.setattr(R, "make_rollout", lambda *a, **k: _no_precompile(make(*a, **k)))
     plain = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, **kw)]
     assert one == two == plain
+    # One worker process per task (the module-level fake factory is imported there): the
+    # same records, with this process's speed probe written into them.
+    procs = E.evaluate(tiny_ckpt, processes=2, **kw)
+    assert [{k: r[k] for k in keep} for r in procs] == one
+    assert all((r["vlm_ms"] > 0) == (r["variant"] == "hirt") for r in procs)
+    with pytest.raises(E.EvalError, match="module-level"):
+        E.evaluate(tiny_ckpt, processes=2, **{**kw, "env_factory": lambda t, s: fake_factory(t, s)})
     assert [(r["task"], r["variant"], r["interval"]) for r in one] == [
         ("fake", "hirt", 1), ("fake", "hirt", 2), ("fake", "do-nothing", 1),
         ("fake2", "hirt", 1), ("fake2", "hirt", 2), ("fake2", "do-nothing", 1)]

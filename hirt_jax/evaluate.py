@@ -230,13 +230,15 @@ def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     jobs = [(run, jnp.asarray(tokens_all[np.minimum(np.arange(len(keys)), len(tokens_all) - 1)]))
             for tokens_all, _, runs in plans.values() for run in runs.values()]
     n = _n_workers(len(jobs), workers)
-    log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time")
+    options = R.rollout_compiler_options()
+    log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time"
+        + (f" ({', '.join(f'{k}={v}' for k, v in options.items())})" if options else ""))
     t0 = time.perf_counter()
     done = [0]
     lock = threading.Lock()   # one count and one log call at a time
 
     def compile_one(job):
-        job[0].precompile(keys, job[1])
+        job[0].precompile(keys, job[1], options)
         with lock:
             done[0] += 1
             if len(jobs) > 1:
@@ -493,14 +495,15 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
 
     # Speed protocol at batch 1 on this hardware (the expert costs nothing by definition):
     # its three programs compile in the background while the rollouts are planned and
-    # compiled; the timed calls run once those compiles are done.
+    # compiled, with the rollouts' compile options (so the latencies are those of the kernels
+    # the episodes run); the timed calls run once those compiles are done.
     pool, probe = None, None
     if agent.policy is not None and baseline is None and _measured is None:
         log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
         pool = ThreadPoolExecutor(1)
         probe = pool.submit(speed.compile_modules, agent.vlm_fn, agent.policy,
                             _image_hw(envs[tasks[0]]), agent.context, agent.max_text_len,
-                            views=len(agent.views))
+                            views=len(agent.views), compiler_options=R.rollout_compiler_options())
 
     def finish_probe() -> dict:
         sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(),

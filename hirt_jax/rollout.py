@@ -70,6 +70,24 @@ PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
 LATENCY_MODES = ("none", "parallel", "in-turn")
 
+# XLA:GPU compile options for evaluation rollouts, which are compiled once and then run for
+# seconds: GEMMs on cuBLAS instead of Triton (no Triton kernel is compiled per candidate
+# tiling) and autotuning without its buffer initialisation and correctness checks. On one
+# H100, 8 base-preset rollout programs compiled at once took 112-135 s instead of 292-334 s
+# (BENCHMARKS.md, session 7); autotuning off altogether (level 0) compiled as fast but ran the
+# episodes several times slower.
+GPU_ROLLOUT_COMPILE_OPTIONS = {"xla_gpu_enable_triton_gemm": False, "xla_gpu_autotune_level": 1}
+
+
+def rollout_compiler_options() -> dict:
+    """`GPU_ROLLOUT_COMPILE_OPTIONS` on a GPU backend ({} elsewhere), less any option the
+    user set in $XLA_FLAGS (theirs wins)."""
+    import os
+    if jax.default_backend() != "gpu":
+        return {}
+    user = os.environ.get("XLA_FLAGS", "")
+    return {k: v for k, v in GPU_ROLLOUT_COMPILE_OPTIONS.items() if f"--{k}" not in user}
+
 
 # ----------------------------------------------------------------------------------------
 # Schedule (host side, static)
@@ -429,11 +447,12 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
         exe = compiled.get(shapes(a))
         return exe(*a) if exe is not None else jitted(*a)
 
-    def precompile(keys, tokens) -> None:
+    def precompile(keys, tokens, compiler_options: dict | None = None) -> None:
         """Compiles ahead of time for the shapes of (keys, tokens); later calls with those
-        shapes run the executable. Thread-safe, so several rollouts can compile at once."""
+        shapes run the executable. Thread-safe, so several rollouts can compile at once.
+        compiler_options: XLA options for this compile (e.g. `rollout_compiler_options()`)."""
         a = args(keys, tokens, None, False)
-        compiled[shapes(a)] = jitted.lower(*a).compile()
+        compiled[shapes(a)] = jitted.lower(*a).compile(compiler_options=compiler_options or None)
 
     call.schedule = schedule
     call.jitted = jitted

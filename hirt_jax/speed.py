@@ -76,10 +76,12 @@ def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-tu
 
 def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
                     context: int, token_len: int, key: Any = None, views: int = 1,
-                    workers: int = 3) -> list[tuple[str, Callable, tuple]]:
+                    workers: int = 3, compiler_options: dict | None = None
+                    ) -> list[tuple[str, Callable, tuple]]:
     """Ahead-of-time compiles the three programs `measure_modules` times, `workers` at a time
     (threads: XLA compiles outside the GIL), so a caller can compile them while it compiles
     other programs and time them later (`time_modules`) on a quiet machine.
+    compiler_options: XLA options for these compiles (evaluation passes the rollouts' own).
     Returns [(name, executable, args)] for "vlm", "policy" and "step"."""
     H, W = image_hw
     key = jax.random.PRNGKey(0) if key is None else key
@@ -112,7 +114,7 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
 
     def build(job):
         name, fn, args = job
-        return name, jax.jit(fn).lower(*args).compile(), args
+        return name, jax.jit(fn).lower(*args).compile(compiler_options=compiler_options or None), args
 
     if workers <= 1:
         return [build(j) for j in jobs]

@@ -166,7 +166,7 @@ def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):
 
 
 def _no_precompile(run):
-    run.precompile = lambda keys, tokens: None
+    run.precompile = lambda keys, tokens, options=None: None
     return run
 
 
@@ -177,8 +177,17 @@ def test_precompiled_rollout_skips_the_jit_cache():
                          R.Schedule.ideal(5, 1), 1, shard=False)
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
     toks = jnp.ones((3, 4), jnp.int32)
-    run.precompile(keys, toks)
+    # the GPU compile options are real XLA option names (a typo fails this compile on CPU too)
+    run.precompile(keys, toks, R.GPU_ROLLOUT_COMPILE_OPTIONS)
     run(keys, toks, R.Schedule.ideal(5, 2))
     assert run.jitted._cache_size() == 0          # served by the AOT executable
     run(jax.random.split(jax.random.PRNGKey(0), 2), toks[:2])   # other shapes: jit path
     assert run.jitted._cache_size() == 1
+
+
+def test_rollout_compiler_options_gpu_only_and_user_flags_win(monkeypatch):
+    from hirt_jax import rollout as R
+    assert R.rollout_compiler_options() == {}                      # CPU backend here
+    monkeypatch.setattr(R.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=4")
+    assert R.rollout_compiler_options() == {"xla_gpu_enable_triton_gemm": False}

@@ -81,14 +81,19 @@ def random_params(cfg: HiRTConfig, seed: int = 0) -> Params:
     For timing only (speed does not depend on the values): the base preset's init program
     compiles for ~2 min and runs for over a minute on 2 CPU cores. Values: leaves of rank >= 2
     N(0, 1/fan_in) with fan_in = prod(shape[:-1]), 1-D leaves named "scale" 1, other 1-D 0.
+    The normal values come from one pool of 2^20 draws, each leaf a run of it from a random
+    offset (repeating in leaves larger than the pool): filling the base preset's 456M values
+    this way takes a fraction of a second instead of seconds of sampling.
     Not the model's initialisation; deterministic in ``seed``."""
     abstract = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
     rng = np.random.default_rng(seed)
+    pool = rng.standard_normal(1 << 20, dtype=np.float32)
 
     def fill(path, leaf):
         shape = tuple(leaf.shape)
         if len(shape) >= 2:
-            x = rng.standard_normal(shape, dtype=np.float32) / math.sqrt(math.prod(shape[:-1]))
+            run = np.roll(pool, -int(rng.integers(pool.size))) / np.float32(math.sqrt(math.prod(shape[:-1])))
+            x = np.resize(run, shape)
         else:
             x = np.full(shape, 1.0 if getattr(path[-1], "key", None) == "scale" else 0.0, np.float32)
         return jnp.asarray(x, leaf.dtype)

@@ -533,6 +533,11 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                 "random_agent": agent.meta.get("random_agent"),
                 "env_factory": None if user_factory is None else _import_path(user_factory)}
         log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
+        if jax.default_backend() == "gpu" and \
+                os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "true").lower() not in ("false", "0"):
+            log("[eval] note: this process preallocated most of the GPU memory and the workers "
+                "share the rest; set XLA_PYTHON_CLIENT_PREALLOCATE=false before jax starts, as "
+                "eval.py does")
         recs = _run_workers([(g, {**spec, "kwargs": {**kwargs, "tasks": list(g)}}) for g in groups],
                             log)
         sp = sp or finish_probe()

@@ -82,6 +82,9 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     (threads: XLA compiles outside the GIL), so a caller can compile them while it compiles
     other programs and time them later (`time_modules`) on a quiet machine.
     compiler_options: XLA options for these compiles (evaluation passes the rollouts' own).
+    Each executable is called once here too: a first call has one-off costs (on a GPU sweep
+    the three warm-ups plus 300 timed calls took 10.6 s where the timed calls need ~3 s), and
+    they belong with the compile, not with the quiet-machine timing.
     Returns [(name, executable, args)] for "vlm", "policy" and "step"."""
     H, W = image_hw
     key = jax.random.PRNGKey(0) if key is None else key
@@ -114,7 +117,9 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
 
     def build(job):
         name, fn, args = job
-        return name, jax.jit(fn).lower(*args).compile(compiler_options=compiler_options or None), args
+        exe = jax.jit(fn).lower(*args).compile(compiler_options=compiler_options or None)
+        jax.block_until_ready(exe(*args))
+        return name, exe, args
 
     if workers <= 1:
         return [build(j) for j in jobs]

@@ -38,6 +38,28 @@ class EvalError(ValueError):
     """Bad evaluation input (one-line message)."""
 
 
+class _Background:
+    """fn(*args, **kw) in a daemon thread (an abandoned evaluation never holds up the
+    interpreter's exit); `result()` waits and returns it or raises its exception."""
+
+    def __init__(self, fn, *args, **kw):
+        self._out: dict = {}
+
+        def target():
+            try:
+                self._out["value"] = fn(*args, **kw)
+            except BaseException as e:  # noqa: BLE001 - re-raised in result()
+                self._out["error"] = e
+        self._thread = threading.Thread(target=target, daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["value"]
+
+
 # ----------------------------------------------------------------------------- statistics
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
     """95% Wilson score interval of a binomial proportion (z = 1.96); (0, 1) for n = 0."""
@@ -297,10 +319,15 @@ def _speed_fields(sp: dict, k: int, zero: bool = False) -> dict:
 
 def _import_path(fn) -> str | None:
     """"module:qualname" of a module-level function (a child process can import it), else None."""
+    import inspect
     mod, qual = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
-    if not mod or mod == "__main__" or "<" in qual:
+    if not inspect.isfunction(fn) or not mod or mod == "__main__" or "<" in qual:
         return None
-    return f"{mod}:{qual}"
+    path = f"{mod}:{qual}"
+    try:
+        return path if _import_object(path) is fn else None
+    except (ImportError, AttributeError):
+        return None
 
 
 def _import_object(path: str):
@@ -312,13 +339,27 @@ def _import_object(path: str):
     return obj
 
 
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:   # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def _gpu_preallocated() -> bool:
+    """True when this process runs on a GPU that JAX preallocates (most of its memory is then
+    this process's, and worker processes would share what is left)."""
+    return jax.default_backend() == "gpu" and \
+        os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "true").lower() not in ("false", "0")
+
+
 def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory) -> int:
     """Worker processes for an evaluation: see `evaluate`. rebuildable: a worker can build
     the same agent (from the checkpoint / expert / baseline arguments or a random_agent spec)."""
     if processes is None:
-        if not rebuildable or user_factory is not None:
+        if not rebuildable or user_factory is not None or _gpu_preallocated():
             return 1
-        return max(1, min(n_tasks, (os.cpu_count() or 1) // 2, MAX_COMPILE_WORKERS))
+        return max(1, min(n_tasks, _cpu_count() // 2, MAX_COMPILE_WORKERS))
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise EvalError(f"processes must be an integer >= 1, got {processes!r}")
     if processes > 1 and n_tasks > 1:
@@ -343,10 +384,11 @@ def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
 
 def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> list[dict]:
     """Starts one `python -m hirt_jax.eval_worker` per (tasks, spec) job, relays their "[eval]"
-    lines to `log`, waits for all and returns their records in job order. A failed worker
-    raises EvalError with its last line of output; the others are stopped."""
+    lines to `log`, waits for all and returns their records in job order. When a worker fails,
+    the others are stopped, its last lines of output are logged and EvalError names it."""
     import collections
     import json
+    import shutil
     import subprocess
     import sys
     import tempfile
@@ -356,14 +398,19 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
            "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
            "HIRT_JAX_CACHE_DIR": str(cache) if cache else "off"}
     procs, readers, tails = [], [], []
+    lock = threading.Lock()
 
     def relay(i, names, stream, tail):
-        for line in stream:
+        for line in stream:          # always drained, so a worker never blocks on its pipe
             line = line.rstrip()
             if line:
                 tail.append(line)
             if line.startswith("[eval]"):
-                log(f"[worker {i}: {','.join(names)}]{line[6:]}")
+                try:
+                    with lock:
+                        log(f"[eval] [worker {i}: {','.join(names)}]{line[6:]}")
+                except Exception:    # noqa: BLE001 - a broken log must not stall the worker
+                    pass
 
     try:
         for i, (names, spec) in enumerate(jobs):
@@ -373,20 +420,33 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
             p = subprocess.Popen([sys.executable, "-m", "hirt_jax.eval_worker", spec_path,
                                   os.path.join(tmp, f"out{i}.json")], stdout=subprocess.PIPE,
                                  stderr=subprocess.STDOUT, text=True, env=env)
-            tails.append(collections.deque(maxlen=1))
+            tails.append(collections.deque(maxlen=30))
             readers.append(threading.Thread(target=relay, args=(i, names, p.stdout, tails[-1]),
                                             daemon=True))
             readers[-1].start()
             procs.append(p)
-        for p in procs:
-            p.wait()
+        failed = None
+        while failed is None and any(p.poll() is None for p in procs):
+            failed = next((i for i, p in enumerate(procs) if p.poll() not in (None, 0)), None)
+            time.sleep(0.2)
+        if failed is None:
+            failed = next((i for i, p in enumerate(procs) if p.returncode != 0), None)
+        if failed is not None:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+            for p in procs:
+                p.wait()
         for t in readers:
-            t.join()
-        for i, ((names, _), p) in enumerate(zip(jobs, procs)):
-            if p.returncode != 0:
-                last = tails[i][-1] if tails[i] else "(no output)"
-                raise EvalError(f"evaluation worker {i} ({', '.join(names)}) exited with code "
-                                f"{p.returncode}: {last}")
+            t.join(timeout=10)
+        if failed is not None:
+            names, p = jobs[failed][0], procs[failed]
+            with lock:
+                log(f"[eval] worker {failed} ({', '.join(names)}) failed; its last output:\n"
+                    + "\n".join(tails[failed]))
+            last = tails[failed][-1] if tails[failed] else "(no output)"
+            raise EvalError(f"evaluation worker {failed} ({', '.join(names)}) exited with code "
+                            f"{p.returncode}: {last}")
         records = []
         for i in range(len(jobs)):
             with open(os.path.join(tmp, f"out{i}.json")) as f:
@@ -396,7 +456,7 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
         for p in procs:
             if p.poll() is None:
                 p.kill()
-        import shutil
+                p.wait()
         shutil.rmtree(tmp, ignore_errors=True)
 
 
@@ -443,7 +503,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     Workers share the device; this process compiles the speed probe meanwhile and times it
     after they finish, on a quiet machine (latency-aware modes time it first: their
     schedules need it), and writes its timings into every record. Per-setting `wall_s` and
-    `env_steps_per_s` then include the sharing of the device with the other workers.
+    `env_steps_per_s` then include the sharing of the device with the other workers, and
+    `compile_s_all_tasks` is that worker's own. The probe compiles in a background thread,
+    which does not see the caller's thread-local jax config contexts either.
     """
     intervals = check_intervals(intervals)
     if split not in SPLITS:
@@ -471,10 +533,11 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         agent = expert_agent(tasks, env_cfg)
     elif agent is None:
         agent = load_agent(ckpt_path, which)
-    tasks = tuple(tasks or agent.tasks)
+    tasks = tuple(dict.fromkeys(tasks or agent.tasks))
     if not tasks:
         raise EvalError("no tasks given and the checkpoint names none")
     user_factory = env_factory
+    n_proc = _n_processes(processes, len(tasks), rebuildable, user_factory)
     if env_factory is None:
         env_factory = _default_env_factory(agent.env_config)
     ctrl_dt = getattr(env_factory, "ctrl_dt", 0.05)
@@ -497,11 +560,10 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     # its three programs compile in the background while the rollouts are planned and
     # compiled, with the rollouts' compile options (so the latencies are those of the kernels
     # the episodes run); the timed calls run once those compiles are done.
-    pool, probe = None, None
+    probe = None
     if agent.policy is not None and baseline is None and _measured is None:
         log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
-        pool = ThreadPoolExecutor(1)
-        probe = pool.submit(speed.compile_modules, agent.vlm_fn, agent.policy,
+        probe = _Background(speed.compile_modules, agent.vlm_fn, agent.policy,
                             _image_hw(envs[tasks[0]]), agent.context, agent.max_text_len,
                             views=len(agent.views), compiler_options=R.rollout_compiler_options())
 
@@ -511,7 +573,6 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         if probe is not None:
             log(f"[eval] {agent.name}: timing the modules at batch 1 ({speed_calls} calls each)")
             sp = speed.time_modules(probe.result(), n=speed_calls)
-            pool.shutdown()
         if timings_ms:
             sp = {**sp, **{k: float(v) for k, v in timings_ms.items()}, "timings_given": True}
         if _measured is None:
@@ -521,26 +582,31 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
 
     sp = finish_probe() if latency_mode != "none" else None   # their schedules need it now
 
-    n_proc = _n_processes(processes, len(tasks), rebuildable, user_factory)
     if n_proc > 1:
         groups = [tasks[i::n_proc] for i in range(n_proc)]
-        kwargs = dict(intervals=list(intervals), episodes=episodes, split=split, latency=latency,
-                      latency_mode=latency_mode, seed=seed, videos=videos, out_dir=out_dir,
-                      time_scale=time_scale, timings_ms=timings_ms, batch_size=batch_size,
-                      with_baseline=with_baseline, compile_workers=compile_workers,
-                      _measured={k: sp[k] for k in ("vlm_ms", "policy_ms", "step_ms")} if sp else {})
-        spec = {"ckpt": ckpt_path, "which": which, "expert": expert, "baseline": baseline,
+        kwargs = dict(intervals=list(intervals), episodes=int(episodes), split=split,
+                      latency=int(latency), latency_mode=latency_mode, seed=int(seed),
+                      videos=int(videos), out_dir=None if out_dir is None else os.fspath(out_dir),
+                      time_scale=float(time_scale), batch_size=int(batch_size),
+                      timings_ms={k: float(v) for k, v in timings_ms.items()} if timings_ms else None,
+                      with_baseline=bool(with_baseline), compile_workers=compile_workers,
+                      _measured={k: float(sp[k]) for k in ("vlm_ms", "policy_ms", "step_ms")} if sp else {})
+        spec = {"ckpt": None if ckpt_path is None else os.fspath(ckpt_path), "which": which,
+                "expert": bool(expert), "baseline": baseline,
                 "random_agent": agent.meta.get("random_agent"),
                 "env_factory": None if user_factory is None else _import_path(user_factory)}
         log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
-        if jax.default_backend() == "gpu" and \
-                os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "true").lower() not in ("false", "0"):
+        if _gpu_preallocated():
             log("[eval] note: this process preallocated most of the GPU memory and the workers "
                 "share the rest; set XLA_PYTHON_CLIENT_PREALLOCATE=false before jax starts, as "
                 "eval.py does")
         recs = _run_workers([(g, {**spec, "kwargs": {**kwargs, "tasks": list(g)}}) for g in groups],
                             log)
         sp = sp or finish_probe()
+        step = agent.meta.get("step")
+        if any(r["ckpt_step"] not in (None, step) for r in recs if r["variant"] != "do-nothing"):
+            raise EvalError(f"a worker loaded another checkpoint step than this process ({step}): "
+                            "was the run still training? evaluate a finished run or one step dir")
         by_task = {t: [r for r in recs if r["task"] == t] for t in tasks}
         return [{**r, **_speed_fields(sp, r["interval"], r["variant"] == "do-nothing")}
                 for t in tasks for r in by_task[t]]
@@ -641,7 +707,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                    "mean_steps": float(steps[succ].mean()) if s else None,
                    "mean_steps_all": float(steps.mean()), "episode_length": n_steps,
                    "vlm_calls_per_episode": n_vlm, "policy_calls_per_episode": n_pol,
-                   **_speed_fields(sp, k, zero), "seed": int(seed),
+                   **_speed_fields(sp, k, zero or baseline is not None), "seed": int(seed),
                    "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
                    "compile_s_all_tasks": compile_s,
                    "env_steps_per_s": episodes * n_steps / wall}

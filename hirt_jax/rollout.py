@@ -85,8 +85,8 @@ def rollout_compiler_options() -> dict:
     import os
     if jax.default_backend() != "gpu":
         return {}
-    user = os.environ.get("XLA_FLAGS", "")
-    return {k: v for k, v in GPU_ROLLOUT_COMPILE_OPTIONS.items() if f"--{k}" not in user}
+    user = {f.split("=", 1)[0].lstrip("-") for f in os.environ.get("XLA_FLAGS", "").split()}
+    return {k: v for k, v in GPU_ROLLOUT_COMPILE_OPTIONS.items() if k not in user}
 
 
 # ----------------------------------------------------------------------------------------

@@ -170,6 +170,25 @@ def _no_precompile(run):
     return run
 
 
+def worker_failing_factory(task, split):
+    """fake_factory here, a crash in an evaluation worker process (another pid)."""
+    if os.getpid() != int(os.environ["HIRT_TEST_PARENT_PID"]):
+        raise RuntimeError(f"boom in the worker for {task}")
+    return fake_factory(task, split)
+
+
+def test_failed_worker_is_one_clear_error(tiny_ckpt, monkeypatch):
+    import functools
+    monkeypatch.setenv("HIRT_TEST_PARENT_PID", str(os.getpid()))
+    lines = []
+    with pytest.raises(E.EvalError, match=r"worker \d \(fake2?\) exited with code 1: .*boom in the worker"):
+        E.evaluate(tiny_ckpt, tasks=["fake", "fake2"], episodes=2, batch_size=2, speed_calls=1,
+                   env_factory=worker_failing_factory, processes=2, log=lines.append)
+    assert any("Traceback" in ln for ln in lines)          # the worker's last output is logged
+    assert E._import_path(functools.partial(fake_factory)) is None
+    assert E._import_path(fake_factory) == "test_eval:fake_factory"
+
+
 def test_precompiled_rollout_skips_the_jit_cache():
     from hirt_jax import rollout as R
     env = FakeEnv(episode_length=5)

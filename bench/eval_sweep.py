@@ -30,6 +30,8 @@ def main(argv=None):
     p.add_argument("--preset", default="tiny")
     p.add_argument("--variant", default="hirt")
     p.add_argument("--ckpt", default=None)
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="model config overrides of the random-weight preset, e.g. compute_dtype=bfloat16")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="default: every family (random weights) or the checkpoint's tasks")
     p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
@@ -47,7 +49,8 @@ def main(argv=None):
     enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
-    agent = None if a.ckpt else E.random_agent(a.preset, a.variant)
+    from hirt_jax.models import parse_sets
+    agent = None if a.ckpt else E.random_agent(a.preset, a.variant, overrides=parse_sets(a.set))
     tasks = a.tasks or (None if a.ckpt else sorted(FAMILIES))
     t_init = time.perf_counter() - t0
 
@@ -70,7 +73,8 @@ def main(argv=None):
     run_s = sum(r["wall_s"] for r in recs)
     env_steps = sum(r["episodes"] * r["episode_length"] for r in recs)
     hw = speed.hardware_info()
-    print(f"eval sweep: {a.ckpt or a.preset + '/' + a.variant + ' (random init)'}, "
+    what = a.ckpt or f"{a.preset}/{a.variant}{''.join(' ' + x for x in a.set)} (random init)"
+    print(f"eval sweep: {what}, "
           f"{len(tasks)} tasks x {len(a.intervals)} intervals x {a.episodes} episodes, "
           f"batch {a.batch_size}, {hw['n_devices']} x {hw['device_kind']} / {hw['cpu']}")
     print(f"{'task':14s} {'k':>3s} {'wall s':>8s} {'env steps/s':>12s}")
@@ -80,7 +84,8 @@ def main(argv=None):
           f"process), episodes {run_s:.1f} summed over settings (worker processes overlap); "
           f"{env_steps} env steps, {env_steps / (total - t_init):.0f} env steps/s over the sweep")
     out = {"bench": "eval_sweep", "preset": None if a.ckpt else a.preset,
-           "variant": None if a.ckpt else a.variant, "ckpt": a.ckpt, "tasks": tasks,
+           "variant": None if a.ckpt else a.variant, "ckpt": a.ckpt, "model_overrides": a.set,
+           "tasks": tasks,
            "intervals": a.intervals, "episodes": a.episodes, "batch_size": a.batch_size,
            "total_s": total, "init_s": t_init, "compile_s": compile_s, "episodes_s": run_s,
            "env_steps": env_steps,

@@ -3,7 +3,7 @@
 # parts in the order given (default all). Results land in $OUT: suite.log (every JSON line
 # and table), render_gpu.npz (parity: compare here with bench/render_parity.py --compare),
 # sweep_base.json.
-#   usage (device tool): bash bench/gpu_suite.sh [parity] [render] [render_cull] [env] [env4096] [env16k] [latency] [speed] [sweep] [phases] [record] [models] | all
+#   usage (device tool): bash bench/gpu_suite.sh [parity] [render] [render_cull] [env] [env4096] [env16k] [latency] [speed] [sweep] [sweep_bf16] [phases] [record] [models] | all
 #   with .whl carried; each run is capped at $T seconds (default 100; TR, TE, TS, TREC per part);
 #   RTASKS: the record part's tasks (default reach)
 set -uo pipefail
@@ -50,6 +50,9 @@ T=150 run bench/rollout_throughput.py --preset base --batch 400 --interval 4 --s
 }
 part_sweep() {   # cold unless SWEEP_CACHE names a compilation-cache dir
 HIRT_JAX_CACHE_DIR=${SWEEP_CACHE:-off} T=${TS:-420} run bench/eval_sweep.py --preset base --episodes 50 --batch-size 64 --json "$OUT/sweep_base.json"
+}
+part_sweep_bf16() {   # the same sweep with the models computing in bfloat16 (params stay float32)
+HIRT_JAX_CACHE_DIR=${SWEEP_CACHE:-off} T=${TS:-420} run bench/eval_sweep.py --preset base --episodes 50 --batch-size 64 --set compute_dtype=bfloat16 --json "$OUT/sweep_base_bf16.json"
 }
 part_phases() {   # one base rollout program: trace + lower vs XLA compile, cold
 HIRT_JAX_CACHE_DIR=off T=${TP:-150} run bench/compile_phases.py --preset base --task reach --batch 50

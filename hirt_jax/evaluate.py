@@ -182,23 +182,31 @@ def _policy_views(cfg) -> tuple[str, ...]:
     return ("wrist", "front") if getattr(cfg, "num_views", 1) == 2 else ("wrist",)
 
 
-def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0) -> Agent:
+def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0,
+                 overrides: dict | None = None) -> Agent:
     """A preset with random weights as an Agent (for timing: latency and throughput do not
     depend on the weights). Weights from `models.random_params` (host-filled, no init
-    program to compile). Actions are the raw normalised outputs."""
+    program to compile). Actions are the raw normalised outputs. overrides: `get_config`
+    keyword overrides (JSON values), e.g. {"compute_dtype": "bfloat16"}."""
     from hirt_jax import models as M
     from hirt_jax.text import tokenize
-    cfg = M.get_config(preset, variant=variant)
+    overrides = dict(overrides or {})
+    try:
+        cfg = M.get_config(preset, variant=variant, **overrides)
+    except (TypeError, ValueError) as e:
+        raise EvalError(f"random agent: {e}") from None
     params = M.random_params(cfg, seed)
     vlm_fn, policy_fn = _bound_model_fns(M.vlm_latent, M.policy_action, cfg, params,
                                          jnp.zeros(3, jnp.float32), jnp.ones(3, jnp.float32))
 
-    return Agent(name=f"{variant} ({preset}, random init)", vlm_fn=vlm_fn, policy=policy_fn,
+    extra = "".join(f", {k}={v}" for k, v in overrides.items())
+    return Agent(name=f"{variant} ({preset}{extra}, random init)", vlm_fn=vlm_fn, policy=policy_fn,
                  context=int(cfg.context_len), max_text_len=int(cfg.max_text_len),
                  tokenize=tokenize, tasks=(), env_config={},
                  vlm_every_step=bool(cfg.vlm_every_step), views=_policy_views(cfg),
                  meta={"ckpt": None, "preset": preset, "variant": variant,
-                       "random_agent": {"preset": preset, "variant": variant, "seed": seed}})
+                       "random_agent": {"preset": preset, "variant": variant, "seed": seed,
+                                        "overrides": overrides}})
 
 
 def expert_agent(tasks, env_config=None) -> Agent:

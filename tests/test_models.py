@@ -98,6 +98,13 @@ def test_get_config_overrides_and_errors():
             get_config("tiny", "hirt", **bad)
     with pytest.raises(ValueError, match="unknown variant"):
         get_config("tiny", "hirt-x")
+    # the benches' --set KEY=VALUE strings
+    from hirt_jax.models import parse_sets
+    sets = parse_sets(["compute_dtype=bfloat16", "vit.depth=1", "lora__rank=2"])
+    assert sets == {"compute_dtype": "bfloat16", "vit__depth": 1, "lora__rank": 2}
+    assert get_config("tiny", "hirt", **sets).vit.depth == 1
+    with pytest.raises(ValueError, match="key=value"):
+        parse_sets(["compute_dtype"])
     with pytest.raises(ValueError, match="unknown preset"):
         get_config("huge")
 

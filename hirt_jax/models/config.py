@@ -298,6 +298,24 @@ def _replace(obj, updates: dict, prefix: str = ""):
     return dataclasses.replace(obj, **new)
 
 
+def parse_sets(sets) -> dict:
+    """["compute_dtype=bfloat16", "policy.context_len=3"] -> `get_config` keyword overrides
+    ({"compute_dtype": "bfloat16", "policy__context_len": 3}); values are JSON where they
+    parse ("3", "true", "[1, 2]"), else strings. Raises ValueError on a string without "="."""
+    import json
+    out = {}
+    for item in sets or ():
+        if "=" not in item:
+            raise ValueError(f"model override {item!r}: want key=value, e.g. compute_dtype=bfloat16")
+        k, v = (x.strip() for x in item.split("=", 1))
+        try:
+            val = json.loads(v)
+        except ValueError:
+            val = v
+        out[k.replace(".", "__")] = val
+    return out
+
+
 def get_config(preset: str = "tiny", variant: str = "hirt", **overrides) -> HiRTConfig:
     """Builds a validated HiRTConfig (see module doc for the override syntax)."""
     if preset not in _PRESETS:

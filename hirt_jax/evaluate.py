@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
+import inspect
 import math
 import os
 import threading
@@ -327,7 +329,6 @@ def _speed_fields(sp: dict, k: int, zero: bool = False) -> dict:
 
 def _import_path(fn) -> str | None:
     """"module:qualname" of a module-level function (a child process can import it), else None."""
-    import inspect
     mod, qual = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
     if not inspect.isfunction(fn) or not mod or mod == "__main__" or "<" in qual:
         return None
@@ -339,7 +340,6 @@ def _import_path(fn) -> str | None:
 
 
 def _import_object(path: str):
-    import importlib
     mod, qual = path.split(":", 1)
     obj = importlib.import_module(mod)
     for part in qual.split("."):

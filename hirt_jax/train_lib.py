@@ -35,6 +35,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from hirt_jax import data as D
 from hirt_jax import optim
+from hirt_jax.models.config import parse_value
 
 
 class TrainError(RuntimeError):
@@ -181,16 +182,6 @@ def config_to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def _parse_value(s: str):
-    try:
-        return json.loads(s)
-    except ValueError:
-        low = s.lower()
-        if low in ("true", "false"):
-            return low == "true"
-        return s
-
-
 def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_kwargs):
     """Build (model cfg, TrainConfig). `sets`: "key=value" strings; a key naming a
     TrainConfig field sets it, otherwise it goes to the model config ("latent_dim=32",
@@ -202,7 +193,7 @@ def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_k
         if "=" not in s:
             raise TrainError(f"--set {s!r}: want key=value")
         k, v = s.split("=", 1)
-        k, val = k.strip(), _parse_value(v.strip())
+        k, val = k.strip(), parse_value(v.strip())
         if k in tnames:
             cur = getattr(TrainConfig(), k)
             if isinstance(cur, float) and isinstance(val, int) and not isinstance(val, bool):

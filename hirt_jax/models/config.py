@@ -11,6 +11,7 @@ Unknown names and bad values raise ``ValueError`` naming the valid choices.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -298,21 +299,28 @@ def _replace(obj, updates: dict, prefix: str = ""):
     return dataclasses.replace(obj, **new)
 
 
+def parse_value(s: str) -> Any:
+    """A command-line override value: JSON where it parses ("1e-3", "true", "[1, 2]"), then
+    "True"/"False" in any case as bools, else the string itself."""
+    try:
+        return json.loads(s)
+    except ValueError:
+        low = s.lower()
+        if low in ("true", "false"):
+            return low == "true"
+        return s
+
+
 def parse_sets(sets) -> dict:
     """["compute_dtype=bfloat16", "policy.context_len=3"] -> `get_config` keyword overrides
-    ({"compute_dtype": "bfloat16", "policy__context_len": 3}); values are JSON where they
-    parse ("3", "true", "[1, 2]"), else strings. Raises ValueError on a string without "="."""
-    import json
+    ({"compute_dtype": "bfloat16", "policy__context_len": 3}); values by `parse_value`.
+    Raises ValueError on a string without "="."""
     out = {}
     for item in sets or ():
         if "=" not in item:
             raise ValueError(f"model override {item!r}: want key=value, e.g. compute_dtype=bfloat16")
         k, v = (x.strip() for x in item.split("=", 1))
-        try:
-            val = json.loads(v)
-        except ValueError:
-            val = v
-        out[k.replace(".", "__")] = val
+        out[k.replace(".", "__")] = parse_value(v)
     return out
 
 

@@ -50,18 +50,17 @@ def main(argv=None):
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
     from hirt_jax.models import parse_sets
-    agent = None if a.ckpt else E.random_agent(a.preset, a.variant, overrides=parse_sets(a.set))
+    random_weights = None if a.ckpt else dict(preset=a.preset, variant=a.variant,
+                                              overrides=parse_sets(a.set))
     tasks = a.tasks or (None if a.ckpt else sorted(FAMILIES))
-    t_init = time.perf_counter() - t0
 
     def log(msg):
         print(f"  {time.perf_counter() - t0:7.1f}s {msg}", flush=True)
 
-    log(f"agent ready ({a.ckpt or a.preset + ' random weights'})")
-
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
-                      compile_workers=a.compile_workers, processes=a.processes, agent=agent,
+                      compile_workers=a.compile_workers, processes=a.processes,
+                      random_weights=random_weights,
                       log=log)
     if not recs:
         raise SystemExit("eval sweep: no records")
@@ -80,14 +79,14 @@ def main(argv=None):
     print(f"{'task':14s} {'k':>3s} {'wall s':>8s} {'env steps/s':>12s}")
     for r in recs:
         print(f"{r['task']:14s} {r['interval']:3d} {r['wall_s']:8.2f} {r['env_steps_per_s']:12.0f}")
-    print(f"total {total:.1f} s wall: agent {t_init:.1f}, rollout compile {compile_s:.1f} (longest "
+    print(f"total {total:.1f} s wall: rollout compile {compile_s:.1f} (longest "
           f"process), episodes {run_s:.1f} summed over settings (worker processes overlap); "
-          f"{env_steps} env steps, {env_steps / (total - t_init):.0f} env steps/s over the sweep")
+          f"{env_steps} env steps, {env_steps / total:.0f} env steps/s over the sweep")
     out = {"bench": "eval_sweep", "preset": None if a.ckpt else a.preset,
            "variant": None if a.ckpt else a.variant, "ckpt": a.ckpt, "model_overrides": a.set,
            "tasks": tasks,
            "intervals": a.intervals, "episodes": a.episodes, "batch_size": a.batch_size,
-           "total_s": total, "init_s": t_init, "compile_s": compile_s, "episodes_s": run_s,
+           "total_s": total, "compile_s": compile_s, "episodes_s": run_s,
            "env_steps": env_steps,
            "rows": [{k: r[k] for k in ("task", "interval", "wall_s", "env_steps_per_s",
                                        "vlm_ms", "policy_ms")} for r in recs], **hw}

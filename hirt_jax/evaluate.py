@@ -206,9 +206,8 @@ def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0,
                  context=int(cfg.context_len), max_text_len=int(cfg.max_text_len),
                  tokenize=tokenize, tasks=(), env_config={},
                  vlm_every_step=bool(cfg.vlm_every_step), views=_policy_views(cfg),
-                 meta={"ckpt": None, "preset": preset, "variant": variant,
-                       "random_agent": {"preset": preset, "variant": variant, "seed": seed,
-                                        "overrides": overrides}})
+                 meta={"ckpt": None, "preset": preset, "variant": variant, "seed": seed,
+                       "overrides": overrides})
 
 
 def expert_agent(tasks, env_config=None) -> Agent:
@@ -363,7 +362,7 @@ def _gpu_preallocated() -> bool:
 
 def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory) -> int:
     """Worker processes for an evaluation: see `evaluate`. rebuildable: a worker can build
-    the same agent (from the checkpoint / expert / baseline arguments or a random_agent spec)."""
+    the same agent (from the checkpoint / expert / baseline / random_weights arguments)."""
     if processes is None:
         if not rebuildable or user_factory is not None or _gpu_preallocated():
             return 1
@@ -373,7 +372,8 @@ def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_fa
     if processes > 1 and n_tasks > 1:
         if not rebuildable:
             raise EvalError("processes > 1 needs an agent a worker can rebuild (a checkpoint, "
-                            "the expert, the baseline or random_agent); use processes=1")
+                            "the expert, the baseline or random_weights=), not agent=; "
+                            "use processes=1")
         if user_factory is not None and _import_path(user_factory) is None:
             raise EvalError("processes > 1 needs env_factory to be a module-level function "
                             "(workers import it); use processes=1")
@@ -383,10 +383,9 @@ def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_fa
 def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
     """Runs one worker's share of an evaluation (`hirt_jax.eval_worker`): `spec` is the JSON
     that `evaluate` wrote for it (agent, env factory, keyword arguments, its tasks)."""
-    agent = random_agent(**spec["random_agent"]) if spec.get("random_agent") else None
     factory = _import_object(spec["env_factory"]) if spec.get("env_factory") else None
-    return evaluate(None if agent is not None else spec["ckpt"], which=spec["which"],
-                    expert=spec["expert"], baseline=spec["baseline"], agent=agent,
+    return evaluate(spec["ckpt"], which=spec["which"], expert=spec["expert"],
+                    baseline=spec["baseline"], random_weights=spec["random_weights"],
                     env_factory=factory, processes=1, log=log, **spec["kwargs"])
 
 
@@ -476,8 +475,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
              env_factory: Callable | None = None, which: str = "best",
              log: Callable = print, baseline: str | None = None,
              with_baseline: bool = False, compile_workers: int | None = None,
-             agent: "Agent | None" = None, processes: int | None = None,
-             _measured: dict | None = None) -> list[dict]:
+             agent: "Agent | None" = None, random_weights: dict | None = None,
+             processes: int | None = None, _measured: dict | None = None) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
 
@@ -501,13 +500,15 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     Tasks are planned (task layouts drawn for the instructions) the same number at a time.
     Planning and compiling run in worker threads, which call `log` (serialised by a lock
     while compiling) and do not see the caller's thread-local jax config contexts.
-    agent: evaluate this Agent (e.g. `random_agent("base")` for timing) instead of a
-    checkpoint; `tasks` must then be given.
+    agent: evaluate this Agent instead of a checkpoint, in this process; `tasks` must then
+    be given. random_weights: evaluate `random_agent(**random_weights)` (e.g. {"preset":
+    "base"}; for timing), which worker processes can rebuild; `tasks` must be given.
 
     processes: evaluate the tasks in this many worker processes (`hirt_jax.eval_worker`, one
     group of tasks each), so that their tracing, which holds the GIL, runs in parallel too.
     Default: min(tasks, CPU count // 2, 8) when the agent and envs can be rebuilt in a child
-    process (a checkpoint, the expert, the baseline or a `random_agent`, default envs), else 1.
+    process (a checkpoint, the expert, the baseline or random_weights; default envs or a
+    module-level env_factory), else 1.
     Workers share the device; this process compiles the speed probe meanwhile and times it
     after they finish, on a quiet machine (latency-aware modes time it first: their
     schedules need it), and writes its timings into every record. Per-setting `wall_s` and
@@ -525,11 +526,18 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if time_scale <= 0:
         raise EvalError(f"time scale must be > 0, got {time_scale}")
     seeds = episode_seeds(episodes, seed)
-    rebuildable = agent is None or agent.meta.get("random_agent") is not None
-    if agent is not None and (ckpt_path is not None or expert or baseline is not None):
-        raise EvalError("give either agent= or a checkpoint / expert / baseline, not both")
-    if agent is not None and not tasks:
-        raise EvalError("agent= needs tasks")
+    rebuildable = agent is None
+    if (agent is not None) + (random_weights is not None) + \
+            (ckpt_path is not None or expert or baseline is not None) > 1:
+        raise EvalError("give one of agent=, random_weights= or a checkpoint / expert / baseline")
+    if (agent is not None or random_weights is not None) and not tasks:
+        raise EvalError(f"{'agent' if agent is not None else 'random_weights'}= needs tasks")
+    if random_weights is not None:
+        try:
+            agent = random_agent(**random_weights)
+        except TypeError as e:
+            raise EvalError(f"random_weights={random_weights!r}: {e}") from None
+        log(f"[eval] {agent.name}: random weights ready")
     if baseline not in (None, "zero"):
         raise EvalError(f"unknown baseline {baseline!r}; choose zero")
     if baseline == "zero":
@@ -601,7 +609,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                       _measured={k: float(sp[k]) for k in ("vlm_ms", "policy_ms", "step_ms")} if sp else {})
         spec = {"ckpt": None if ckpt_path is None else os.fspath(ckpt_path), "which": which,
                 "expert": bool(expert), "baseline": baseline,
-                "random_agent": agent.meta.get("random_agent"),
+                "random_weights": random_weights,
                 "env_factory": None if user_factory is None else _import_path(user_factory)}
         log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
         if _gpu_preallocated():

@@ -109,6 +109,19 @@ def test_bad_input_clear_errors(tiny_ckpt, kw, msg):
         E.evaluate(tiny_ckpt, env_factory=fake_factory, **{"episodes": 2, **kw})
 
 
+def test_agent_objects_stay_in_process_random_weights_are_checked(tiny_ckpt):
+    # an Agent object may have been modified (dataclasses.replace): workers cannot rebuild it
+    with pytest.raises(E.EvalError, match="not agent="):
+        E.evaluate(None, agent=E.expert_agent(["fake"]), tasks=["fake", "fake2"], processes=2,
+                   env_factory=fake_factory)
+    with pytest.raises(E.EvalError, match="give one of"):
+        E.evaluate(tiny_ckpt, random_weights={"preset": "tiny"}, tasks=["fake"])
+    with pytest.raises(E.EvalError, match="random_weights= needs tasks"):
+        E.evaluate(None, random_weights={"preset": "tiny"})
+    with pytest.raises(E.EvalError, match="random_weights=.*presett"):
+        E.evaluate(None, random_weights={"presett": "tiny"}, tasks=["fake"], env_factory=fake_factory)
+
+
 def test_missing_checkpoint(tmp_path, capsys):
     with pytest.raises(E.EvalError, match="no checkpoint"):
         E.evaluate(str(tmp_path / "nothing"), env_factory=fake_factory)

@@ -60,8 +60,7 @@ def main(argv=None):
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
                       compile_workers=a.compile_workers, processes=a.processes,
-                      random_weights=random_weights,
-                      log=log)
+                      random_weights=random_weights, log=log)
     if not recs:
         raise SystemExit("eval sweep: no records")
     total = time.perf_counter() - t0

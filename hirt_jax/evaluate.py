@@ -12,12 +12,18 @@ The same episodes are used for every interval and every checkpoint (paired compa
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import importlib
 import inspect
+import json
 import math
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -360,9 +366,11 @@ def _gpu_preallocated() -> bool:
         os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "true").lower() not in ("false", "0")
 
 
-def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory) -> int:
+def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory,
+                 factory_path: str | None) -> int:
     """Worker processes for an evaluation: see `evaluate`. rebuildable: a worker can build
-    the same agent (from the checkpoint / expert / baseline / random_weights arguments)."""
+    the same agent (from the checkpoint / expert / baseline / random_weights arguments).
+    factory_path: `_import_path(user_factory)`."""
     if processes is None:
         if not rebuildable or user_factory is not None or _gpu_preallocated():
             return 1
@@ -374,7 +382,7 @@ def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_fa
             raise EvalError("processes > 1 needs an agent a worker can rebuild (a checkpoint, "
                             "the expert, the baseline or random_weights=), not agent=; "
                             "use processes=1")
-        if user_factory is not None and _import_path(user_factory) is None:
+        if user_factory is not None and factory_path is None:
             raise EvalError("processes > 1 needs env_factory to be a module-level function "
                             "(workers import it); use processes=1")
     return min(processes, n_tasks)
@@ -393,12 +401,6 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
     """Starts one `python -m hirt_jax.eval_worker` per (tasks, spec) job, relays their "[eval]"
     lines to `log`, waits for all and returns their records in job order. When a worker fails,
     the others are stopped, its last lines of output are logged and EvalError names it."""
-    import collections
-    import json
-    import shutil
-    import subprocess
-    import sys
-    import tempfile
     tmp = tempfile.mkdtemp(prefix="hirt_eval_")
     cache = jax.config.jax_compilation_cache_dir
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",   # share the device
@@ -553,7 +555,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if not tasks:
         raise EvalError("no tasks given and the checkpoint names none")
     user_factory = env_factory
-    n_proc = _n_processes(processes, len(tasks), rebuildable, user_factory)
+    factory_path = None if user_factory is None else _import_path(user_factory)
+    n_proc = _n_processes(processes, len(tasks), rebuildable, user_factory, factory_path)
     if env_factory is None:
         env_factory = _default_env_factory(agent.env_config)
     ctrl_dt = getattr(env_factory, "ctrl_dt", 0.05)
@@ -610,7 +613,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         spec = {"ckpt": None if ckpt_path is None else os.fspath(ckpt_path), "which": which,
                 "expert": bool(expert), "baseline": baseline,
                 "random_weights": random_weights,
-                "env_factory": None if user_factory is None else _import_path(user_factory)}
+                "env_factory": factory_path}
         log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
         if _gpu_preallocated():
             log("[eval] note: this process preallocated most of the GPU memory and the workers "
@@ -782,7 +785,6 @@ CSV_FIELDS = ("variant", "ckpt", "task", "split", "interval", "latency", "latenc
 def write_outputs(records: list[dict], out_dir: str, plot: bool = True) -> dict:
     """results.json, results.csv and success_vs_hz.png under out_dir; returns their paths."""
     import csv
-    import json
     os.makedirs(out_dir, exist_ok=True)
     paths = {"json": os.path.join(out_dir, "results.json"),
              "csv": os.path.join(out_dir, "results.csv")}

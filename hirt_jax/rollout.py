@@ -83,7 +83,6 @@ GPU_ROLLOUT_COMPILE_OPTIONS = {"xla_gpu_enable_triton_gemm": False, "xla_gpu_aut
 def rollout_compiler_options() -> dict:
     """`GPU_ROLLOUT_COMPILE_OPTIONS` on a GPU backend ({} elsewhere), less any option the
     user set in $XLA_FLAGS (theirs wins)."""
-    import os
     if jax.default_backend() != "gpu":
         return {}
     user = {f.split("=", 1)[0].lstrip("-") for f in os.environ.get("XLA_FLAGS", "").split()}

@@ -88,11 +88,13 @@ def random_params(cfg: HiRTConfig, seed: int = 0) -> Params:
     abstract = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
     rng = np.random.default_rng(seed)
     pool = rng.standard_normal(1 << 20, dtype=np.float32)
+    pool2 = np.concatenate([pool, pool])   # pool2[o:o + pool.size]: the pool rotated by o, a view
 
     def fill(path, leaf):
         shape = tuple(leaf.shape)
         if len(shape) >= 2:
-            run = np.roll(pool, -int(rng.integers(pool.size))) / np.float32(math.sqrt(math.prod(shape[:-1])))
+            o, n = int(rng.integers(pool.size)), math.prod(shape)
+            run = pool2[o:o + min(n, pool.size)] / np.float32(math.sqrt(math.prod(shape[:-1])))
             x = np.resize(run, shape)
         else:
             x = np.full(shape, 1.0 if getattr(path[-1], "key", None) == "scale" else 0.0, np.float32)

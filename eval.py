@@ -34,7 +34,10 @@ def parse_args(argv=None):
     p.add_argument("--split", default="seen")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 10) of the --seeds range")
+    p.add_argument("--seeds", default="reporting", choices=("reporting", "selection"),
+                   help="episode-seed range: 'selection' to choose settings, 'reporting' (default) "
+                        "for the numbers you report; both are disjoint from the demo seeds")
     p.add_argument("--videos", type=int, default=0, help="GIFs of the first N episodes per setting")
     p.add_argument("--expert", action="store_true", help="also evaluate the scripted experts")
     p.add_argument("--zero", action="store_true",
@@ -58,7 +61,7 @@ def main(argv=None) -> int:
         return 2
     timings = {k: v for k, v in (("vlm_ms", a.vlm_ms), ("policy_ms", a.policy_ms)) if v is not None}
     common = dict(intervals=a.intervals, episodes=a.episodes, split=a.split, latency=a.latency,
-                  latency_mode=a.latency_mode, seed=a.seed, videos=a.videos, out_dir=a.out,
+                  latency_mode=a.latency_mode, seed=a.seed, seed_range=a.seeds, videos=a.videos, out_dir=a.out,
                   time_scale=a.time_scale, batch_size=a.batch_size, speed_calls=a.speed_calls,
                   timings_ms=timings or None, compile_workers=a.compile_workers,
                   processes=a.processes)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_mjx import dataset
+from envs_mjx import dataset, seeds
 from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.tasks import FAMILIES, SPLITS
 
@@ -78,6 +78,10 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
         p.error("--episodes and --batch must be >= 1")
+    try:
+        seeds.check_demo_seeds(a.seed_base, a.episodes)
+    except seeds.SeedError as e:
+        p.error(str(e))
     try:
         tasks = resolve_tasks(a.tasks)
     except ValueError as e:

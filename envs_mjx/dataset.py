@@ -7,9 +7,9 @@ shards `shard-XXXXX.h5`. Each shard holds whole successful episodes, steps conca
   ep_task, ep_instruction        utf-8 str [E]
 `ep_offset` is relative to its shard; `load` rebases it onto the concatenated arrays.
 
-Seeds: demo episode i (0-based attempt index) of a task uses seed `DEMO_SEED_BASE + i`;
-evaluation uses `EVAL_SEED_BASE + i`, so the two never overlap while a task records fewer
-than 1_000_000 attempts (record.py refuses more).
+Seeds: demo episode i (0-based attempt index) of a task uses seed `seed_base + i`, inside the
+demo range of `envs_mjx.seeds` (record.py refuses anything else); evaluation episodes come
+from the disjoint reporting and selection ranges.
 """
 from __future__ import annotations
 
@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 
 FORMAT_VERSION = 1
-DEMO_SEED_BASE = 0
-EVAL_SEED_BASE = 1_000_000
+from envs_mjx.seeds import DEMO_SEED_BASE, RANGES as _RANGES
+
+EVAL_SEED_BASE = _RANGES["reporting"]
 META_NAME = "meta.json"
 SHARD_FMT = "shard-{:05d}.h5"
 

@@ -34,6 +34,7 @@ import numpy as np
 from envs_mjx import dataset as ds
 from envs_mjx.check_experts import resolve_tasks
 from envs_mjx.env import EnvConfig, make_env
+from envs_mjx.seeds import check_demo_seeds
 from envs_mjx.tasks import SPLITS
 
 SHARDS_PER_TASK = 1000
@@ -154,8 +155,7 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
     if not 0.0 <= action_noise <= cfg.max_delta:
         raise ValueError(f"--action-noise {action_noise} must be in [0, max_delta = {cfg.max_delta}] m")
     max_attempts = episodes_per_task * MAX_ATTEMPTS_FACTOR
-    if max_attempts > ds.EVAL_SEED_BASE - ds.DEMO_SEED_BASE or seed_base + max_attempts > ds.EVAL_SEED_BASE:
-        raise ValueError(f"demo seeds would reach EVAL_SEED_BASE={ds.EVAL_SEED_BASE}; record fewer episodes")
+    check_demo_seeds(seed_base, max_attempts)
     if -(-max_attempts // batch) > SHARDS_PER_TASK:
         raise ValueError(f"too many shards per task; raise --batch above {max_attempts // SHARDS_PER_TASK}")
     os.makedirs(out, exist_ok=True)

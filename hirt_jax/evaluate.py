@@ -6,9 +6,10 @@ One record per task x interval x latency x split: successes, episodes, rate, 95%
 mean steps to success, the measured per-module latencies (ms, batch 1) and effective control
 rates (Hz), VLM / policy calls per episode and the rollout's env-steps/s. `eval.py` is the CLI.
 
-Seeds: episode i uses `jax.random.PRNGKey(EVAL_SEED_BASE + SEED_STRIDE * seed + i)` (the
-instruction template too), never a demo seed (demos use DEMO_SEED_BASE + i < EVAL_SEED_BASE).
-The same episodes are used for every interval and every checkpoint (paired comparisons).
+Seeds (`envs_mjx.seeds`): episode i of evaluation seed s uses `PRNGKey(base + 100_000 * s + i)`
+(the instruction template too), base from the `seeds` range: "selection" to choose settings,
+"reporting" for the numbers a table reports; neither range ever holds a demo seed. The same
+episodes are used for every interval and every checkpoint (paired comparisons).
 """
 from __future__ import annotations
 
@@ -36,10 +37,9 @@ from jax.tree_util import Partial
 
 from hirt_jax import rollout as R
 from hirt_jax import speed
+from hirt_jax.text import TextTooLong, tokenize as _tokenize
 
-SEED_STRIDE = 100_000
 SPLITS = ("seen", "unseen-scene", "unseen-combo")
-EVAL_SEED_BASE = 1_000_000  # mirrors envs_mjx.dataset.EVAL_SEED_BASE (checked at run time)
 
 
 class EvalError(ValueError):
@@ -94,21 +94,18 @@ def check_intervals(intervals) -> tuple[int, ...]:
     return tuple(dict.fromkeys(out))
 
 
-def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
-    if episodes < 1:
-        raise EvalError(f"episodes must be >= 1, got {episodes}")
-    if episodes > SEED_STRIDE:
-        raise EvalError(f"at most {SEED_STRIDE} episodes per setting, got {episodes}")
-    if seed < 0:
-        raise EvalError(f"seed must be >= 0, got {seed}")
-    return EVAL_SEED_BASE + SEED_STRIDE * seed + np.arange(episodes, dtype=np.int64)
+def episode_seeds(episodes: int, seed: int = 0, seed_range: str = "reporting") -> np.ndarray:
+    """int64 [episodes]: the episode seeds of evaluation seed `seed` in `seed_range`
+    ("reporting" or "selection", see `envs_mjx.seeds`)."""
+    from envs_mjx import seeds as S
+    try:
+        return S.eval_seeds(episodes, seed, seed_range)
+    except S.SeedError as e:
+        raise EvalError(str(e)) from None
 
 
 def _default_env_factory(env_config: dict | None):
     from envs_mjx import env as E
-    from envs_mjx.dataset import EVAL_SEED_BASE as base
-    if base != EVAL_SEED_BASE:
-        raise RuntimeError(f"EVAL_SEED_BASE mismatch: envs_mjx.dataset has {base}")
     fields = {f.name for f in dataclasses.fields(E.EnvConfig)}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (env_config or {}).items()
           if k in fields}
@@ -216,10 +213,14 @@ def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0,
                        "overrides": overrides})
 
 
+def _ignored_text_tokenize(texts, max_len):
+    """Tokens for agents that never read them (expert, do-nothing): cut to a short length."""
+    return _tokenize(texts, max_len, truncate=True)
+
+
 def expert_agent(tasks, env_config=None) -> Agent:
-    from hirt_jax.text import tokenize
     return Agent(name="expert", vlm_fn=R.null_vlm, policy=None, context=1, max_text_len=8,
-                 tokenize=tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
+                 tokenize=_ignored_text_tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
                  meta={"ckpt": "expert"})
 
 
@@ -231,9 +232,8 @@ def zero_policy(frames, mask, latent):
 def zero_agent(tasks, env_config=None) -> Agent:
     """The do-nothing baseline as an Agent: runs through the same rollout path as a
     checkpoint (same envs, seeds and success test), so its rate is the floor a policy must beat."""
-    from hirt_jax.text import tokenize
     return Agent(name="do-nothing", vlm_fn=R.null_vlm, policy=zero_policy, context=1, max_text_len=8,
-                 tokenize=tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
+                 tokenize=_ignored_text_tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
                  meta={"ckpt": "do-nothing"})
 
 
@@ -471,7 +471,8 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
 
 def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
              episodes: int = 50, split: str = "seen", latency: int = 0,
-             latency_mode: str = "none", seed: int = 0, videos: int = 0,
+             latency_mode: str = "none", seed: int = 0, seed_range: str = "reporting",
+             videos: int = 0,
              out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
              timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
              env_factory: Callable | None = None, which: str = "best",
@@ -483,6 +484,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
 
     tasks: default = the checkpoint's training tasks. intervals: VLM refresh intervals k >= 1.
+    seed, seed_range: evaluation seed s in [0, 10) of the "reporting" (default) or "selection"
+    range of `envs_mjx.seeds`: choose settings on "selection", report on "reporting".
     latency: d control steps of VLM staleness (latency_mode "none"). latency_mode "parallel" /
     "in-turn": d and the policy's hold come from the measured (or `timings_ms` =
     {'vlm_ms', 'policy_ms'}) batch-1 latencies x time_scale, see hirt_jax.rollout.
@@ -527,7 +530,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         raise EvalError(f"latency must be an integer >= 0 control steps, got {latency!r}")
     if time_scale <= 0:
         raise EvalError(f"time scale must be > 0, got {time_scale}")
-    seeds = episode_seeds(episodes, seed)
+    seeds = episode_seeds(episodes, seed, seed_range)
     rebuildable = agent is None
     if (agent is not None) + (random_weights is not None) + \
             (ckpt_path is not None or expert or baseline is not None) > 1:
@@ -605,7 +608,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         groups = [tasks[i::n_proc] for i in range(n_proc)]
         kwargs = dict(intervals=list(intervals), episodes=int(episodes), split=split,
                       latency=int(latency), latency_mode=latency_mode, seed=int(seed),
-                      videos=int(videos), out_dir=None if out_dir is None else os.fspath(out_dir),
+                      seed_range=seed_range, videos=int(videos), out_dir=None if out_dir is None else os.fspath(out_dir),
                       time_scale=float(time_scale), batch_size=int(batch_size),
                       timings_ms={k: float(v) for k, v in timings_ms.items()} if timings_ms else None,
                       with_baseline=bool(with_baseline), compile_workers=compile_workers,
@@ -652,7 +655,10 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     def plan(task):
         env = envs[task]
         texts = _instructions(env, keys_all, seeds)
-        tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
+        try:
+            tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
+        except TextTooLong as e:
+            raise EvalError(f"{agent.name}: {e}") from None
         policy = R.expert_policy(env) if agent.policy is None else agent.policy
         settings = [(k, False) for k in intervals]
         if with_baseline and baseline is None and agent.policy is not None:
@@ -727,7 +733,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                    "mean_steps_all": float(steps.mean()), "episode_length": n_steps,
                    "vlm_calls_per_episode": n_vlm, "policy_calls_per_episode": n_pol,
                    **_speed_fields(sp, k, zero or baseline is not None), "seed": int(seed),
-                   "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
+                   "seed_range": seed_range, "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
                    "compile_s_all_tasks": compile_s,
                    "env_steps_per_s": episodes * n_steps / wall}
             records.append(rec)

@@ -16,12 +16,23 @@ BYTE_OFFSET = 3
 VOCAB_SIZE = 256 + BYTE_OFFSET
 
 
-def tokenize(texts: str | Sequence[str], max_len: int) -> np.ndarray:
+class TextTooLong(ValueError):
+    """An instruction does not fit the model's text length (message is one line)."""
+
+
+def n_tokens(text: str) -> int:
+    """Tokens `tokenize` needs for `text` whole: BOS + utf-8 bytes + EOS."""
+    return len(str(text).encode("utf-8")) + 2
+
+
+def tokenize(texts: str | Sequence[str], max_len: int, truncate: bool = False) -> np.ndarray:
     """Tokenizes instructions.
 
     Args:
       texts: one string or a sequence of B strings (utf-8 encoded).
-      max_len: L, the output length (>= 2). Longer texts are truncated, keeping EOS last.
+      max_len: L, the output length (>= 2).
+      truncate: False (default): a text needing more than L tokens raises `TextTooLong`, so
+        no instruction silently loses a word; True: cut it, keeping EOS last.
     Returns:
       int32 numpy array ``[B, L]``: BOS, bytes + 3, EOS, then PAD (0).
     """
@@ -31,8 +42,11 @@ def tokenize(texts: str | Sequence[str], max_len: int) -> np.ndarray:
         raise ValueError(f"max_len must be >= 2 (BOS + EOS), got {max_len}")
     out = np.zeros((len(texts), max_len), np.int32)
     for i, t in enumerate(texts):
-        ids = [b + BYTE_OFFSET for b in str(t).encode("utf-8")][: max_len - 2]
-        ids = [BOS_ID] + ids + [EOS_ID]
+        ids = [b + BYTE_OFFSET for b in str(t).encode("utf-8")]
+        if len(ids) + 2 > max_len and not truncate:
+            raise TextTooLong(f"instruction {str(t)!r} needs {len(ids) + 2} tokens but the text "
+                              f"length is {max_len} (set max_text_len >= {len(ids) + 2})")
+        ids = [BOS_ID] + ids[: max_len - 2] + [EOS_ID]
         out[i, : len(ids)] = ids
     return out
 

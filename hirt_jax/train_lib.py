@@ -100,7 +100,7 @@ class ToyConfig:
     async_sampling: bool = True
     latent_dim: int = 16
     hidden: int = 64
-    max_text_len: int = 16
+    max_text_len: int = 32
     compute_dtype: str = "float32"
 
 
@@ -280,8 +280,13 @@ def device_fits(nbytes: int, frac: float) -> bool:
 
 
 def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
-    L = int(getattr(mcfg, "max_text_len", 32))
-    return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], L), np.int32)
+    """int32 [E, max_text_len]: every episode's instruction, whole (TrainError otherwise)."""
+    from hirt_jax.text import TextTooLong
+    try:
+        return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], mcfg.max_text_len),
+                          np.int32)
+    except TextTooLong as e:
+        raise TrainError(f"{e} (--set max_text_len=...)") from None
 
 
 _FN_CACHE: dict = {}

@@ -30,11 +30,28 @@ def test_wilson_known_values():
 
 
 def test_eval_seeds_never_overlap_demo_seeds():
-    from envs_mjx.dataset import DEMO_SEED_BASE, EVAL_SEED_BASE
-    assert E.EVAL_SEED_BASE == EVAL_SEED_BASE
-    s = E.episode_seeds(50, seed=3)
-    assert s.min() >= EVAL_SEED_BASE > DEMO_SEED_BASE
-    assert set(E.episode_seeds(50, 0)).isdisjoint(E.episode_seeds(50, 1))
+    from envs_mjx import seeds as S
+    demo = set(range(S.DEMO_SEED_BASE, S.DEMO_SEED_END))
+    for rng in S.PURPOSES:
+        s = E.episode_seeds(50, seed=3, seed_range=rng)
+        assert demo.isdisjoint(s.tolist()) and {S.purpose_of(int(x)) for x in s} == {rng}
+        assert set(E.episode_seeds(50, 0, rng)).isdisjoint(E.episode_seeds(50, 1, rng))
+    # The largest request of each range stays inside it: the ranges cannot meet.
+    last = {r: E.episode_seeds(S.EVAL_SEED_STRIDE, S.EVAL_SEEDS - 1, r) for r in S.PURPOSES}
+    first = {r: E.episode_seeds(S.EVAL_SEED_STRIDE, 0, r) for r in S.PURPOSES}
+    assert last["reporting"].max() < first["selection"].min()
+    assert first["reporting"].min() >= S.DEMO_SEED_END
+    for bad in (dict(seed=-1), dict(seed=S.EVAL_SEEDS), dict(seed_range="demos")):
+        with pytest.raises(E.EvalError):
+            E.episode_seeds(5, **{"seed": 0, "seed_range": "reporting", **bad})
+
+
+def test_demo_seeds_stay_in_the_demo_range():
+    from envs_mjx import seeds as S
+    S.check_demo_seeds(0, S.DEMO_SEED_END)
+    for base, n in ((-2146483648, 10), (-1, 1), (S.DEMO_SEED_END - 5, 10)):
+        with pytest.raises(S.SeedError, match="seed"):
+            S.check_demo_seeds(base, n)
 
 
 @pytest.fixture(scope="module")

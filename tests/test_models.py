@@ -74,11 +74,13 @@ def test_random_params_match_the_init_tree_and_run():
 
 # ---------------------------------------------------------------- text / config
 def test_tokenizer():
-    t = text.tokenize(["ab", "a" * 50], 8)
+    t = text.tokenize(["ab", "a" * 50], 8, truncate=True)
     assert t.dtype == np.int32 and t.shape == (2, 8)
     assert list(t[0]) == [text.BOS_ID, ord("a") + 3, ord("b") + 3, text.EOS_ID, 0, 0, 0, 0]
     assert t[1, -1] == text.EOS_ID and (t[1] != 0).all()
     assert text.detokenize(t[:1]) == ["ab"]
+    with pytest.raises(text.TextTooLong, match="needs 52 tokens .* max_text_len >= 52"):
+        text.tokenize(["ab", "a" * 50], 8)
 
 
 def test_get_config_overrides_and_errors():

@@ -119,7 +119,9 @@ class HiRTConfig:
     text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     latent_dim: int = 64
-    max_text_len: int = 32
+    # Tokens per instruction (byte-level: BOS + bytes + EOS). Must hold the longest
+    # instruction of the task suite whole (59 tokens; tests/test_text_lengths.py).
+    max_text_len: int = 64
     compute_dtype: str = "float32"
     param_dtype: str = "float32"
 

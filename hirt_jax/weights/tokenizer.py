@@ -48,7 +48,11 @@ class _HFTokenizer:
         self._tk.enable_truncation(max_length=max_len)
         out = np.zeros((len(texts), max_len), np.int32)
         for i, enc in enumerate(self._tk.encode_batch([str(t) for t in texts])):
-            ids = np.asarray(enc.ids, np.int64)[:max_len]
+            ids = np.asarray(enc.ids, np.int64)
+            if len(ids) > max_len:
+                raise _text.TextTooLong(
+                    f"instruction {texts[i]!r} needs {len(ids)} {self.source} tokens but the text "
+                    f"length is {max_len} (set max_text_len >= {len(ids)})")
             if (ids == PAD_ID).any() and not self._zero_is_pad_like:
                 raise ValueError(
                     f"{self.source}: token id 0 ({self._tk.id_to_token(0)!r}) appears in "

@@ -1,0 +1,38 @@
+"""No instruction of the task suite loses a word to the model's text length."""
+import itertools
+
+import pytest
+
+from envs_mjx.tasks import COLOUR_NAMES, FAMILIES
+from hirt_jax import text
+from hirt_jax.models import get_config
+
+
+def all_instructions():
+    """Every template of every family, filled with every colour word in every slot."""
+    out = set()
+    for fam in FAMILIES.values():
+        for t in fam.instruction_templates:
+            slots = sorted({f"c{i}" for i in range(4) if f"{{c{i}}}" in t})
+            for words in itertools.product(COLOUR_NAMES, repeat=len(slots)):
+                out.add(t.format(**dict(zip(slots, words))))
+    return sorted(out)
+
+
+@pytest.mark.parametrize("preset", ["tiny", "base"])
+def test_every_instruction_survives_tokenization_whole(preset):
+    cfg = get_config(preset, "hirt")
+    texts = all_instructions()
+    assert len(texts) > 300 and any("yellow" in t for t in texts)
+    tokens = text.tokenize(texts, cfg.max_text_len)
+    assert text.detokenize(tokens) == texts
+
+
+def test_too_long_instruction_is_refused_by_training():
+    from hirt_jax import data as D
+    from hirt_jax import train_lib as TL
+
+    api = TL.model_api("toy")
+    mcfg, _ = TL.make_configs(api, "toy", "hirt", ["max_text_len=12"], steps=1)
+    with pytest.raises(TL.TrainError, match=r"needs \d+ tokens .*max_text_len"):
+        TL.tokenize_episodes(api, mcfg, D.synthetic_demos())

@@ -25,7 +25,7 @@ def _inputs(cfg, seed=0, T=None):
     r = np.random.RandomState(seed)
     T = T or cfg.context_len
     img = jnp.asarray(r.randint(0, 256, (B, S, S, 3)), jnp.uint8)
-    tok = jnp.asarray(text.tokenize(["pick up the red block", "reach"], 16))
+    tok = jnp.asarray(text.tokenize(["pick up the red block", "reach"], 24))
     fr = jnp.asarray(r.randint(0, 256, (B, T, S, S, 3 * cfg.num_views)), jnp.uint8)
     fm = jnp.ones((B, T), bool).at[1, 0].set(False)
     return img, tok, fr, fm

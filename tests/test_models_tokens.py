@@ -20,8 +20,8 @@ def _model(variant="hirt"):
 
 def _inputs():
     img = jnp.asarray(np.random.RandomState(0).randint(0, 256, (2, 32, 32, 3)), jnp.uint8)
-    lm = jnp.asarray(text.tokenize(["pick up the red block", "reach"], 16))
-    qf = jnp.asarray(text.tokenize(["red block", "reach the ball"], 8))   # other ids, other length
+    lm = jnp.asarray(text.tokenize(["pick up the red block", "reach"], 16, truncate=True))
+    qf = jnp.asarray(text.tokenize(["red block", "reach the ball"], 8, truncate=True))   # other ids, other length
     return img, lm, qf
 
 

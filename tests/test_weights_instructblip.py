@@ -365,9 +365,11 @@ def test_byte_tokenizer_fallback(tmp_path):
     assert tok.load_tokenizer(None).is_byte_level
     with pytest.warns(UserWarning, match="byte-level"):
         t = tok.load_tokenizer(tmp_path)
-    out = t("push the button", 8)
-    np.testing.assert_array_equal(out["lm"], text.tokenize("push the button", 8))
-    np.testing.assert_array_equal(out["qformer"], text.tokenize("push the button", 8))
+    out = t("push the button", 20)
+    np.testing.assert_array_equal(out["lm"], text.tokenize("push the button", 20))
+    np.testing.assert_array_equal(out["qformer"], text.tokenize("push the button", 20))
+    with pytest.raises(text.TextTooLong):
+        t("push the button", 8)
 
 
 def test_hub_style_7b_config_reproduces_the_instructblip_7b_preset(tmp_path):

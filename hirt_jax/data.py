@@ -85,6 +85,38 @@ def synthetic_demos(n_episodes: int = 6, length: int | tuple[int, int] = 12, ima
                           ep_task, ep_instr, meta)
 
 
+# The privileged features of the "state" policy input, in this order (metres; finger
+# opening 0..0.08 m): what a policy needs to reach or press a known target.
+POLICY_STATE_KEYS = ("ee_pos", "finger_width", "target_pos")
+
+
+def policy_state(demos: Any, keys: tuple[str, ...] = POLICY_STATE_KEYS) -> np.ndarray:
+    """float32 [N, F]: the `keys` of every step's privileged state, cut out of the flattened
+    `demos.state` with each episode's layout (`meta["state_layout"][task]`, as `envs_mjx.record`
+    writes it). Raises DataError when a task's layout lacks a key."""
+    layouts = (getattr(demos, "meta", {}) or {}).get("state_layout") or {}
+    state = np.asarray(demos.state, np.float32)
+    cols: dict[str, np.ndarray] = {}
+    for task in {str(t) for t in demos.ep_task}:
+        if task not in layouts:
+            raise DataError(f"demos have no state layout for task {task!r} (re-record them)")
+        offs, o = {}, 0
+        for k, n in layouts[task]:
+            offs[k] = (o, o + int(n))
+            o += int(n)
+        missing = [k for k in keys if k not in offs]
+        if missing:
+            raise DataError(f"task {task!r} has no privileged {missing[0]!r} for the state policy")
+        cols[task] = np.concatenate([np.arange(*offs[k]) for k in keys])
+    width = {len(c) for c in cols.values()}
+    if len(width) != 1:
+        raise DataError(f"the state keys {keys} differ in size between tasks")
+    out = np.zeros((len(state), width.pop()), np.float32)
+    for e, (off, ln) in enumerate(zip(np.asarray(demos.ep_offset), np.asarray(demos.ep_length))):
+        out[off:off + ln] = state[off:off + ln][:, cols[str(demos.ep_task[e])]]
+    return out
+
+
 def demos_image_size(demos: Any) -> int:
     return int(np.shape(demos.wrist)[1])
 
@@ -230,15 +262,16 @@ def sample_indices(key: jax.Array, target_steps: jax.Array, ep_start: jax.Array,
     return out
 
 
-def gather(arrays: dict, idx: dict, xp=jnp, views: int = 1) -> dict:
-    """Gather a batch. arrays: wrist/front uint8 [N,H,W,3], action f32 [N,4], tokens i32 [E,L]
-    (jnp arrays inside jit, or numpy with xp=np). Returns frames [B,T,H,W,3] ([B,T,H,W,6] =
-    [wrist, front] on channels with views=2, the models' `use_front` layout, as the rollout's
-    `policy_image`), frame_mask [B,T], image [B,H,W,3], tokens [B,L], action [B,4]."""
+def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",)) -> dict:
+    """Gather a batch. arrays: wrist/front uint8 [N,H,W,3], action f32 [N,4], tokens i32 [E,L],
+    optionally state f32 [N,F] (`policy_state`); jnp arrays inside jit, or numpy with xp=np.
+    views: the policy's per-step inputs, stacked on the last axis as the rollout's
+    `policy_image` does: ("wrist",) -> frames [B,T,H,W,3]; ("wrist", "front") -> [B,T,H,W,6]
+    (the models' `use_front` layout); ("state",) -> [B,T,F]. Also returns frame_mask [B,T],
+    image [B,H,W,3], tokens [B,L], action [B,4]."""
     take = (lambda a, i: xp.take(a, i, axis=0))
-    frames = take(arrays["wrist"], idx["frame_idx"])
-    if views == 2:
-        frames = xp.concatenate([frames, take(arrays["front"], idx["frame_idx"])], axis=-1)
+    frames = [take(arrays[v], idx["frame_idx"]) for v in views]
+    frames = frames[0] if len(frames) == 1 else xp.concatenate(frames, axis=-1)
     return {"frames": frames,
             "frame_mask": idx["frame_mask"],
             "image": take(arrays["front"], idx["vlm_idx"]),
@@ -300,7 +333,8 @@ class HostLoader:
 
     def __init__(self, arrays: dict, tables_dev: dict, key: jax.Array, batch_size: int,
                  context_len: int, async_sampling: bool, start_step: int,
-                 put: Callable[[dict], dict], prefetch: int = 2, views: int = 1):
+                 put: Callable[[dict], dict], prefetch: int = 2,
+                 views: tuple[str, ...] = ("wrist",)):
         self.views = views
         self.arrays = arrays              # numpy arrays
         cpu = jax.devices("cpu")[0]

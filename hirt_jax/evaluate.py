@@ -184,7 +184,7 @@ def _bound_model_fns(vlm_latent, policy_action, cfg, params, mean, std):
 
 
 def _policy_views(cfg) -> tuple[str, ...]:
-    return ("wrist", "front") if getattr(cfg, "num_views", 1) == 2 else ("wrist",)
+    return tuple(cfg.policy_inputs)
 
 
 def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0,
@@ -587,7 +587,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
         probe = _Background(speed.compile_modules, agent.vlm_fn, agent.policy,
                             _image_hw(envs[tasks[0]]), agent.context, agent.max_text_len,
-                            views=len(agent.views), compiler_options=R.rollout_compiler_options())
+                            views=len(agent.views), compiler_options=R.rollout_compiler_options(),
+                            frame_spec=R.policy_input_spec(envs[tasks[0]], agent.views))
 
     def finish_probe() -> dict:
         sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(),
@@ -695,7 +696,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         for k, zero, sch in settings:
             name_k = "do-nothing" if zero else agent.name
             mode_k = "none" if zero else latency_mode
-            succ, steps = [], []
+            succ, steps, near_t, near_d = [], [], [], []
             n_vlm = n_pol = 0
             run_v = runs[(nv_first, sch.length, sch.n_slots)] if nv_first else None
             run = runs.get((0, sch.length, sch.n_slots))
@@ -712,6 +713,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                     first_s = time.perf_counter() - tc  # first chunk (compiled beforehand)
                 succ.append(np.asarray(res.success)[:n_real])
                 steps.append(np.asarray(res.steps)[:n_real])
+                if res.near_target is not None:
+                    near_t.append(np.asarray(res.near_target)[:n_real])
+                    near_d.append(np.asarray(res.near_distractor)[:n_real])
                 n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
                 if fn is run_v:
                     for i in range(min(nv_first, n_real)):
@@ -735,7 +739,9 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
                    **_speed_fields(sp, k, zero or baseline is not None), "seed": int(seed),
                    "seed_range": seed_range, "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
                    "compile_s_all_tasks": compile_s,
-                   "env_steps_per_s": episodes * n_steps / wall}
+                   "env_steps_per_s": episodes * n_steps / wall,
+                   "failures": failure_counts(succ, np.concatenate(near_t), np.concatenate(near_d))
+                   if near_t else None}
             records.append(rec)
             log(f"[eval] {name_k} {task} {split} k={k} d={sch.vlm_delay} "
                 f"{mode_k}: {s}/{episodes} = {rec['rate']:.2f} "
@@ -744,6 +750,21 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
 
 
 # ----------------------------------------------------------------------------- reporting
+NEAR_M = 0.05   # "came near" an object: the end effector within 5 cm of it
+
+
+def failure_counts(success: np.ndarray, near_target: np.ndarray, near_distractor: np.ndarray,
+                   near: float = NEAR_M) -> dict:
+    """Why the failed episodes failed, from the closest approaches (m, [E] each) that the
+    rollout tracks: {"wrong_object": came near a distractor and never near the target,
+    "near_not_finished": came near the target but did not succeed, "never_near": neither}."""
+    fail = ~np.asarray(success, bool)
+    at_t, at_d = near_target < near, near_distractor < near
+    return {"wrong_object": int((fail & at_d & ~at_t).sum()),
+            "near_not_finished": int((fail & at_t).sum()),
+            "never_near": int((fail & ~at_t & ~at_d).sum())}
+
+
 def average_records(records: list[dict]) -> list[dict]:
     """Per (variant, split, interval, latency, latency_mode): mean rate over tasks, with a
     Wilson CI on the pooled episodes."""
@@ -755,8 +776,11 @@ def average_records(records: list[dict]) -> list[dict]:
     for (v, ck, sp, k, d, m), rs in groups.items():
         s, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
         lo, hi = wilson_interval(s, n)
+        fails = [r.get("failures") for r in rs]
         out.append({**{kk: rs[0][kk] for kk in ("vlm_ms", "policy_ms", "step_ms", "hz_in_turn",
                                                  "hz_parallel", "device_kind")},
+                    "failures": {kk: sum(f[kk] for f in fails) for kk in fails[0]}
+                    if all(fails) else None,
                     "variant": v, "ckpt": ck, "task": "average", "split": sp, "interval": k,
                     "latency": d, "latency_mode": m, "episodes": n, "successes": s,
                     "rate": float(np.mean([r["rate"] for r in rs])), "ci_low": lo, "ci_high": hi})
@@ -766,15 +790,18 @@ def average_records(records: list[dict]) -> list[dict]:
 def format_table(records: list[dict]) -> str:
     rows = records + average_records(records)
     head = f"{'variant':12s} {'task':22s} {'split':12s} {'k':>3s} {'d':>3s} {'mode':8s} " \
-           f"{'success':>9s} {'95% CI':>14s} {'steps':>6s} {'Hz(turn)':>9s} {'Hz(par)':>8s}"
+           f"{'success':>9s} {'95% CI':>14s} {'steps':>6s} {'Hz(turn)':>9s} {'Hz(par)':>8s} " \
+           f"{'fail wrong/near/never':>21s}"
     lines = [head, "-" * len(head)]
     for r in rows:
         ms = r.get("mean_steps")
+        f = r.get("failures")
+        fails = "-" if not f else f"{f['wrong_object']}/{f['near_not_finished']}/{f['never_near']}"
         lines.append(f"{r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} "
                      f"{r['interval']:3d} {r['latency']:3d} {r['latency_mode']:8s} "
                      f"{r['successes']:4d}/{r['episodes']:<4d} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] "
                      f"{(f'{ms:.1f}' if ms is not None else '-'):>6s} "
-                     f"{_hz(r['hz_in_turn']):>9s} {_hz(r['hz_parallel']):>8s}")
+                     f"{_hz(r['hz_in_turn']):>9s} {_hz(r['hz_parallel']):>8s} {fails:>21s}")
     return "\n".join(lines)
 
 
@@ -785,7 +812,8 @@ def _hz(x):
 CSV_FIELDS = ("variant", "ckpt", "task", "split", "interval", "latency", "latency_mode", "time_scale",
               "episodes", "successes", "rate", "ci_low", "ci_high", "mean_steps", "vlm_ms",
               "policy_ms", "step_ms", "hz_in_turn", "hz_parallel", "device_kind", "cpu",
-              "env_steps_per_s", "seed_first")
+              "env_steps_per_s", "seed_range", "seed_first", "fail_wrong_object",
+              "fail_near_not_finished", "fail_never_near")
 
 
 def write_outputs(records: list[dict], out_dir: str, plot: bool = True) -> dict:
@@ -802,7 +830,7 @@ def write_outputs(records: list[dict], out_dir: str, plot: bool = True) -> dict:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in records + average_records(records):
-            w.writerow(r)
+            w.writerow({**r, **{f"fail_{k}": v for k, v in (r.get("failures") or {}).items()}})
     if plot:
         paths["png"] = os.path.join(out_dir, "success_vs_hz.png")
         plot_success_vs_hz(records, paths["png"])

@@ -66,6 +66,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jax.tree_util import Partial
 
+from hirt_jax.data import POLICY_STATE_KEYS
+
 VlmFn = Callable[[jax.Array, jax.Array], jax.Array]
 PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -290,7 +292,10 @@ class RolloutResult(NamedTuple):
     """success bool [B]; steps int32 [B] (ticks to success, 1-based, else ticks counted);
     n_vlm int32 [] and n_policy int32 [] (calls executed, counted inside the conds);
     actions f32 [N,B,4] applied actions (if record_actions); front / wrist uint8
-    [N+1,V,H,W,3] frames of the first V envs (if record_frames=V > 0), o_0 .. o_N."""
+    [N+1,V,H,W,3] frames of the first V envs (if record_frames=V > 0), o_0 .. o_N;
+    near_target / near_distractor f32 [B]: the closest the end effector came to the target
+    and to any distractor over the counted ticks (m; for envs whose privileged state has
+    `target_pos` and `distractor_pos`, else None): the failure analysis of `evaluate`."""
     success: jax.Array
     steps: jax.Array
     n_vlm: jax.Array
@@ -298,6 +303,19 @@ class RolloutResult(NamedTuple):
     actions: jax.Array | None = None
     front: jax.Array | None = None
     wrist: jax.Array | None = None
+    near_target: jax.Array | None = None
+    near_distractor: jax.Array | None = None
+
+
+def _distances(st: dict):
+    """Privileged state [B, ...] -> (|ee - target| [B], min over distractors |ee - d| [B]),
+    or None when the task has no target / distractor positions."""
+    if not {"ee_pos", "target_pos", "distractor_pos"} <= set(st):
+        return None
+    ee = st["ee_pos"]
+    d = st["distractor_pos"].reshape(ee.shape[0], -1, 3)
+    return (jnp.linalg.norm(ee - st["target_pos"], axis=-1),
+            jnp.linalg.norm(ee[:, None] - d, axis=-1).min(-1))
 
 
 def _push(frames, mask, new):
@@ -315,9 +333,24 @@ def init_history(wrist0, context: int):
 
 
 def policy_image(obs, views: tuple[str, ...] = ("wrist",)):
-    """The policy's per-tick image: the named cameras stacked on the channel axis
-    ([wrist] -> [B,H,W,3]; [wrist, front] -> [B,H,W,6], the models' `use_front` layout)."""
+    """The policy's per-tick input: the named cameras stacked on the channel axis
+    ([wrist] -> uint8 [B,H,W,3]; [wrist, front] -> [B,H,W,6], the models' `use_front` layout),
+    or ("state",): the privileged features `data.POLICY_STATE_KEYS` of obs["state"], float32
+    [B,F] in that order (as `data.policy_state` cuts them out of recorded demos)."""
+    if tuple(views) == ("state",):
+        st = obs["state"]
+        lead = st[POLICY_STATE_KEYS[0]].shape[:-1]
+        return jnp.concatenate([st[k].reshape(*lead, -1).astype(jnp.float32)
+                                for k in POLICY_STATE_KEYS], -1)
+    if "state" in views:
+        raise ValueError(f"policy inputs {views}: the state view cannot be mixed with cameras")
     return obs[views[0]] if len(views) == 1 else jnp.concatenate([obs[v] for v in views], -1)
+
+
+def policy_input_spec(env, views: tuple[str, ...]) -> jax.ShapeDtypeStruct:
+    """Shape and dtype of one env's per-tick policy input (no batch axis), from a traced reset."""
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    return jax.eval_shape(lambda o: policy_image(o, views), obs)
 
 
 def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, schedule: Schedule,
@@ -340,10 +373,12 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
     pcarry = policy.init(state0)
     a_shape = jax.eval_shape(lambda c: policy.act(c, state0, frames, mask, ring[0])[0], pcarry)
     zero_a = jnp.zeros(a_shape.shape, jnp.float32)
+    near0 = _distances(state0.obs["state"])
     carry = dict(state=state0, frames=frames, mask=mask, ring=ring, pcarry=pcarry,
                  pending=zero_a, applied=zero_a, success=jnp.zeros(B, bool),
                  finished=jnp.zeros(B, bool), steps=jnp.zeros(B, jnp.int32),
-                 n_vlm=jnp.zeros((), jnp.int32), n_policy=jnp.zeros((), jnp.int32))
+                 n_vlm=jnp.zeros((), jnp.int32), n_policy=jnp.zeros((), jnp.int32),
+                 near=near0)
     step_env = jax.vmap(env.step)
 
     def tick(c, x):
@@ -370,6 +405,10 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         steps = c["steps"] + counting.astype(jnp.int32)
         finished = c["finished"] | succ_now | nst.done.astype(bool)
         frames, fmask = _push(c["frames"], c["mask"], policy_image(nst.obs, views))
+        near = c["near"]
+        if near is not None:
+            near = tuple(jnp.where(counting, jnp.minimum(a, b), a)
+                         for a, b in zip(near, _distances(nst.obs["state"])))
         out = {}
         if record_actions:
             out["actions"] = applied
@@ -378,15 +417,16 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
             out["wrist"] = nst.obs["wrist"][:record_frames]
         return dict(state=nst, frames=frames, mask=fmask, ring=ring, pcarry=pcarry,
                     pending=pending, applied=applied, success=c["success"] | succ_now,
-                    finished=finished, steps=steps, n_vlm=n_vlm, n_policy=n_pol), out
+                    finished=finished, steps=steps, n_vlm=n_vlm, n_policy=n_pol, near=near), out
 
     c, ys = jax.lax.scan(tick, carry, schedule.xs() if xs is None else xs)
     front = wrist = None
     if record_frames:
         front = jnp.concatenate([state0.obs["front"][None, :record_frames], ys["front"]], 0)
         wrist = jnp.concatenate([state0.obs["wrist"][None, :record_frames], ys["wrist"]], 0)
+    near = c["near"] or (None, None)
     return RolloutResult(c["success"], c["steps"], c["n_vlm"], c["n_policy"],
-                         ys.get("actions"), front, wrist)
+                         ys.get("actions"), front, wrist, *near)
 
 
 def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedule,
@@ -485,5 +525,7 @@ def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, keys, tokens, schedul
     res = fn(keys, jnp.asarray(tokens))
     if pad:
         res = res._replace(success=res.success[:B], steps=res.steps[:B],
-                           actions=None if res.actions is None else res.actions[:, :B])
+                           actions=None if res.actions is None else res.actions[:, :B],
+                           **{k: getattr(res, k)[:B] for k in ("near_target", "near_distractor")
+                              if getattr(res, k) is not None})
     return res

@@ -76,12 +76,14 @@ def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-tu
 
 def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
                     context: int, token_len: int, key: Any = None, views: int = 1,
-                    workers: int = 3, compiler_options: dict | None = None
-                    ) -> list[tuple[str, Callable, tuple]]:
+                    workers: int = 3, compiler_options: dict | None = None,
+                    frame_spec: Any = None) -> list[tuple[str, Callable, tuple]]:
     """Ahead-of-time compiles the three programs `measure_modules` times, `workers` at a time
     (threads: XLA compiles outside the GIL), so a caller can compile them while it compiles
     other programs and time them later (`time_modules`) on a quiet machine.
     compiler_options: XLA options for these compiles (evaluation passes the rollouts' own).
+    frame_spec: shape/dtype of one per-tick policy input (`rollout.policy_input_spec`);
+    default uint8 [H, W, 3 * views] camera images.
     Each executable is called once here too: a first call has one-off costs (on a GPU sweep
     the three warm-ups plus 300 timed calls took 10.6 s where the timed calls need ~3 s), and
     they belong with the compile, not with the quiet-machine timing.
@@ -90,7 +92,11 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     key = jax.random.PRNGKey(0) if key is None else key
     k1, k2, k3 = jax.random.split(key, 3)
     image = jax.random.randint(k1, (1, H, W, 3), 0, 256).astype(jnp.uint8)
-    frames = jax.random.randint(k2, (1, context, H, W, 3 * views), 0, 256).astype(jnp.uint8)
+    if frame_spec is None or frame_spec.dtype == jnp.uint8:
+        shape = (H, W, 3 * views) if frame_spec is None else tuple(frame_spec.shape)
+        frames = jax.random.randint(k2, (1, context, *shape), 0, 256).astype(jnp.uint8)
+    else:   # a non-image policy input (the privileged state view)
+        frames = jax.random.normal(k2, (1, context, *frame_spec.shape)).astype(frame_spec.dtype)
     wrist = frames[:, -1]
     mask = jnp.ones((1, context), bool)
     tokens = jnp.ones((1, token_len), jnp.int32)

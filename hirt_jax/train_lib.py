@@ -102,6 +102,7 @@ class ToyConfig:
     hidden: int = 64
     max_text_len: int = 32
     compute_dtype: str = "float32"
+    policy_inputs = ("wrist",)
 
 
 def _toy_init(cfg: ToyConfig, key):
@@ -315,11 +316,12 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         if on_device:
             idx = D.sample_indices(D.step_key(key, step, 0), data["targets"], data["ep_start"],
                                    data["step_ep"], B, T, asyn)
-            batch = D.gather(data, idx, views=int(getattr(mcfg, "num_views", 1)))
+            batch = D.gather(data, idx, views=mcfg.policy_inputs)
         else:
             batch = data
         batch = jax.lax.with_sharding_constraint(batch, shard)
-        batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
+        if "state" not in mcfg.policy_inputs:
+            batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
         lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
         (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
@@ -374,6 +376,11 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
     repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     arrays = {"wrist": np.asarray(demos.wrist), "front": np.asarray(demos.front),
               "action": np.asarray(demos.action, np.float32), "tokens": tokenize_episodes(api, mcfg, demos)}
+    if "state" in mcfg.policy_inputs:
+        if (tcfg.aug_shift, tcfg.aug_jitter) != (0, 0.0):
+            raise TrainError("image augmentation (aug_shift, aug_jitter) does not apply to a state "
+                             "policy; set both to 0")
+        arrays["state"] = D.policy_state(demos)
     tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
     nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
     if tcfg.data_on_device == "auto":
@@ -400,7 +407,7 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
             idx = jax.device_get(D.sample_indices(jax.random.fold_in(vkey, i), tables.val_steps,
                                                   tables.ep_start, tables.step_ep, B, T, asyn))
             hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np,
-                          views=int(getattr(mcfg, "num_views", 1)))
+                          views=mcfg.policy_inputs)
             val_batches.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
     return Setup(api, mcfg, tcfg, mesh, tables, stats, on_device, arrays, arrays_dev, fns["tx"], step_fn,
                  eval_fn, val_batches, key, nbytes, fns["init"])
@@ -427,7 +434,7 @@ def host_loader(setup: Setup, start_step: int) -> D.HostLoader:
                         int(setup.mcfg.context_len), bool(setup.mcfg.async_sampling), start_step,
                         put=lambda b: jax.tree_util.tree_map(lambda x: _put_global(x, shard), b),
                         prefetch=setup.tcfg.prefetch,
-                        views=int(getattr(setup.mcfg, "num_views", 1)))
+                        views=setup.mcfg.policy_inputs)
 
 
 def validate(setup: Setup, params) -> float | None:

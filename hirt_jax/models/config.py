@@ -162,6 +162,11 @@ class HiRTConfig:
     def num_views(self) -> int:
         return 2 if self.policy.use_front else 1
 
+    @property
+    def policy_inputs(self) -> tuple[str, ...]:
+        """Cameras of the policy's per-step input, stacked on channels (data.gather, rollout)."""
+        return ("wrist", "front") if self.policy.use_front else ("wrist",)
+
     def validate(self) -> "HiRTConfig":
         def err(msg):
             raise ValueError(f"HiRTConfig({self.preset}/{self.variant}): {msg}")

@@ -30,7 +30,6 @@ from hirt_jax.models.policy import FastPolicy, LatentActionHead
 from hirt_jax.models.vlm import TextEncoder, VLMLatent
 
 Params = Any
-INIT_POLICY_IMAGE = 64   # policy params do not depend on the image size
 
 
 class HiRT(nn.Module):
@@ -55,7 +54,9 @@ class HiRT(nn.Module):
 
 
 def _dummy_inputs(cfg: HiRTConfig):
-    s, p = cfg.vit.image_size, INIT_POLICY_IMAGE
+    # The policy's params do not depend on its image size; the smallest image its CNN maps to
+    # one token keeps init valid for every image size the spatial table holds.
+    s, p = cfg.vit.image_size, 2 * math.prod(st[2] for st in cfg.policy.stages)
     return (jnp.zeros((1, s, s, 3), jnp.uint8), jnp.ones((1, cfg.max_text_len), jnp.int32),
             jnp.zeros((1, cfg.context_len, p, p, 3 * cfg.num_views), jnp.uint8),
             jnp.ones((1, cfg.context_len), bool))

@@ -10,6 +10,12 @@ config, norm_stats, meta}.
 
 Retention: the last `keep_last` checkpoints and the best by validation loss (orbax
 preservation policies). Orbax writes to a temporary directory and renames: saves are atomic.
+Deletions are atomic too: a step leaving the retention window is renamed into
+`checkpoints/.trash/` (orbax `todelete_subdir`) and only then removed, so a kill never
+leaves a half-deleted step under a step name. A step is offered (`committed_steps`) only
+when its directory holds orbax's commit marker and every item; anything else is an
+interrupted save or deletion, ignored by readers and moved to the trash by the next writer.
+Every failure to read a checkpoint is a `CheckpointError` with a one-line message.
 
 `load_policy(path)` restores a self-describing policy from a run dir, its checkpoints dir or
 one step dir: (cfg, params, norm_stats, meta).
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import os
+import shutil
 from typing import Any
 
 import jax
@@ -27,10 +34,45 @@ from orbax.checkpoint import checkpoint_managers as cm
 
 ITEMS = ("params", "opt_state", "train_state", "config", "norm_stats", "meta")
 JSON_ITEMS = ("config", "norm_stats", "meta")
+COMMIT_MARKER = "commit_success.txt"    # written by orbax into a step just before its final rename
+TRASH = ".trash"
+_TMP_SUFFIX = ".orbax-checkpoint-tmp"
 
 
 class CheckpointError(RuntimeError):
     """Unusable checkpoint (message is one line)."""
+
+
+def _first_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return f"{e.__class__.__name__}: {msg[0]}" if msg else e.__class__.__name__
+
+
+def is_committed(step_dir: str) -> bool:
+    """A finished, undamaged-looking step: its commit marker and every item are present."""
+    return (os.path.isfile(os.path.join(step_dir, COMMIT_MARKER))
+            and all(os.path.isdir(os.path.join(step_dir, k)) for k in ITEMS))
+
+
+def _is_step_name(name: str) -> bool:
+    return name.isdigit() and str(int(name)) == name
+
+
+def committed_steps(directory: str) -> list[int]:
+    """Sorted steps under a checkpoints directory that may be offered as checkpoints."""
+    names = os.listdir(directory) if os.path.isdir(directory) else []
+    return sorted(int(n) for n in names if _is_step_name(n) and is_committed(os.path.join(directory, n)))
+
+
+def tidy(directory: str) -> None:
+    """Move uncommitted steps and unfinished orbax temporaries into the trash, then empty it.
+    Only a writer calls this (it owns the directory); readers just skip such steps."""
+    trash = os.path.join(directory, TRASH)
+    for i, n in enumerate(sorted(os.listdir(directory))):
+        if (_is_step_name(n) and not is_committed(os.path.join(directory, n))) or _TMP_SUFFIX in n:
+            os.makedirs(trash, exist_ok=True)
+            os.replace(os.path.join(directory, n), os.path.join(trash, f"{n}.{os.getpid()}.{i}"))
+    shutil.rmtree(trash, ignore_errors=True)
 
 
 def _manager(directory: str, keep_last: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
@@ -43,37 +85,38 @@ def _manager(directory: str, keep_last: int = 3, read_only: bool = False) -> ocp
     opts = ocp.CheckpointManagerOptions(preservation_policy=None if read_only else policy,
                                         best_fn=lambda m: m["val_loss"], best_mode="min",
                                         create=not read_only, read_only=read_only,
-                                        enable_async_checkpointing=False)
+                                        enable_async_checkpointing=False,
+                                        todelete_subdir=None if read_only else TRASH)
     return ocp.CheckpointManager(os.path.abspath(directory), item_names=ITEMS, options=opts)
 
 
 class RunCheckpointer:
-    """Thin wrapper over ocp.CheckpointManager for RUN_DIR/checkpoints."""
+    """Thin wrapper over ocp.CheckpointManager for RUN_DIR/checkpoints. `latest_step` and
+    `restore_json` touch nothing; the other methods open the writing manager, which first
+    tidies the directory (`tidy`)."""
 
     def __init__(self, run_dir: str, keep_last: int = 3):
         self.directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
         self._keep = keep_last
         self._mngr = None
-        if os.path.isdir(self.directory):
-            self._mngr = _manager(self.directory, keep_last)
 
     @property
     def mngr(self) -> ocp.CheckpointManager:
         if self._mngr is None:
             os.makedirs(self.directory, exist_ok=True)
+            tidy(self.directory)
             self._mngr = _manager(self.directory, self._keep)
         return self._mngr
 
     def latest_step(self) -> int | None:
-        return None if self._mngr is None else self._mngr.latest_step()
+        steps = committed_steps(self.directory)
+        return max(steps) if steps else None
 
     def best_val(self) -> float | None:
-        if self._mngr is None:
-            return None
         vals = []
-        for s in self._mngr.all_steps():
-            m = self._mngr.metrics(s)
-            if m and m.get("val_loss") is not None:
+        for s in committed_steps(self.directory):
+            m = _metrics(self.mngr, s)
+            if m and isinstance(m.get("val_loss"), (int, float)):
                 vals.append(m["val_loss"])
         return min(vals) if vals else None
 
@@ -88,27 +131,66 @@ class RunCheckpointer:
         metrics = {"val_loss": float(val_loss)} if val_loss is not None else None
         self.mngr.save(step, args=args, metrics=metrics, force=True)
         self.mngr.wait_until_finished()
+        shutil.rmtree(os.path.join(self.directory, TRASH), ignore_errors=True)
 
     def restore_json(self, step: int) -> dict:
-        r = self.mngr.restore(step, args=ocp.args.Composite(
-            **{k: ocp.args.JsonRestore() for k in JSON_ITEMS}))
-        return {k: r[k] for k in JSON_ITEMS}
+        mngr = _manager(self.directory, read_only=True)   # a refused resume changes nothing
+        try:
+            r = _restore(mngr, self.directory, step,
+                         ocp.args.Composite(**{k: ocp.args.JsonRestore() for k in JSON_ITEMS}))
+        finally:
+            mngr.close()
+        return _check_json(r, os.path.join(self.directory, str(step)))
 
     def restore_train(self, step: int, abstract: dict) -> dict:
         """abstract: {'params', 'opt_state'} of jax.ShapeDtypeStruct (with shardings)."""
-        r = self.mngr.restore(step, args=ocp.args.Composite(
+        r = _restore(self.mngr, self.directory, step, ocp.args.Composite(
             params=ocp.args.StandardRestore(abstract["params"]),
             opt_state=ocp.args.StandardRestore(abstract["opt_state"]),
             train_state=ocp.args.StandardRestore()))
         ts = r["train_state"]
+        try:
+            saved_step = int(ts["step"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{self.directory}/{step}: bad train_state ({_first_line(e)}); "
+                                  "delete this step to resume from an earlier one") from None
         return {"state": {"params": r["params"], "opt_state": r["opt_state"]},
-                "step": int(ts["step"]), "rng": np.asarray(ts["rng"])}
+                "step": saved_step, "rng": np.asarray(ts["rng"])}
 
     def close(self):
         if self._mngr is not None:
             self._mngr.wait_until_finished()
             self._mngr.close()
             self._mngr = None
+
+
+def _metrics(mngr, step: int) -> dict | None:
+    try:
+        return mngr.metrics(step)
+    except Exception:  # noqa: BLE001  (an unreadable metrics item only loses the score)
+        return None
+
+
+def _restore(mngr, directory: str, step: int, args):
+    try:
+        return mngr.restore(step, args=args)
+    except Exception as e:  # noqa: BLE001  (orbax / tensorstore raise many types; all mean "unreadable")
+        raise CheckpointError(f"{directory}/{step}: unreadable checkpoint ({_first_line(e)}); "
+                              "delete this step or choose another") from None
+
+
+def _check_json(r, where: str) -> dict:
+    """The JSON items with the shapes readers rely on, else CheckpointError."""
+    js = {k: r[k] for k in JSON_ITEMS}
+    cfg, stats = js["config"], js["norm_stats"]
+    ok = (isinstance(cfg, dict) and isinstance(cfg.get("model"), dict)
+          and isinstance(cfg.get("train"), dict) and isinstance(js["meta"], dict)
+          and isinstance(stats, dict)
+          and all(isinstance(stats.get(k), list) and len(stats[k]) == 3 for k in ("mean", "std")))
+    if not ok:
+        raise CheckpointError(f"{where}: config, norm_stats or meta lacks required fields "
+                              "(not written by hirt_jax.train_lib?)")
+    return js
 
 
 def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -147,10 +229,21 @@ def _resolve(path: str) -> tuple[str, int | None]:
         return os.path.join(path, "checkpoints"), None
     base = os.path.basename(path.rstrip("/"))
     if base.isdigit() and os.path.isdir(path):
+        if not is_committed(path):
+            raise CheckpointError(f"{path} is not a complete checkpoint (an interrupted save or "
+                                  "deletion); choose another step or the run dir")
         return os.path.dirname(path), int(base)
     if os.path.isdir(path):
         return path, None
     raise CheckpointError(f"no checkpoint at {path!r}")
+
+
+def _pick_step(mngr, steps: list[int], which: str) -> int:
+    if which == "best":
+        scored = [(m["val_loss"], s) for s in steps
+                  if (m := _metrics(mngr, s)) and isinstance(m.get("val_loss"), (int, float))]
+        return min(scored)[1] if scored else max(steps)
+    return max(steps)
 
 
 def load_policy(path: str, which: str = "best", model_api: Any = None):
@@ -160,34 +253,45 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
     `path` names a step. Returns (cfg, params, norm_stats, meta): the model config, the
     params pytree (f32, on the default device), {'mean': [3], 'std': [3]} and the meta dict
     (tasks, env_config, image_size, preset, variant, step, val_loss, train config...).
+    The model API comes from `model_api` or the checkpoint's registered name
+    (`train_lib.MODEL_APIS`); a checkpoint never names code to import. Raises
+    CheckpointError (one line).
     """
     from hirt_jax import train_lib
 
+    if which not in ("best", "latest"):
+        raise CheckpointError(f"which={which!r}; choose best or latest")
     directory, step = _resolve(path)
-    mngr = _manager(directory, read_only=True)
+    steps = committed_steps(directory)
+    if not steps:
+        raise CheckpointError(f"no checkpoints in {directory!r}")
+    if step is not None and step not in steps:
+        raise CheckpointError(f"step {step} not in {directory!r} (have {steps})")
     try:
-        steps = mngr.all_steps()
-        if not steps:
-            raise CheckpointError(f"no checkpoints in {directory!r}")
-        if step is None:
-            if which == "best":
-                scored = [(m["val_loss"], s) for s in steps
-                          if (m := mngr.metrics(s)) and m.get("val_loss") is not None]
-                step = min(scored)[1] if scored else max(steps)
-            else:
-                step = max(steps)
-        elif step not in steps:
-            raise CheckpointError(f"step {step} not in {directory!r} (have {sorted(steps)})")
-        js = mngr.restore(step, args=ocp.args.Composite(**{k: ocp.args.JsonRestore() for k in JSON_ITEMS}))
+        mngr = _manager(directory, read_only=True)
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{directory}: cannot open checkpoints ({_first_line(e)})") from None
+    try:
+        step = _pick_step(mngr, steps, which) if step is None else step
+        where = os.path.join(directory, str(step))
+        js = _check_json(_restore(mngr, directory, step, ocp.args.Composite(
+            **{k: ocp.args.JsonRestore() for k in JSON_ITEMS})), where)
         config, stats, meta = js["config"], js["norm_stats"], dict(js["meta"])
-        api = model_api or train_lib.model_api(config.get("model_api", "hirt_jax.models"))
-        cfg = api.config_from_dict(config["model"])
-        abstract = jax.eval_shape(functools.partial(api.init_params, cfg), jax.random.PRNGKey(0))
+        if model_api is None:
+            try:
+                model_api = train_lib.model_api(config.get("model_api", "hirt_jax.models"))
+            except train_lib.TrainError as e:
+                raise CheckpointError(f"{where}: {e}") from None
+        try:
+            cfg = model_api.config_from_dict(config["model"])
+            abstract = jax.eval_shape(functools.partial(model_api.init_params, cfg), jax.random.PRNGKey(0))
+        except Exception as e:  # noqa: BLE001  (a hand-edited model config)
+            raise CheckpointError(f"{where}: unusable model config ({_first_line(e)})") from None
         dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
                                           abstract)
-        r = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
-        meta.update(step=step, checkpoint=os.path.join(directory, str(step)), train_config=config["train"])
+        r = _restore(mngr, directory, step, ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
+        meta.update(step=step, checkpoint=where, train_config=config["train"])
         return cfg, r["params"], stats, meta
     finally:
         mngr.close()

@@ -151,9 +151,9 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
         raise EvalError(f"no checkpoint at {ckpt_path!r}")
     try:
         cfg, params, stats, meta = checkpoint.load_policy(ckpt_path, which=which)
-    except checkpoint.CheckpointError as e:
+        api = train_lib.model_api(meta.get("model_api", "hirt_jax.models"))
+    except (checkpoint.CheckpointError, train_lib.TrainError) as e:
         raise EvalError(str(e)) from None
-    api = train_lib.model_api(meta.get("model_api", "hirt_jax.models"))
     mean = jnp.asarray(stats["mean"], jnp.float32)
     std = jnp.asarray(stats["std"], jnp.float32)
     vlm_fn, policy_fn = _bound_model_fns(api.vlm_latent, api.policy_action, cfg, params, mean, std)

@@ -156,10 +156,18 @@ def _toy_get_config(preset="toy", variant="hirt", **overrides):
     return dataclasses.replace(cfg, **overrides)
 
 
+# Registered Models APIs: a name from the command line or a checkpoint must be one of these;
+# no module is ever imported from a free string (a checkpoint is data, not code).
+MODEL_APIS = ("hirt_jax.models", "toy")
+
+
 def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
     """The Models API of docs/ARCHITECTURE.md as a namespace: name, get_config(preset,
     variant, **overrides), config_from_dict(d), init_params, vlm_latent, policy_action,
-    trainable_mask, tokenize. "toy" is a tiny pure-jnp stand-in with the same contract."""
+    trainable_mask, tokenize. "toy" is a tiny pure-jnp stand-in with the same contract.
+    A name outside MODEL_APIS raises TrainError."""
+    if not isinstance(name, str) or name not in MODEL_APIS:
+        raise TrainError(f"unknown model API {name!r}; registered: {', '.join(MODEL_APIS)}")
     from hirt_jax.text import tokenize
     if name == "toy":
         return types.SimpleNamespace(

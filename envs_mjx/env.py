@@ -74,8 +74,12 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.max_delta={self.max_delta} must be in (0, 0.1] m")
         if isinstance(self.cameras, str) or not self.cameras:
             raise ValueError(f"EnvConfig.cameras={self.cameras!r} must be a non-empty tuple of camera names")
-        if self.episode_length < 0:
-            raise ValueError("EnvConfig.episode_length must be >= 0 (0 = task default)")
+        if isinstance(self.episode_length, bool) or not isinstance(self.episode_length, int) or self.episode_length < 0:
+            raise ValueError("EnvConfig.episode_length must be an int >= 0 (0 = task default)")
+        for name in ("solver_iterations", "ls_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"EnvConfig.{name}={v!r} must be an int >= 1")
 
 
 @struct.dataclass

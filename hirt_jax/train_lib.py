@@ -22,6 +22,7 @@ import functools
 import importlib
 import json
 import math
+import numbers
 import os
 import time
 import types
@@ -43,7 +44,23 @@ class TrainError(RuntimeError):
 
 
 class NonFiniteLoss(TrainError):
-    """Training hit a non-finite loss; the last good checkpoint is kept."""
+    """Training hit a non-finite loss or update; the last good checkpoint is kept."""
+
+
+def check_int(name: str, v, lo: int, hi: int | None = None) -> None:
+    """TrainError unless v is an integer (not a bool) in [lo, hi]."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo or (hi is not None and v > hi):
+        want = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+        raise TrainError(f"{name}={v!r}: want {want}")
+
+
+def check_float(name: str, v, lo: float, hi: float = math.inf, *, hi_open: bool = False) -> None:
+    """TrainError unless v is a finite real number (not a bool) in [lo, hi] ([lo, hi) if hi_open)."""
+    ok = (not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v) and v >= lo
+          and (v < hi if hi_open else v <= hi))
+    if not ok:
+        rng = f">= {lo}" if hi == math.inf else f"in [{lo}, {hi}{')' if hi_open else ']'}"
+        raise TrainError(f"{name}={v!r}: want a finite number {rng}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,13 +90,26 @@ class TrainConfig:
     # bf16 compute: the model config's `compute_dtype` (params stay f32 master weights; the
     # loss casts a bf16 copy, so the gradient flows back to the f32 leaves).
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> "TrainConfig":
-        if self.steps < 1 or self.batch_size < 1:
-            raise TrainError(f"steps ({self.steps}) and batch_size ({self.batch_size}) must be >= 1")
+        """Every field in its range (raises TrainError naming the field and the range)."""
+        for name in ("steps", "batch_size", "grad_accum", "val_batches", "val_every", "log_every",
+                     "keep_last", "prefetch"):
+            check_int(name, getattr(self, name), 1)
+        for name in ("warmup_steps", "aug_shift", "image_size"):
+            check_int(name, getattr(self, name), 0)
+        check_int("seed", self.seed, 0, 2 ** 31 - 1)
+        for name in ("lr_policy", "lr_vlm", "weight_decay", "clip_norm"):   # clip_norm 0 = off
+            check_float(name, getattr(self, name), 0.0)
+        for name in ("end_lr_frac", "aug_jitter", "device_data_max_frac"):
+            check_float(name, getattr(self, name), 0.0, 1.0)
+        check_float("val_fraction", self.val_fraction, 0.0, 1.0, hi_open=True)
         if self.data_on_device not in ("auto", "device", "host"):
             raise TrainError(f"data_on_device={self.data_on_device!r}; choose auto, device or host")
-        if self.grad_accum < 1:
-            raise TrainError("grad_accum must be >= 1")
+        if not isinstance(self.vlm_weights, str):
+            raise TrainError(f"vlm_weights={self.vlm_weights!r}: want a path string")
         return self
 
 
@@ -102,6 +132,14 @@ class ToyConfig:
     hidden: int = 64
     max_text_len: int = 16
     compute_dtype: str = "float32"
+
+    def __post_init__(self):
+        for name in ("context_len", "latent_dim", "hidden", "max_text_len"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}={v!r}: want an integer >= 1")
+        if self.compute_dtype not in ("float32", "bfloat16", "float16"):
+            raise ValueError(f"compute_dtype={self.compute_dtype!r}; choose float32, bfloat16 or float16")
 
 
 def _toy_init(cfg: ToyConfig, key):
@@ -224,6 +262,33 @@ def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_k
 # ----------------------------------------------------------------------------- loss / step
 
 
+def all_finite(tree) -> jax.Array:
+    """bool []: every floating leaf of `tree` is finite."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+
+
+def truncate_metrics(path: str, step: int) -> None:
+    """Keep the records of steps <= `step` in a metrics.jsonl (a resumed run writes the rest
+    again); torn or foreign lines are dropped. Written to a temporary file, then renamed."""
+    if not os.path.exists(path):
+        return
+    keep = []
+    with open(path, errors="replace") as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(rec, dict) and isinstance(rec.get("step"), int) and rec["step"] <= step:
+                keep.append(json.dumps(rec) + "\n")
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+
+
 def compute_dtype(mcfg, tcfg) -> str:
     return getattr(mcfg, "compute_dtype", "float32") or "float32"
 
@@ -327,11 +392,12 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
-        ok = jnp.isfinite(loss)
         new = {"params": params, "opt_state": opt_state}
-        # A non-finite loss leaves the state untouched (the loop then stops).
+        # The loss is computed before the update, so the updated state is checked too. A
+        # non-finite one leaves the state untouched (the loop then stops, nothing is saved).
+        ok = jnp.isfinite(loss) & all_finite(new)
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
-        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "finite": ok, **aux}
         return new, metrics
 
     def init_raw(pkey):
@@ -516,6 +582,7 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
 
     from tensorboardX import SummaryWriter
     tb = SummaryWriter(os.path.join(run_dir, "tb"))
+    truncate_metrics(os.path.join(run_dir, "metrics.jsonl"), step)
     mfile = open(os.path.join(run_dir, "metrics.jsonl"), "a")
     end = tcfg.steps if stop_after is None else min(tcfg.steps, stop_after)
     loader = None if setup.on_device or step >= end else host_loader(setup, step)
@@ -561,10 +628,13 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
                 pending = []
                 for s, mm in recs:
                     mm = {k: float(v) for k, v in mm.items()}
-                    if not math.isfinite(mm["loss"]):
+                    finite = mm.pop("finite")
+                    if not (math.isfinite(mm["loss"]) and finite):
                         last = ckpt.latest_step()
+                        what = (f"non-finite loss ({mm['loss']})" if not math.isfinite(mm["loss"])
+                                else "non-finite update (parameters or optimiser state)")
                         raise NonFiniteLoss(
-                            f"non-finite loss ({mm['loss']}) at step {s}; training stopped, last good "
+                            f"{what} at step {s}; training stopped, last good "
                             f"checkpoint: {'step ' + str(last) if last is not None else 'none'} in "
                             f"{ckpt.directory} (lower the learning rate or check the data)")
                     history.append((s, mm["loss"]))
@@ -578,10 +648,11 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
                 if boundary:
                     val_loss = validate(setup, state["params"])
                     rec["val_loss"] = val_loss
+                emit(rec)   # before the checkpoint: a resume truncates to the restored step
+                if boundary:
                     save(step, state, val_loss)
                     if val_loss is not None:
                         best = val_loss if best is None else min(best, val_loss)
-                emit(rec)
                 if bar is not None:
                     bar.set_postfix(loss=f"{mm['loss']:.4f}", sps=f"{sps:.0f}",
                                     **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,10 @@ from hirt_jax import text as _text
 VARIANTS = ("hirt", "hirt-ic", "hirt-cd", "hirt-as", "vanilla-vla", "rt1")
 PRESETS = ("tiny", "base", "instructblip-7b")
 DTYPES = ("float32", "bfloat16", "float16")
+# Numeric fields that may be 0 (off / none); every other int must be >= 1 and every other
+# float finite and > 0.
+MAY_BE_ZERO = ("lora.rank", "lora.alpha", "policy.head_channels", "policy.num_layers",
+               "policy.se_ratio", "vit.depth", "qformer.num_layers", "lm.depth", "text_encoder.depth")
 
 
 @dataclass(frozen=True)
@@ -168,6 +173,12 @@ class HiRTConfig:
         for name in ("compute_dtype", "param_dtype"):
             if getattr(self, name) not in DTYPES:
                 err(f"{name}={getattr(self, name)!r}; choose one of {DTYPES}")
+        for name, val in _numeric_fields(self):
+            lo = 0 if name in MAY_BE_ZERO else 1
+            if isinstance(val, int) and val < lo:
+                err(f"{name}={val!r} must be an integer >= {lo}")
+            if isinstance(val, float) and not (math.isfinite(val) and (val > 0 or (lo == 0 and val == 0))):
+                err(f"{name}={val!r} must be a finite number {'>= 0' if lo == 0 else '> 0'}")
         v, q, l, p = self.vit, self.qformer, self.lm, self.policy
         if v.image_size % v.patch_size:
             err(f"vit.image_size {v.image_size} not divisible by patch_size {v.patch_size}")
@@ -198,6 +209,16 @@ class HiRTConfig:
             if len(s) != 5 or min(s) < 1:
                 err(f"policy stage {s}: want (expand, kernel, stride, out_channels, repeats) >= 1")
         return self
+
+
+def _numeric_fields(cfg, prefix: str = ""):
+    """(dotted name, value) of every int / float field (not bool) of cfg and its sections."""
+    for f in dataclasses.fields(cfg):
+        val = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(val):
+            yield from _numeric_fields(val, f"{prefix}{f.name}.")
+        elif isinstance(val, (int, float)) and not isinstance(val, bool):
+            yield f"{prefix}{f.name}", val
 
 
 def _tiny() -> HiRTConfig:

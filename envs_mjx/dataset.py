@@ -81,6 +81,9 @@ def config_hash(payload: Any) -> str:
 
 def read_meta(path: str) -> dict:
     mpath = os.path.join(path, META_NAME)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise DatasetError(f"dataset {path!r} is a file, not a dataset directory (give the directory "
+                           f"that holds {META_NAME} and the shards)")
     if not os.path.isdir(path):
         raise DatasetError(f"dataset {path!r} not found (record one with `python -m envs_mjx.record --out {path}`)")
     if not os.path.isfile(mpath):
@@ -90,21 +93,37 @@ def read_meta(path: str) -> dict:
             meta = json.load(f)
     except (OSError, ValueError) as e:
         raise DatasetError(f"{mpath}: unreadable meta.json ({e.__class__.__name__}: {e})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{mpath}: meta.json is not a JSON object (not written by envs_mjx.record?)")
     ver = meta.get("format_version")
     if ver != FORMAT_VERSION:
         raise DatasetError(f"{mpath}: format_version {ver!r}, this loader reads {FORMAT_VERSION} (re-record the dataset)")
     for k in ("config_hash", "shards", "image_size", "state_dim"):
         if k not in meta:
             raise DatasetError(f"{mpath}: meta.json lacks {k!r} (not written by envs_mjx.record?)")
+    shards = meta["shards"]
+    bad = [n for n in shards if not is_shard_name(n)] if isinstance(shards, list) else [shards]
+    if bad:
+        raise DatasetError(f"{mpath}: shard entry {bad[0]!r} is not a file name inside the dataset "
+                           "directory (meta.json edited by hand?)")
     payload = {k: meta.get(k) for k in meta.get("hash_fields", [])}
     if meta.get("hash_fields") and config_hash(payload) != meta["config_hash"]:
         raise DatasetError(f"{mpath}: config_hash does not match its own env config (meta.json edited by hand?)")
     return meta
 
 
+def is_shard_name(name) -> bool:
+    """A plain file name: shards live directly in the dataset directory, never elsewhere."""
+    return (isinstance(name, str) and name not in ("", ".", "..") and os.path.basename(name) == name
+            and not any(c in name for c in "\\\0"))
+
+
 def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
     import h5py
 
+    if os.path.isdir(fpath):
+        raise DatasetError(f"shard {fpath!r} listed in meta.json is a directory, not an HDF5 file "
+                           "(remove it and rerun envs_mjx.record to resume)")
     if not os.path.isfile(fpath):
         raise DatasetError(f"shard {fpath!r} listed in meta.json is missing (rerun envs_mjx.record to resume)")
     H = meta["image_size"]
@@ -114,6 +133,11 @@ def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
             if f.attrs.get("config_hash") != meta["config_hash"]:
                 raise DatasetError(f"{fpath}: config_hash {f.attrs.get('config_hash')!r} != meta.json "
                                    f"{meta['config_hash']!r} (shards from different recordings mixed)")
+            ver = f.attrs.get("format_version")
+            ver = ver.item() if isinstance(ver, np.generic) else ver
+            if not isinstance(ver, int) or ver != FORMAT_VERSION:
+                raise DatasetError(f"{fpath}: shard format_version {ver!r}, this loader reads "
+                                   f"{FORMAT_VERSION} (re-record the dataset)")
             missing = [k for k in STEP_FIELDS + EPISODE_FIELDS if k not in f]
             if missing:
                 raise DatasetError(f"{fpath}: missing dataset(s) {', '.join(missing)} (truncated shard?)")
@@ -153,6 +177,14 @@ def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
     if E and (off[0] != 0 or np.any(off[1:] != np.cumsum(ln)[:-1]) or ln.sum() != n or np.any(ln <= 0)):
         raise DatasetError(f"{fpath}: ep_offset/ep_length do not tile the {n} steps (truncated shard?)")
     return out
+
+
+def check_shard(fpath: str, config_hash: str, image_size: int, state_dim: int) -> tuple[int, int]:
+    """(episodes, steps) of one shard, checked as `load` checks it (config hash, format
+    version, fields, shapes; images are not read). Raises DatasetError."""
+    sh = _read_shard(fpath, {"config_hash": config_hash, "image_size": image_size,
+                             "state_dim": state_dim}, images=False)
+    return int(sh["ep_length"].shape[0]), int(sh["action_shape"][0])
 
 
 def load(path: str, images: bool = True, expected_hash: str | None = None) -> Demos:

@@ -23,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import sys
 import time
 
@@ -32,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import dataset as ds
+from envs_mjx._paths import dir_problem
 from envs_mjx.check_experts import resolve_tasks
 from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.tasks import SPLITS
@@ -139,6 +141,22 @@ def write_shard(path: str, eps: list[dict], config_hash: str, image_size: int, s
     os.replace(tmp, path)
 
 
+def existing_shards(out: str, config_hash: str, image_size: int, state_dim: int) -> dict:
+    """{name: (episodes, steps)} of the shards an earlier run of this recording finished in
+    `out`. Each is checked as the loader checks it (config hash, format version, fields,
+    shapes) before anything is recorded; a shard of another recording or an unreadable one
+    raises DatasetError (one line)."""
+    found = {}
+    for name in sorted(os.listdir(out)):
+        if re.fullmatch(r"shard-\d{5}\.h5", name):
+            try:
+                found[name] = ds.check_shard(os.path.join(out, name), config_hash, image_size, state_dim)
+            except ds.DatasetError as e:
+                raise ds.DatasetError(f"cannot resume into {out!r}: {e}; delete {name} to re-record "
+                                      "it or use a new --out") from None
+    return found
+
+
 def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch: int = 16,
            seed_base: int = ds.DEMO_SEED_BASE, cfg: EnvConfig | None = None, progress: bool = True,
            action_noise: float = 0.0) -> dict:
@@ -158,6 +176,8 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
         raise ValueError(f"demo seeds would reach EVAL_SEED_BASE={ds.EVAL_SEED_BASE}; record fewer episodes")
     if -(-max_attempts // batch) > SHARDS_PER_TASK:
         raise ValueError(f"too many shards per task; raise --batch above {max_attempts // SHARDS_PER_TASK}")
+    if problem := dir_problem(out):
+        raise ValueError(f"--out {out}: {problem}")
     os.makedirs(out, exist_ok=True)
 
     envs = {t: make_env(t, split, cfg) for t in tasks}
@@ -182,6 +202,7 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
         if old["config_hash"] != meta["config_hash"]:
             raise ds.DatasetError(f"{out!r} holds a different recording (config hash {old['config_hash']} != "
                                   f"{meta['config_hash']}); use a new --out or delete it")
+    done = existing_shards(out, meta["config_hash"], cfg.image_size, state_dim)
     shards: list[str] = []
     meta.update(shards=shards, n_steps=0, n_episodes=0, complete=False)
     bar = tqdm(total=episodes_per_task * len(tasks), disable=not progress, unit="ep", desc="record")
@@ -192,10 +213,8 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
                 break
             name = ds.SHARD_FMT.format(k * SHARDS_PER_TASK + j)
             path = os.path.join(out, name)
-            if os.path.exists(path):               # finished by an earlier run
-                import h5py
-                with h5py.File(path, "r") as f:
-                    n_ep, n_st = int(f.attrs["n_episodes"]), int(f.attrs["n_steps"])
+            if name in done:                       # finished by an earlier run
+                n_ep, n_st = done[name]
             else:
                 fn = fn or make_batch_fn(env, state_dim, action_noise)
                 seeds = seed_base + j * batch + np.arange(batch)
@@ -260,6 +279,9 @@ def main(argv=None) -> int:
                    help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    if problem := dir_problem(a.out):
+        print(f"error: --out {a.out}: {problem}", file=sys.stderr)
+        return 2
     from envs_mjx._cache import enable_compilation_cache
     enable_compilation_cache()   # a second recording reuses the compiled expert rollouts
     try:

@@ -64,6 +64,10 @@ def main(argv=None) -> int:
                   processes=a.processes)
     records = []
     try:
+        E.check_args(**common)     # every flag before any checkpoint is loaded
+        for ck in a.ckpt:
+            if not os.path.exists(ck):
+                raise E.EvalError(f"no checkpoint at {ck!r} (give a run dir, its checkpoints dir or a step dir)")
         for ck in a.ckpt:
             records += E.evaluate(ck, tasks=a.tasks, which=a.which, **common)
         if a.zero:

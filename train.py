@@ -77,6 +77,36 @@ def _fail(msg: str):
     raise SystemExit(f"train.py: error: {msg}")
 
 
+def check_args(args) -> tuple[int, ...]:
+    """Refuse bad flags before any work starts (nothing is read, built or written yet).
+    Returns the VLM intervals of the final evaluation (() when it is skipped)."""
+    from envs_mjx._paths import dir_problem
+
+    for flag, v in (("--steps", args.steps), ("--batch-size", args.batch_size),
+                    ("--episodes", args.episodes)):
+        if v is not None and v < 1:
+            _fail(f"{flag} {v}: want an integer >= 1")
+    if args.eval_episodes < 0:
+        _fail(f"--eval-episodes {args.eval_episodes}: want an integer >= 1, or 0 to skip the final evaluation")
+    out = args.out or os.path.join("runs", f"{args.preset}-{args.variant}")
+    if problem := dir_problem(out):
+        _fail(f"--out {out}: {problem}")
+    if args.eval_episodes == 0:
+        return ()
+    try:
+        from hirt_jax import evaluate
+    except ImportError as e:
+        _fail(f"hirt_jax.evaluate is unavailable ({e}); pass --eval-episodes 0 to skip the final evaluation")
+    try:
+        intervals = [int(k) for k in args.eval_intervals.split(",") if k.strip()]
+    except ValueError:
+        _fail(f"--eval-intervals {args.eval_intervals!r}: want comma-separated integers >= 1, e.g. 1,4")
+    try:
+        return evaluate.check_args(intervals=intervals, episodes=args.eval_episodes)
+    except evaluate.EvalError as e:
+        _fail(f"final evaluation (--eval-intervals / --eval-episodes): {e}")
+
+
 def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int) -> None:
     """Record the default demos when they are missing (only for the default data dir)."""
     if not default:
@@ -102,7 +132,7 @@ def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, imag
         cfg = EnvConfig(image_size=image_size)
     try:
         record.record(tasks, episodes, "seen", path, cfg=cfg)
-    except ValueError as e:
+    except (ValueError, record.ds.DatasetError) as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
     print(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
 
@@ -118,15 +148,16 @@ def load_demos(path: str):
         _fail(str(e))
 
 
+class EvalFailed(RuntimeError):
+    """The final evaluation failed after training (message is one line)."""
+
+
 def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True):
     """Short closed-loop evaluation of the run's best checkpoint on its training tasks, on
     evaluation seeds (disjoint from the demo seeds), and of the do-nothing baseline on the
     same episodes. Writes run_dir/eval/results.{json,csv} and main_job.json (the comparison)."""
-    try:
-        from hirt_jax import evaluate
-    except ImportError as e:
-        print(f"hirt_jax.evaluate is unavailable ({e}); skipping the final evaluation")
-        return None
+    from hirt_jax import evaluate   # importable: checked by check_args
+
     out = os.path.join(run_dir, "eval")
     t0 = time.perf_counter()
     try:
@@ -137,9 +168,10 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
         t_pol = time.perf_counter() - t0 - sum(r["wall_s"] for r in records
                                                if r["variant"] == "do-nothing")
         evaluate.write_outputs(records, out, plot=False)
-    except Exception as e:  # noqa: BLE001  (training results are saved; report and go on)
-        print(f"final evaluation failed: {e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''}")
-        return None
+    except Exception as e:  # noqa: BLE001  (training results are saved; main reports and exits != 0)
+        raise EvalFailed(f"final evaluation failed ({e.__class__.__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''}); the checkpoints in {run_dir} "
+                         f"are kept: evaluate them with `python eval.py --ckpt {run_dir}`") from e
     print(evaluate.format_table(records))
     avg = evaluate.average_records(records)
     cmp_ = {"policy": {f"k={r['interval']}": round(r["rate"], 3) for r in avg if r["variant"] != "do-nothing"},
@@ -157,6 +189,7 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    intervals = check_args(args)
     from envs_mjx._cache import enable_compilation_cache
     enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
     vlm_sets = []
@@ -175,10 +208,12 @@ def main(argv=None) -> dict:
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize()   # reads JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
 
-    kw = {"seed": args.seed, "steps": args.steps or DEFAULT_STEPS,
-          "batch_size": args.batch_size or DEFAULT_BATCH}
+    kw = {"seed": args.seed, "steps": DEFAULT_STEPS if args.steps is None else args.steps,
+          "batch_size": DEFAULT_BATCH if args.batch_size is None else args.batch_size}
     try:
         api = TL.model_api(args.model_api)
+    except TL.TrainError as e:
+        _fail(f"--model-api: {e}")
     except ImportError as e:
         _fail(f"cannot import hirt_jax.models ({e})")
     try:
@@ -215,18 +250,20 @@ def main(argv=None) -> dict:
                **{k: round(v, 2) for k, v in res.get("timing", {}).items()},
                "data_on_device": res["setup"].on_device}
     print(json.dumps(summary))
+    eval_error = None
     if args.eval_episodes > 0:
         try:
-            intervals = tuple(int(k) for k in args.eval_intervals.split(",") if k)
-        except ValueError:
-            _fail(f"--eval-intervals {args.eval_intervals!r}: want comma-separated integers")
-        ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline)
+            ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline)
+        except EvalFailed as e:
+            ev, eval_error = None, str(e)
         summary["eval"] = ev["comparison"] if ev else None
     summary["total_s"] = round(time.perf_counter() - T_START, 1)
     with open(os.path.join(run_dir, "main_job_summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     print(json.dumps({k: summary[k] for k in ("record_s", "init_s", "first_step_s", "train_s", "total_s")
                       if k in summary}))
+    if eval_error:
+        _fail(eval_error)
     return summary
 
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import dataset
+from envs_mjx._paths import file_problem
 from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.tasks import FAMILIES, SPLITS
 
@@ -78,6 +79,10 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
         p.error("--episodes and --batch must be >= 1")
+    if not 0.0 <= a.min_success <= 1.0:
+        p.error(f"--min-success {a.min_success}: want a success rate in [0, 1]")
+    if a.json and (problem := file_problem(a.json)):
+        p.error(f"--json {a.json}: {problem}")
     try:
         tasks = resolve_tasks(a.tasks)
     except ValueError as e:

@@ -16,7 +16,9 @@ import envs_mjx  # noqa: F401  (sets the XLA CPU flag before jax initialises)
 import jax
 import numpy as np
 
+from envs_mjx._paths import dir_problem
 from envs_mjx.env import EnvConfig, make_env
+from envs_mjx.tasks import SPLITS, parse_task
 
 
 def _tile(frames: np.ndarray, scale: int) -> np.ndarray:
@@ -31,20 +33,27 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True)
     p.add_argument("--task", default="reach")
-    p.add_argument("--split", default="seen")
+    p.add_argument("--split", default="seen", choices=SPLITS)
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scale", type=int, default=3, help="upscaling of the saved images")
     a = p.parse_args(argv)
-    if a.batch < 1 or a.steps < 1:
-        p.error("--batch and --steps must be >= 1")
+    if a.batch < 1 or a.steps < 1 or a.scale < 1:
+        p.error("--batch, --steps and --scale must be >= 1")
+    if problem := dir_problem(a.out):
+        p.error(f"--out {a.out}: {problem}")
+    try:
+        cfg = EnvConfig(image_size=a.size)
+        parse_task(a.task)
+    except ValueError as e:
+        p.error(str(e).splitlines()[0])
     import imageio.v2 as imageio
 
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(a.task, a.split, EnvConfig(image_size=a.size))
+    env = make_env(a.task, a.split, cfg)
     keys = jax.random.split(jax.random.PRNGKey(a.seed), a.batch)
     t0 = time.time()
     final, (obs, act, rew, done) = jax.jit(jax.vmap(lambda k: env.rollout(k, n_steps=a.steps)))(keys)

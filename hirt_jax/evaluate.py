@@ -94,6 +94,46 @@ def check_intervals(intervals) -> tuple[int, ...]:
     return tuple(dict.fromkeys(out))
 
 
+def _count(name: str, v, lo: int, allow_none: bool = False) -> None:
+    if v is None and allow_none:
+        return
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise EvalError(f"{name} must be an integer >= {lo}, got {v!r}")
+
+
+def check_args(*, intervals=(1,), episodes: int = 50, split: str = "seen", latency: int = 0,
+               latency_mode: str = "none", seed: int = 0, videos: int = 0, time_scale: float = 1.0,
+               batch_size: int = 64, speed_calls: int = 100, timings_ms: dict | None = None,
+               compile_workers: int | None = None, processes: int | None = None,
+               out_dir: str | None = None) -> tuple[int, ...]:
+    """Refuse bad evaluation inputs before any work (EvalError, one line naming the input);
+    returns the intervals as `check_intervals` does. `evaluate` and the CLIs call it first."""
+    from envs_mjx._paths import dir_problem
+
+    intervals = check_intervals(intervals)
+    if split not in SPLITS:
+        raise EvalError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    if latency_mode not in R.LATENCY_MODES:
+        raise EvalError(f"unknown latency mode {latency_mode!r}; choose one of {R.LATENCY_MODES}")
+    if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
+        raise EvalError(f"latency must be an integer >= 0 control steps, got {latency!r}")
+    if isinstance(time_scale, bool) or not isinstance(time_scale, (int, float)) or \
+            not math.isfinite(time_scale) or time_scale <= 0:
+        raise EvalError(f"time scale must be a finite number > 0, got {time_scale!r}")
+    episode_seeds(episodes, seed)
+    _count("batch size", batch_size, 1)
+    _count("videos", videos, 0)
+    _count("speed calls", speed_calls, 1)
+    _count("compile workers", compile_workers, 1, allow_none=True)
+    _count("processes", processes, 1, allow_none=True)
+    for k, v in (timings_ms or {}).items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise EvalError(f"{k} must be a finite number of milliseconds >= 0, got {v!r}")
+    if out_dir is not None and (problem := dir_problem(os.fspath(out_dir))):
+        raise EvalError(f"output directory {os.fspath(out_dir)}: {problem}")
+    return intervals
+
+
 def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
     if episodes < 1:
         raise EvalError(f"episodes must be >= 1, got {episodes}")
@@ -518,15 +558,11 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     `compile_s_all_tasks` is that worker's own. The probe compiles in a background thread,
     which does not see the caller's thread-local jax config contexts either.
     """
-    intervals = check_intervals(intervals)
-    if split not in SPLITS:
-        raise EvalError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
-    if latency_mode not in R.LATENCY_MODES:
-        raise EvalError(f"unknown latency mode {latency_mode!r}; choose one of {R.LATENCY_MODES}")
-    if not isinstance(latency, int) or latency < 0:
-        raise EvalError(f"latency must be an integer >= 0 control steps, got {latency!r}")
-    if time_scale <= 0:
-        raise EvalError(f"time scale must be > 0, got {time_scale}")
+    intervals = check_args(intervals=intervals, episodes=episodes, split=split, latency=latency,
+                           latency_mode=latency_mode, seed=seed, videos=videos,
+                           time_scale=time_scale, batch_size=batch_size, speed_calls=speed_calls,
+                           timings_ms=timings_ms, compile_workers=compile_workers,
+                           processes=processes, out_dir=out_dir)
     seeds = episode_seeds(episodes, seed)
     rebuildable = agent is None
     if (agent is not None) + (random_weights is not None) + \

@@ -560,6 +560,9 @@ def main(argv=None) -> None:
     p.add_argument("out_dir")
     p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     a = p.parse_args(argv)
+    from envs_mjx._paths import dir_problem
+    if problem := dir_problem(a.out_dir):
+        raise SystemExit(f"error: OUT_DIR {a.out_dir}: {problem}")
     try:
         overrides, params = convert_instructblip(a.hf_dir, dtype=a.dtype, save_to=a.out_dir)
     except WeightConversionError as e:

@@ -77,7 +77,7 @@ def test_non_finite_loss_stops_and_keeps_last_good(tmp_path):
     mcfg, tcfg = TL.make_configs(API, "toy", "hirt", steps=40, batch_size=4, lr_policy=1e30,
                                  lr_vlm=1e30, warmup_steps=0, clip_norm=0.0, val_fraction=0.0,
                                  val_every=1, log_every=1)
-    with pytest.raises(TL.NonFiniteLoss, match="non-finite loss .* last good checkpoint: step"):
+    with pytest.raises(TL.NonFiniteLoss, match="non-finite .* last good checkpoint: step"):
         TL.train(str(tmp_path), API, mcfg, tcfg, FEW, progress=False)
     from hirt_jax import checkpoint as C
     _, params, _, meta = C.load_policy(str(tmp_path), which="latest")
@@ -128,6 +128,7 @@ def write_container(path, demos):
     h = "0123456789abcdef"
     with h5py.File(os.path.join(path, "shard-00000.h5"), "w") as f:
         f.attrs["config_hash"] = h
+        f.attrs["format_version"] = 1
         for k in ("front", "wrist", "action", "state", "ep_offset", "ep_length", "ep_seed"):
             f[k] = getattr(demos, k)
         f["ep_success"] = np.ones(len(demos.ep_offset), bool)

@@ -107,15 +107,19 @@ def _dot(a, b):
   return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _nearest_root(a, b, c):
-  """Smallest root >= 0 of a t^2 + 2 b t + c = 0 (inf if none)."""
+def _roots(a, b, c):
+  """Roots t0 <= t1 of a t^2 + 2 b t + c = 0 (a > 0), both inf if there are none."""
   disc = b * b - a * c
   sq = jnp.sqrt(jnp.maximum(disc, 0.0))
   inv_a = 1.0 / a
-  t0 = (-b - sq) * inv_a
-  t1 = (-b + sq) * inv_a
-  t = jnp.where(t0 >= 0, t0, jnp.where(t1 >= 0, t1, _INF))
-  return jnp.where(disc >= 0, t, _INF)
+  real = disc >= 0
+  return jnp.where(real, (-b - sq) * inv_a, _INF), jnp.where(real, (-b + sq) * inv_a, _INF)
+
+
+def _nearest_root(a, b, c):
+  """Smallest root >= 0 of a t^2 + 2 b t + c = 0 (inf if none)."""
+  t0, t1 = _roots(a, b, c)
+  return jnp.where(t0 >= 0, t0, jnp.where(t1 >= 0, t1, _INF))
 
 
 def _hit_plane(o, d, s):
@@ -162,7 +166,11 @@ def _hit_capsule(o, d, s):
   b0 = _dot(o, d)
   c0 = _dot(o, o) - r * r + h * h
   for sgn in (1.0, -1.0):   # end spheres centred at z = +-h
-    t = jnp.minimum(t, _nearest_root(a, b0 - sgn * h * d[2], c0 - 2.0 * sgn * h * o[2]))
+    # Only an end sphere's outer hemisphere is capsule surface, so both roots are tried (as
+    # MuJoCo does): from inside the capsule the near root lies on the inner hemisphere.
+    for tr in _roots(a, b0 - sgn * h * d[2], c0 - 2.0 * sgn * h * o[2]):
+      outer = sgn * (o[2] + tr * d[2]) >= h
+      t = jnp.minimum(t, jnp.where((tr >= 0) & outer, tr, _INF))
   return t
 
 

@@ -516,3 +516,57 @@ def test_kills_during_saves_and_deletions_resume_bit_equal(tmp_path):
 def test_many_random_kills_resume_bit_equal(tmp_path):
     _kill_cycles(tmp_path, ["delete", "save", "any", "delete", "any", "save", "any", "delete",
                             "any", "save", "any", "any"], seed=1)
+
+
+# ----------------------------------------------------------------------------- renderer
+
+
+def test_capsule_seen_from_inside_hits_the_outer_hemisphere():
+    """The near root of an end sphere was accepted anywhere on the sphere: from the centre of
+    a capsule (0.05, 0.1) looking along +z the hit was at 0.05 m (inside) instead of 0.15 m."""
+    import mujoco
+    from envs_mjx import render as R
+    assert float(R._hit_capsule([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.05, 0.1])) == pytest.approx(0.15)
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="capsule" size="0.05 0.1"/></worldbody></mujoco>')
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng, gid = np.random.default_rng(0), np.zeros(1, np.int32)
+    o = rng.uniform(-0.08, 0.08, (200, 3)) * [1, 1, 2]          # most origins inside
+    v = rng.normal(size=(200, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    got = np.asarray(R._hit_capsule(list(o.T), list(v.T), [0.05, 0.1]))
+    ref = np.array([mujoco.mj_ray(m, d, o[i], v[i], None, 1, -1, gid) for i in range(200)])
+    ref = np.where(ref < 0, np.inf, ref)
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def _box_faces(m, g):
+    """Faces (axis, offset, (lo, hi) on the other two axes) of an axis-aligned box geom in its
+    body frame, or [] for other geoms."""
+    import mujoco
+    if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX or not np.allclose(np.abs(m.geom_quat[g]), [1, 0, 0, 0]):
+        return []
+    c, s = m.geom_pos[g], m.geom_size[g]
+    faces = []
+    for ax in range(3):
+        rest = [i for i in range(3) if i != ax]
+        span = [(c[i] - s[i], c[i] + s[i]) for i in rest]
+        faces += [(ax, round(c[ax] + sg * s[ax], 6), rest, span) for sg in (-1, 1)]
+    return faces
+
+
+def test_no_coplanar_faces_of_differently_coloured_panda_boxes():
+    """Coplanar faces of two boxes of one body in different colours z-fight (the finger and
+    its pad covered ~21 wrist-camera pixels with a noise pattern)."""
+    from envs_mjx.panda import load_model
+    m = load_model()
+    boxes = [g for g in range(m.ngeom) if _box_faces(m, g)]
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1:]:
+            if m.geom_bodyid[a] != m.geom_bodyid[b] or np.allclose(m.geom_rgba[a], m.geom_rgba[b]):
+                continue
+            for ax, off, rest, span in _box_faces(m, a):
+                for ax2, off2, _, span2 in _box_faces(m, b):
+                    overlap = all(min(p[1], q[1]) - max(p[0], q[0]) > 1e-9 for p, q in zip(span, span2))
+                    assert not (ax == ax2 and off == off2 and overlap), (m.geom(a).name, m.geom(b).name, ax, off)

@@ -5,6 +5,8 @@ franka_emika_panda/panda.xml (body frames reproduced exactly); visuals are capsu
 Collision bits: robot geoms contype=1 conaffinity=0 (never collide with each other),
 the table contype=0 conaffinity=1, task objects contype=1 conaffinity=1.
 Only the hand and the two finger pads collide; the arm links are visual only.
+A finger's visual box is 0.2 mm narrower than its pad on each side, so no two differently
+coloured faces are coplanar (they would z-fight in the wrist camera).
 Gravity compensation is on (gravcomp=1), as on the real arm's controller, so the
 position servos track their targets without steady-state sag.
 -->
@@ -90,13 +92,13 @@ position servos track their targets without steady-state sag.
                       <body name="left_finger" pos="0 0 0.0584" gravcomp="1">
                         <inertial mass="0.015" pos="0 0 0.02" diaginertia="2.4e-6 2.4e-6 7.5e-7"/>
                         <joint name="finger_joint1" class="finger"/>
-                        <geom name="left_finger_v" class="finger" size="0.009 0.006 0.022" pos="0 0.008 0.02"/>
+                        <geom name="left_finger_v" class="finger" size="0.0088 0.006 0.022" pos="0 0.008 0.02"/>
                         <geom name="left_pad" class="pad" size="0.009 0.004 0.011" pos="0 0.004 0.045"/>
                       </body>
                       <body name="right_finger" pos="0 0 0.0584" quat="0 0 0 1" gravcomp="1">
                         <inertial mass="0.015" pos="0 0 0.02" diaginertia="2.4e-6 2.4e-6 7.5e-7"/>
                         <joint name="finger_joint2" class="finger"/>
-                        <geom name="right_finger_v" class="finger" size="0.009 0.006 0.022" pos="0 0.008 0.02"/>
+                        <geom name="right_finger_v" class="finger" size="0.0088 0.006 0.022" pos="0 0.008 0.02"/>
                         <geom name="right_pad" class="pad" size="0.009 0.004 0.011" pos="0 0.004 0.045"/>
                       </body>
                     </body>

@@ -45,11 +45,15 @@ def parse_args(argv=None):
     p.add_argument("--processes", type=int, default=None,
                    help="worker processes, one group of tasks each (default: min(tasks, CPU count // 2, 8))")
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
+    from hirt_jax.console import add_verbosity_args
+    add_verbosity_args(p)   # -q: the table only; -v: third-party notices too
     return p.parse_args(argv)
 
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    from hirt_jax.console import apply_verbosity
+    say = apply_verbosity(a)
     from envs_mjx._cache import enable_compilation_cache
     enable_compilation_cache()   # a repeated sweep loads its programs (HIRT_JAX_CACHE_DIR=off: none)
     from hirt_jax import evaluate as E
@@ -61,7 +65,7 @@ def main(argv=None) -> int:
                   latency_mode=a.latency_mode, seed=a.seed, videos=a.videos, out_dir=a.out,
                   time_scale=a.time_scale, batch_size=a.batch_size, speed_calls=a.speed_calls,
                   timings_ms=timings or None, compile_workers=a.compile_workers,
-                  processes=a.processes)
+                  processes=a.processes, log=say)
     records = []
     try:
         for ck in a.ckpt:

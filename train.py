@@ -66,7 +66,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="comma-separated VLM refresh intervals of the final evaluation")
     p.add_argument("--no-baseline", action="store_true",
                    help="skip the do-nothing baseline of the final evaluation")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress (a bar on a terminal, a line every 30 s otherwise)")
+    from hirt_jax.console import add_verbosity_args
+    add_verbosity_args(p)   # -q / -v
     p.add_argument("--model-api", default="hirt_jax.models",
                    help="module implementing the Models API (default hirt_jax.models; 'toy' = tiny "
                         "stand-in for pipeline tests)")
@@ -77,7 +80,8 @@ def _fail(msg: str):
     raise SystemExit(f"train.py: error: {msg}")
 
 
-def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int) -> None:
+def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int,
+                 log=print, progress: bool = True) -> None:
     """Record the default demos when they are missing (only for the default data dir)."""
     if not default:
         return
@@ -89,22 +93,22 @@ def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, imag
                     return
         except (OSError, ValueError):
             pass
-        print(f"{path}: recording incomplete; resuming it", flush=True)
+        log(f"{path}: recording incomplete; resuming it", flush=True)
     try:
         from envs_mjx import record
     except ImportError as e:
         _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
-    print(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
+    log(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
     t0 = time.perf_counter()
     cfg = None
     if image_size:
         from envs_mjx.env import EnvConfig
         cfg = EnvConfig(image_size=image_size)
     try:
-        record.record(tasks, episodes, "seen", path, cfg=cfg)
+        record.record(tasks, episodes, "seen", path, cfg=cfg, progress=progress, log=log)
     except ValueError as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
-    print(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
+    log(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
 def load_demos(path: str):
@@ -118,7 +122,7 @@ def load_demos(path: str):
         _fail(str(e))
 
 
-def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True):
+def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True, log=print):
     """Short closed-loop evaluation of the run's best checkpoint on its training tasks, on
     evaluation seeds (disjoint from the demo seeds), and of the do-nothing baseline on the
     same episodes. Writes run_dir/eval/results.{json,csv} and main_job.json (the comparison)."""
@@ -133,7 +137,7 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
         # One compiled rollout per task serves every interval and the do-nothing baseline
         # (schedule arrays and the zero-action flag are traced arguments).
         records = evaluate.evaluate(run_dir, intervals=intervals, episodes=episodes, out_dir=out,
-                                    speed_calls=20, with_baseline=baseline)
+                                    speed_calls=20, with_baseline=baseline, log=log)
         t_pol = time.perf_counter() - t0 - sum(r["wall_s"] for r in records
                                                if r["variant"] == "do-nothing")
         evaluate.write_outputs(records, out, plot=False)
@@ -157,6 +161,8 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    from hirt_jax.console import apply_verbosity
+    say = apply_verbosity(args)   # print, or nothing under --quiet
     from envs_mjx._cache import enable_compilation_cache
     enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
     vlm_sets = []
@@ -196,14 +202,15 @@ def main(argv=None) -> dict:
     data = args.data or DEFAULT_DATA
     tasks = [t for t in args.tasks.split(",") if t]
     t_rec = time.perf_counter()
-    ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size)
+    progress = not (args.no_progress or args.quiet)
+    ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size, log=say, progress=progress)
     t_rec = time.perf_counter() - t_rec
     demos = load_demos(data)
 
     t0 = time.perf_counter()
     try:
         res = TL.train(run_dir, api, mcfg, tcfg, demos, resume=args.resume,
-                       meta_extra={"data": os.path.abspath(data)}, progress=not args.no_progress)
+                       meta_extra={"data": os.path.abspath(data)}, progress=progress, log=say)
     except (TL.TrainError, D.DataError, C.CheckpointError) as e:
         _fail(str(e))
     dt = time.perf_counter() - t0
@@ -220,7 +227,7 @@ def main(argv=None) -> dict:
             intervals = tuple(int(k) for k in args.eval_intervals.split(",") if k)
         except ValueError:
             _fail(f"--eval-intervals {args.eval_intervals!r}: want comma-separated integers")
-        ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline)
+        ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline, log=say)
         summary["eval"] = ev["comparison"] if ev else None
     summary["total_s"] = round(time.perf_counter() - T_START, 1)
     with open(os.path.join(run_dir, "main_job_summary.json"), "w") as f:

@@ -141,10 +141,12 @@ def write_shard(path: str, eps: list[dict], config_hash: str, image_size: int, s
 
 def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch: int = 16,
            seed_base: int = ds.DEMO_SEED_BASE, cfg: EnvConfig | None = None, progress: bool = True,
-           action_noise: float = 0.0) -> dict:
+           action_noise: float = 0.0, log=print) -> dict:
     """Record (or resume) a dataset; returns the final meta dict. action_noise: std (m) of
-    the DART noise added to the executed Δxyz (labels stay clean; see make_batch_fn)."""
-    from tqdm import tqdm
+    the DART noise added to the executed Δxyz (labels stay clean; see make_batch_fn).
+    progress: a bar on a terminal, periodic lines otherwise; log: where the per-task lines
+    go (None: nowhere)."""
+    from hirt_jax.console import progress_bar
 
     cfg = cfg or EnvConfig()
     if not cfg.render:
@@ -184,7 +186,7 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
                                   f"{meta['config_hash']}); use a new --out or delete it")
     shards: list[str] = []
     meta.update(shards=shards, n_steps=0, n_episodes=0, complete=False)
-    bar = tqdm(total=episodes_per_task * len(tasks), disable=not progress, unit="ep", desc="record")
+    bar = progress_bar(total=episodes_per_task * len(tasks), desc="record", unit="ep", enabled=progress, log=log)
     for k, task in enumerate(tasks):
         env, fn, got, t0 = envs[task], None, 0, time.time()
         for j in range(SHARDS_PER_TASK):
@@ -259,7 +261,10 @@ def main(argv=None) -> int:
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)")
     p.add_argument("--no-progress", action="store_true")
+    from hirt_jax.console import add_verbosity_args, apply_verbosity
+    add_verbosity_args(p)
     a = p.parse_args(argv)
+    apply_verbosity(a)
     from envs_mjx._cache import enable_compilation_cache
     enable_compilation_cache()   # a second recording reuses the compiled expert rollouts
     try:
@@ -270,8 +275,8 @@ def main(argv=None) -> int:
         tasks = resolve_tasks(a.tasks)
         t0 = time.time()
         meta = record(tasks, a.episodes_per_task, a.split, a.out, a.batch, a.seed_base,
-                      EnvConfig(image_size=a.image_size), progress=not a.no_progress,
-                      action_noise=a.action_noise)
+                      EnvConfig(image_size=a.image_size), progress=not (a.no_progress or a.quiet),
+                      action_noise=a.action_noise, log=None if a.quiet else print)
     except (ValueError, ds.DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

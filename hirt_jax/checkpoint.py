@@ -40,7 +40,10 @@ def _manager(directory: str, keep_last: int = 3, read_only: bool = False) -> ocp
                  keep_checkpoints_without_metrics=False),
     ])
     # best_fn makes orbax write / read the metrics item; retention is the policy above.
+    # read_only: save_interval_steps=0 and create=False, the values Orbax would force (with a
+    # warning per manager) anyway.
     opts = ocp.CheckpointManagerOptions(preservation_policy=None if read_only else policy,
+                                        save_interval_steps=0 if read_only else 1,
                                         best_fn=lambda m: m["val_loss"], best_mode="min",
                                         create=not read_only, read_only=read_only,
                                         enable_async_checkpointing=False)

@@ -512,9 +512,9 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
     end = tcfg.steps if stop_after is None else min(tcfg.steps, stop_after)
     loader = None if setup.on_device or step >= end else host_loader(setup, step)
     bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=tcfg.steps, initial=step, desc="train", dynamic_ncols=True, leave=True)
+    if progress:   # a tqdm bar on a terminal, plain periodic lines otherwise
+        from hirt_jax.console import progress_bar
+        bar = progress_bar(total=tcfg.steps, initial=step, desc="train", unit="step", log=log)
     history, val_loss, pending = [], None, []
     last_t, last_s = time.perf_counter(), step
     best = ckpt.best_val()

@@ -162,7 +162,7 @@ class _PlainProgress:
         self.total, self.n, self.desc, self.unit = total, initial, desc, unit
         self.every_s, self.log = every_s, log
         self._n0, self._t0 = initial, time.perf_counter()
-        self._last = self._t0
+        self._last, self._shown = self._t0, initial
         self._postfix: dict = {}
         self._closed = False
 
@@ -182,7 +182,7 @@ class _PlainProgress:
         self.n += n
         now = time.perf_counter()
         if now - self._last >= self.every_s:
-            self._last = now
+            self._last, self._shown = now, self.n
             self.write(self._line())
 
     def set_postfix(self, **kw) -> None:
@@ -195,7 +195,7 @@ class _PlainProgress:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            if self.n != self._n0:
+            if self.n != self._shown:       # the final count, unless just shown
                 self.write(self._line())
 
 

@@ -31,7 +31,13 @@ def test_progress_plain_lines_off_terminal():
         bar.set_postfix(loss="0.5")
     bar.close()
     bar.close()
-    assert len(lines) == 5 and lines[-1].startswith("train: 4/4 steps (100%)") and "loss 0.5" in lines[-1]
+    assert len(lines) == 4 and lines[-1].startswith("train: 4/4 steps (100%)")    # close adds no repeat
+    lines = []
+    bar = console.progress_bar(4, "train", unit="step", every_s=1e9, log=lines.append, stream=_Stream(False))
+    bar.update(3)
+    bar.set_postfix(loss="0.5")
+    bar.close()
+    assert lines == [lines[0]] and lines[0].startswith("train: 3/4 steps (75%)") and lines[0].endswith("loss 0.5")
     quiet = []
     bar = console.progress_bar(4, "train", enabled=False, log=quiet.append, stream=_Stream(True))
     bar.update(4)

@@ -3,7 +3,8 @@
     python requirements/verify.py requirements/test.lock [-v]
 
 Exit 1 (and name them) when a locked package is missing or at another version, or when a
-package that the lock does not list is installed (besides pip and hirt-jax itself). Silent
+package that the lock does not list is installed (besides hirt-jax itself and what `python
+-m venv` seeds: pip, and setuptools on Python 3.11, unless the lock pins them). Silent
 when all is well (-v: says so).
 """
 import importlib.metadata as md
@@ -25,7 +26,7 @@ def main(path: str, verbose: bool = False) -> int:
     have = {_norm(d.metadata["Name"]): d.version for d in md.distributions()}
     wrong = [f"{k}: locked {v}, installed {have.get(k, 'nothing')}" for k, v in sorted(want.items())
              if have.get(k) != v]
-    extra = sorted(set(have) - set(want) - {"pip", "hirt-jax"})
+    extra = sorted(set(have) - set(want) - {"pip", "setuptools", "wheel", "hirt-jax"})
     for line in wrong:
         print(f"verify: {line}", file=sys.stderr)
     if extra:

@@ -341,6 +341,8 @@ def check_lerobot(root: str) -> dict:
     schema of every data file against the features, episode boundaries, tasks, stats).
     Returns info.json; raises ExportError (one line) at the first violation."""
     pa, pq = _pa()
+    if not os.path.isfile(os.path.join(root, INFO_PATH)):
+        raise ExportError(f"{root!r} is not a LeRobot dataset (no {INFO_PATH})")
     info = _read_json(os.path.join(root, INFO_PATH))
     missing = [k for k in INFO_KEYS if k not in info]
     if missing:

@@ -66,7 +66,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="comma-separated VLM refresh intervals of the final evaluation")
     p.add_argument("--no-baseline", action="store_true",
                    help="skip the do-nothing baseline of the final evaluation")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress (a bar on a terminal, a line every 30 s otherwise)")
+    from hirt_jax.console import add_verbosity_args
+    add_verbosity_args(p)   # -q / -v
     p.add_argument("--model-api", default="hirt_jax.models",
                    help="module implementing the Models API (default hirt_jax.models; 'toy' = tiny "
                         "stand-in for pipeline tests)")
@@ -107,7 +110,8 @@ def check_args(args) -> tuple[int, ...]:
         _fail(f"final evaluation (--eval-intervals / --eval-episodes): {e}")
 
 
-def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int) -> None:
+def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int,
+                 log=print, progress: bool = True) -> None:
     """Record the default demos when they are missing (only for the default data dir)."""
     if not default:
         return
@@ -119,22 +123,22 @@ def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, imag
                     return
         except (OSError, ValueError):
             pass
-        print(f"{path}: recording incomplete; resuming it", flush=True)
+        log(f"{path}: recording incomplete; resuming it", flush=True)
     try:
         from envs_mjx import record
     except ImportError as e:
         _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
-    print(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
+    log(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
     t0 = time.perf_counter()
     cfg = None
     if image_size:
         from envs_mjx.env import EnvConfig
         cfg = EnvConfig(image_size=image_size)
     try:
-        record.record(tasks, episodes, "seen", path, cfg=cfg)
+        record.record(tasks, episodes, "seen", path, cfg=cfg, progress=progress, log=log)
     except (ValueError, record.ds.DatasetError) as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
-    print(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
+    log(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
 def load_demos(path: str):
@@ -152,7 +156,7 @@ class EvalFailed(RuntimeError):
     """The final evaluation failed after training (message is one line)."""
 
 
-def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True):
+def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True, log=print):
     """Short closed-loop evaluation of the run's best checkpoint on its training tasks, on
     evaluation seeds (disjoint from the demo seeds), and of the do-nothing baseline on the
     same episodes. Writes run_dir/eval/results.{json,csv} and main_job.json (the comparison)."""
@@ -164,7 +168,7 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
         # One compiled rollout per task serves every interval and the do-nothing baseline
         # (schedule arrays and the zero-action flag are traced arguments).
         records = evaluate.evaluate(run_dir, intervals=intervals, episodes=episodes, out_dir=out,
-                                    speed_calls=20, with_baseline=baseline)
+                                    speed_calls=20, with_baseline=baseline, log=log)
         t_pol = time.perf_counter() - t0 - sum(r["wall_s"] for r in records
                                                if r["variant"] == "do-nothing")
         evaluate.write_outputs(records, out, plot=False)
@@ -190,6 +194,8 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True)
 def main(argv=None) -> dict:
     args = parse_args(argv)
     intervals = check_args(args)
+    from hirt_jax.console import apply_verbosity
+    say = apply_verbosity(args)   # print, or nothing under --quiet
     from envs_mjx._cache import enable_compilation_cache
     enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
     vlm_sets = []
@@ -231,14 +237,15 @@ def main(argv=None) -> dict:
     data = args.data or DEFAULT_DATA
     tasks = [t for t in args.tasks.split(",") if t]
     t_rec = time.perf_counter()
-    ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size)
+    progress = not (args.no_progress or args.quiet)
+    ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size, log=say, progress=progress)
     t_rec = time.perf_counter() - t_rec
     demos = load_demos(data)
 
     t0 = time.perf_counter()
     try:
         res = TL.train(run_dir, api, mcfg, tcfg, demos, resume=args.resume,
-                       meta_extra={"data": os.path.abspath(data)}, progress=not args.no_progress)
+                       meta_extra={"data": os.path.abspath(data)}, progress=progress, log=say)
     except (TL.TrainError, D.DataError, C.CheckpointError) as e:
         _fail(str(e))
     dt = time.perf_counter() - t0
@@ -253,7 +260,7 @@ def main(argv=None) -> dict:
     eval_error = None
     if args.eval_episodes > 0:
         try:
-            ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline)
+            ev = run_eval(run_dir, args.eval_episodes, intervals, baseline=not args.no_baseline, log=say)
         except EvalFailed as e:
             ev, eval_error = None, str(e)
         summary["eval"] = ev["comparison"] if ev else None

@@ -299,6 +299,11 @@ def cast_floating(tree, dtype):
         lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
+def freeze(params, trainable):
+    """params with `jax.lax.stop_gradient` on the leaves whose `trainable` mask is False."""
+    return jax.tree_util.tree_map(lambda p, t: p if t else jax.lax.stop_gradient(p), params, trainable)
+
+
 def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict):
     """Returns (loss scalar f32, {'mse', 'bce'}). batch: frames uint8 [B,T,H,W,3],
     frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32 [B,4]."""
@@ -396,7 +401,10 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         if "state" not in mcfg.policy_inputs:
             batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
         lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
-        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(state["params"], batch)
+        # Frozen leaves (the base VLM under LoRA) get no gradient: XLA then drops their
+        # weight-gradient products, which otherwise are computed and thrown away.
+        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(
+            freeze(state["params"], trainable), batch)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         new = {"params": params, "opt_state": opt_state}

@@ -1,16 +1,21 @@
-"""Train a HiRT policy on recorded demos.
+"""Train a HiRT policy on recorded demos, following a named recipe (`hirt_jax.recipes`).
 
-`python train.py` with no arguments is the README's main job on a 2-core CPU: it records the
-default demos into ./demos/default if they are missing, trains the `tiny` preset, saves
-checkpoints to ./runs/tiny-hirt and runs a short evaluation at the end.
+`python train.py` with no arguments is the README's main job on a 2-core CPU, the `cpu`
+recipe: it records the recipe's demos into ./demos/cpu if they are missing, trains HiRT tiny,
+saves checkpoints to ./runs/cpu-hirt and evaluates it (and a do-nothing baseline) at the end.
+`--recipe gpu` is the GPU run, `--recipe state` the privileged-state ceiling.
 
 Examples:
+  python train.py --recipe gpu
   python train.py --steps 500 --set lr_policy=1e-3 --set policy.context_len=3
   python train.py --out runs/x --resume          # continue a killed run exactly
-Config overrides (--set key=value, repeatable): a TrainConfig field (steps, batch_size,
-lr_policy, lr_vlm, warmup_steps, weight_decay, clip_norm, grad_accum, val_fraction,
-val_every, log_every, keep_last, aug_shift, aug_jitter, data_on_device, image_size, ...) or a model config field (latent_dim=32, compute_dtype=bfloat16,
-policy.context_len=3, lora.rank=8, ...). Values are parsed as JSON where possible.
+Flags left out take the recipe's values. Config overrides (--set key=value, repeatable,
+applied after the recipe's): a TrainConfig field (steps, batch_size, lr_policy, lr_vlm,
+warmup_steps, weight_decay, clip_norm, grad_accum, val_fraction, val_every, log_every,
+keep_last, aug_shift, aug_jitter, data_on_device, image_size, ...) or a model config field
+(latent_dim=32, compute_dtype=bfloat16, policy.context_len=3, lora.rank=8, ...). Values are
+parsed as JSON where possible. The recipe's model overrides apply only to its own model
+(--preset / --model-api left out or equal to the recipe's).
 """
 from __future__ import annotations
 
@@ -21,38 +26,29 @@ import sys
 import time
 
 import hirt_jax  # noqa: F401  (XLA flags before jax)
+from hirt_jax import recipes as RC
 
 T_START = time.perf_counter()
-
-DEFAULT_DATA = os.path.join("demos", "default")
-# Defaults sized for ~15 min wall on 2 shared CPU cores (measured, BENCHMARKS.md "Main job").
-DEFAULT_TASKS = ("reach", "button")   # coloured target / button among distractors
-DEFAULT_EPISODES = 32           # per task, for the default recording (2 batches of 16)
-DEFAULT_STEPS = 700             # tiny HiRT: ~0.5-0.8 s/step at batch 16 on 2 CPU cores
-# Default overrides of the tiny preset's training (applied before --set, which wins):
-# chosen among a few configs by validation loss (BENCHMARKS.md "Main job").
-DEFAULT_TINY_SETS = ("lr_policy=1e-3", "warmup_steps=50", "aug_shift=4", "policy.use_front=true")
-DEFAULT_BATCH = 16
-DEFAULT_EVAL_EPISODES = 32      # per task (one rollout batch; 64 per setting over the 2 tasks)
-DEFAULT_EVAL_INTERVALS = (1, 4)  # VLM refresh intervals of the final evaluation
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="tiny", help="model preset: tiny | base | instructblip-7b (default tiny)")
-    p.add_argument("--variant", default="hirt",
-                   help="hirt | hirt-ic | hirt-cd | hirt-as | vanilla-vla | rt1 (default hirt)")
+    p.add_argument("--recipe", default="cpu",
+                   help=f"training recipe: {', '.join(RC.RECIPES)} (default cpu, the 2-core CPU main job)")
+    p.add_argument("--preset", default=None, help="model preset: tiny | base | instructblip-7b (default: the recipe's)")
+    p.add_argument("--variant", default=None,
+                   help="hirt | hirt-ic | hirt-cd | hirt-as | vanilla-vla | rt1 (default: the recipe's)")
     p.add_argument("--data", default=None,
-                   help=f"demo directory (default {DEFAULT_DATA}, recorded there if missing)")
-    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
-                   help="comma-separated tasks to record when the default data is missing")
-    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                   help="episodes per task to record when the default data is missing")
-    p.add_argument("--steps", type=int, default=None, help=f"training steps (default {DEFAULT_STEPS})")
+                   help="demo directory (default demos/<recipe>, recorded there if missing)")
+    p.add_argument("--tasks", default=None,
+                   help="comma-separated tasks to record when the default data is missing (default: the recipe's)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes per task to record when the default data is missing (default: the recipe's)")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
     p.add_argument("--batch-size", type=int, default=None,
-                   help=f"global batch size, a multiple of the device count (default {DEFAULT_BATCH})")
-    p.add_argument("--out", default=None, help="run directory (default runs/<preset>-<variant>)")
+                   help="global batch size, a multiple of the device count (default: the recipe's)")
+    p.add_argument("--out", default=None, help="run directory (default runs/<recipe>-<variant>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--seed", type=int, default=0, help="seed of init, sampling and augmentation (default 0)")
     p.add_argument("--vlm-weights", default=None,
@@ -60,24 +56,44 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "`python -m hirt_jax.weights`; its config sets the VLM dimensions, LoRA on top")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field (repeatable)")
-    p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
-                   help="episodes per task of the final evaluation (0 = skip)")
-    p.add_argument("--eval-intervals", default=",".join(map(str, DEFAULT_EVAL_INTERVALS)),
-                   help="comma-separated VLM refresh intervals of the final evaluation")
+    p.add_argument("--eval-episodes", type=int, default=None,
+                   help="episodes per task of the final evaluation (0 = skip; default: the recipe's)")
+    p.add_argument("--eval-intervals", default=None,
+                   help="comma-separated VLM refresh intervals of the final evaluation (default: the recipe's)")
     p.add_argument("--no-baseline", action="store_true",
                    help="skip the do-nothing baseline of the final evaluation")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress (a bar on a terminal, a line every 30 s otherwise)")
     from hirt_jax.console import add_verbosity_args
     add_verbosity_args(p)   # -q / -v
-    p.add_argument("--model-api", default="hirt_jax.models",
-                   help="module implementing the Models API (default hirt_jax.models; 'toy' = tiny "
-                        "stand-in for pipeline tests)")
-    return p.parse_args(argv)
+    p.add_argument("--model-api", default=None,
+                   help="Models API: hirt_jax.models, hirt_jax.models.state_policy or 'toy' (a tiny "
+                        "stand-in for pipeline tests); default: the recipe's")
+    return with_recipe(p.parse_args(argv))
 
 
 def _fail(msg: str):
     raise SystemExit(f"train.py: error: {msg}")
+
+
+def with_recipe(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the flags left out from the recipe; `args.recipe_sets` holds the recipe's
+    overrides that apply (its model overrides only for its own model API and preset)."""
+    try:
+        r = RC.get_recipe(args.recipe)
+    except ValueError as e:
+        _fail(f"--recipe: {e}")
+    own_model = args.model_api in (None, r.model_api) and args.preset in (None, r.preset)
+    for flag, value in (("model_api", r.model_api), ("preset", r.preset), ("variant", r.variant),
+                        ("tasks", ",".join(r.tasks)), ("episodes", r.episodes_per_task),
+                        ("steps", r.steps), ("batch_size", r.batch_size),
+                        ("eval_episodes", r.eval_episodes),
+                        ("eval_intervals", ",".join(map(str, r.eval_intervals)))):
+        if getattr(args, flag) is None:
+            setattr(args, flag, value)
+    args.recipe_sets = [*(r.model_sets if own_model else ()), *r.train_sets]
+    args.recipe_obj = r
+    return args
 
 
 def check_args(args) -> tuple[int, ...]:
@@ -91,7 +107,7 @@ def check_args(args) -> tuple[int, ...]:
             _fail(f"{flag} {v}: want an integer >= 1")
     if args.eval_episodes < 0:
         _fail(f"--eval-episodes {args.eval_episodes}: want an integer >= 1, or 0 to skip the final evaluation")
-    out = args.out or os.path.join("runs", f"{args.preset}-{args.variant}")
+    out = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")
     if problem := dir_problem(out):
         _fail(f"--out {out}: {problem}")
     if args.eval_episodes == 0:
@@ -110,9 +126,10 @@ def check_args(args) -> tuple[int, ...]:
         _fail(f"final evaluation (--eval-intervals / --eval-episodes): {e}")
 
 
-def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, image_size: int,
+def ensure_demos(path: str, default: bool, recipe: RC.Recipe, tasks: list[str], episodes: int,
                  log=print, progress: bool = True) -> None:
-    """Record the default demos when they are missing (only for the default data dir)."""
+    """Record the recipe's demos (at its image size and DART noise) when they are missing;
+    only for the default data dir."""
     if not default:
         return
     mpath = os.path.join(path, "meta.json")
@@ -126,16 +143,16 @@ def ensure_demos(path: str, default: bool, tasks: list[str], episodes: int, imag
         log(f"{path}: recording incomplete; resuming it", flush=True)
     try:
         from envs_mjx import record
+        from envs_mjx.env import EnvConfig
     except ImportError as e:
         _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
-    log(f"recording default demos into {path} ({', '.join(tasks)}; {episodes} episodes each) ...", flush=True)
+    log(f"recording the {recipe.name} recipe's demos into {path} ({', '.join(tasks)}; {episodes} "
+        f"episodes each, {recipe.image_size} px) ...", flush=True)
     t0 = time.perf_counter()
-    cfg = None
-    if image_size:
-        from envs_mjx.env import EnvConfig
-        cfg = EnvConfig(image_size=image_size)
+    cfg = EnvConfig(image_size=recipe.image_size)
     try:
-        record.record(tasks, episodes, "seen", path, cfg=cfg, progress=progress, log=log)
+        record.record(tasks, episodes, "seen", path, batch=min(recipe.record_batch, episodes), cfg=cfg,
+                      progress=progress, log=log, action_noise=recipe.action_noise)
     except (ValueError, record.ds.DatasetError) as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
     log(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -214,8 +231,7 @@ def main(argv=None) -> dict:
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize()   # reads JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
 
-    kw = {"seed": args.seed, "steps": DEFAULT_STEPS if args.steps is None else args.steps,
-          "batch_size": DEFAULT_BATCH if args.batch_size is None else args.batch_size}
+    kw = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size}
     try:
         api = TL.model_api(args.model_api)
     except TL.TrainError as e:
@@ -223,29 +239,29 @@ def main(argv=None) -> dict:
     except ImportError as e:
         _fail(f"cannot import hirt_jax.models ({e})")
     try:
-        sets = (list(DEFAULT_TINY_SETS) if args.preset == "tiny" and args.model_api != "toy"
-                else []) + vlm_sets + list(args.sets)
+        sets = list(args.recipe_sets) + vlm_sets + list(args.sets)
         mcfg, tcfg = TL.make_configs(api, args.preset, args.variant, sets, **kw)
     except TL.TrainError as e:
         _fail(str(e))
     if tcfg.batch_size % jax.device_count():
         _fail(f"batch size {tcfg.batch_size} is not divisible by the {jax.device_count()} devices")
-    run_dir = args.out or os.path.join("runs", f"{args.preset}-{args.variant}")
+    run_dir = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")
     if not args.resume and os.path.isdir(os.path.join(run_dir, "checkpoints")) and \
             os.listdir(os.path.join(run_dir, "checkpoints")):
         _fail(f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
-    data = args.data or DEFAULT_DATA
+    data = args.data or args.recipe_obj.data_dir
     tasks = [t for t in args.tasks.split(",") if t]
     t_rec = time.perf_counter()
     progress = not (args.no_progress or args.quiet)
-    ensure_demos(data, args.data is None, tasks, args.episodes, tcfg.image_size, log=say, progress=progress)
+    ensure_demos(data, args.data is None, args.recipe_obj, tasks, args.episodes, log=say,
+                 progress=progress)
     t_rec = time.perf_counter() - t_rec
     demos = load_demos(data)
 
     t0 = time.perf_counter()
     try:
         res = TL.train(run_dir, api, mcfg, tcfg, demos, resume=args.resume,
-                       meta_extra={"data": os.path.abspath(data)}, progress=progress, log=say)
+                       meta_extra={"data": os.path.abspath(data), "recipe": args.recipe}, progress=progress, log=say)
     except (TL.TrainError, D.DataError, C.CheckpointError) as e:
         _fail(str(e))
     dt = time.perf_counter() - t0

@@ -1,0 +1,94 @@
+"""Named training recipes: everything `python train.py --recipe NAME` does, in one place.
+
+A recipe names the demos it records when they are missing (tasks, episodes per task, image
+size, DART noise), the model (Models API, preset, variant, config overrides), the training
+(steps, batch, TrainConfig overrides) and the final evaluation (episodes per task, VLM
+refresh intervals). `train.py` flags and `--set KEY=VALUE` override any part; Python code
+gets the same run from `get_recipe(name)` (see `Recipe.configs`).
+
+    from hirt_jax import recipes, train_lib
+    r = recipes.get_recipe("cpu")
+    mcfg, tcfg = r.configs(train_lib.model_api(r.model_api))
+
+Measured success and wall time of each recipe: docs/RESULTS.md.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+
+# The CPU recipe's policy CNN for 32 px images: one stride-2 stage less than the tiny
+# preset's, so the feature map stays 4 x 4.
+_STAGES_32PX = "[[1,3,1,8,1],[3,3,2,16,1],[3,3,2,24,1],[3,3,1,32,1]]"
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """One complete training setup. `model_sets` and `train_sets` are `train_lib.make_configs`
+    overrides ("key=value") of the model config (e.g. policy.context_len=2) and of the
+    TrainConfig (e.g. lr_policy=1e-3)."""
+    name: str
+    summary: str
+    tasks: tuple[str, ...]
+    episodes_per_task: int
+    image_size: int
+    action_noise: float = 0.0
+    record_batch: int = 64
+    model_api: str = "hirt_jax.models"
+    preset: str = "tiny"
+    variant: str = "hirt"
+    model_sets: tuple[str, ...] = ()
+    train_sets: tuple[str, ...] = ()
+    steps: int = 700
+    batch_size: int = 16
+    eval_episodes: int = 32
+    eval_intervals: tuple[int, ...] = (1, 4)
+
+    @property
+    def data_dir(self) -> str:
+        """Where `train.py --recipe NAME` records (and finds) this recipe's demos."""
+        return os.path.join("demos", self.name)
+
+    def configs(self, api, variant: str | None = None, sets=(), **train_kwargs):
+        """(model config, TrainConfig) of this recipe; `sets` and `train_kwargs` win."""
+        from hirt_jax import train_lib as TL
+        kw = {"steps": self.steps, "batch_size": self.batch_size, **train_kwargs}
+        return TL.make_configs(api, self.preset, variant or self.variant,
+                               [*self.model_sets, *self.train_sets, *sets], **kw)
+
+
+RECIPES: dict[str, Recipe] = {r.name: r for r in (
+    Recipe(
+        name="cpu",
+        summary="the main job on a 2-core CPU: HiRT tiny at 32 px, reach + button "
+                "(record ~5 min, train ~7 min, evaluate ~3 min)",
+        tasks=("reach", "button"), episodes_per_task=256, image_size=32,
+        model_sets=(f"policy.stages={_STAGES_32PX}", "vit.image_size=32", "policy.context_len=2",
+                    "policy.use_front=true"),
+        train_sets=("lr_policy=1e-3", "warmup_steps=50", "aug_shift=2", "val_every=200", "log_every=50"),
+        steps=600, batch_size=32, eval_episodes=32, eval_intervals=(1, 4)),
+    Recipe(
+        name="gpu",
+        summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos "
+                "per task",
+        tasks=("reach", "button", "push"), episodes_per_task=1000, image_size=64,
+        record_batch=500,
+        model_sets=("policy.use_front=true",),
+        train_sets=("lr_policy=1e-3", "warmup_steps=200", "aug_shift=4", "val_every=500", "log_every=100"),
+        steps=6000, batch_size=64, eval_episodes=64, eval_intervals=(1, 2, 4, 6, 8)),
+    Recipe(
+        name="state",
+        summary="the pipeline's ceiling: an MLP on the privileged state (target given), "
+                "reach + button, ~2 min of training on a 2-core CPU",
+        tasks=("reach", "button"), episodes_per_task=256, image_size=16,
+        model_api="hirt_jax.models.state_policy", preset="mlp", variant="state",
+        train_sets=("lr_policy=3e-3", "warmup_steps=100", "weight_decay=0.0", "val_every=500",
+                    "log_every=100"),
+        steps=3000, batch_size=256, eval_episodes=64, eval_intervals=(1,)),
+)}
+
+
+def get_recipe(name: str) -> Recipe:
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; choose one of {', '.join(RECIPES)}")
+    return RECIPES[name]

@@ -53,13 +53,10 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_
     jax.config.update("jax_compilation_cache_dir", str(d))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    try:
-        import filelock  # noqa: F401  (jax needs it for a size-limited cache)
-
-        jax.config.update("jax_compilation_cache_max_size", int(max_size_bytes))
-        _add_missing_atimes(d)
-    except ImportError:  # pragma: no cover
-        pass
+    # Not jax's own size limit: it passes every cache read and write through one file lock
+    # with a 10 s timeout, and threads compiling at once in one process (evaluate) then time
+    # out, skip the cache and warn. The size is kept here instead, once per process.
+    prune(d, max_size_bytes)
     try:  # jax >= 0.4.36: the cache is otherwise only enabled lazily / on some backends
         jax.config.update("jax_enable_compilation_cache", True)
     except AttributeError:  # pragma: no cover - older jax
@@ -75,18 +72,26 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_
     return str(d)
 
 
-def _add_missing_atimes(d: pathlib.Path) -> None:
-    """jax's size-limited cache reads a `<key>-atime` file for every `<key>-cache` entry on
-    each write, and one missing (an entry written by a process without the size limit) makes
-    every later write fail with a FileNotFoundError warning. Give such entries an atime."""
-    import time
-
+def prune(d: pathlib.Path, max_size_bytes: int = MAX_SIZE_BYTES) -> int:
+    """Delete the least recently written cache entries of `d` until the rest take at most
+    `max_size_bytes`; returns how many were deleted. An entry another process deletes
+    meanwhile is a cache miss there, never an error."""
     try:
-        names = {p.name for p in d.iterdir()}
-        stamp = time.time_ns().to_bytes(8, "little")
-        for n in names:
-            atime = n.removesuffix("-cache") + "-atime"
-            if n.endswith("-cache") and atime not in names:
-                (d / atime).write_bytes(stamp)
-    except OSError:  # pragma: no cover - unreadable dir: jax will warn on its own
-        pass
+        entries = []
+        for p in d.iterdir():
+            if p.name.endswith("-cache"):
+                st = p.stat()
+                entries.append((st.st_mtime_ns, st.st_size, p))
+    except OSError:  # unreadable dir: jax warns on its own
+        return 0
+    total, deleted = sum(e[1] for e in entries), 0
+    for _, size, p in sorted(entries):
+        if total <= max_size_bytes:
+            break
+        for q in (p, p.with_name(p.name.removesuffix("-cache") + "-atime")):
+            try:
+                q.unlink()
+            except OSError:
+                pass
+        total, deleted = total - size, deleted + 1
+    return deleted

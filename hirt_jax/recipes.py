@@ -60,13 +60,13 @@ class Recipe:
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe(
         name="cpu",
-        summary="the main job on a 2-core CPU: HiRT tiny at 32 px, reach + button "
-                "(record ~5 min, train ~7 min, evaluate ~3 min)",
-        tasks=("reach", "button"), episodes_per_task=256, image_size=32,
+        summary="the main job on a 2-core CPU, about 15 minutes: HiRT tiny at 32 px with a "
+                "2-frame context, reach + button (record ~2.5 min, train ~8 min, evaluate ~5 min)",
+        tasks=("reach", "button"), episodes_per_task=128, image_size=32,
         model_sets=(f"policy.stages={_STAGES_32PX}", "vit.image_size=32", "policy.context_len=2",
                     "policy.use_front=true"),
         train_sets=("lr_policy=1e-3", "warmup_steps=50", "aug_shift=2", "val_every=200", "log_every=50"),
-        steps=600, batch_size=32, eval_episodes=32, eval_intervals=(1, 4)),
+        steps=400, batch_size=32, eval_episodes=32, eval_intervals=(1, 4)),
     Recipe(
         name="gpu",
         summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos "

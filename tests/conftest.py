@@ -13,6 +13,7 @@ configure_xla_flags()
 # disk instead of recompiled. HIRT_JAX_CACHE_DIR=off disables it (see envs_mjx/_cache.py).
 from envs_mjx._cache import MAX_SIZE_BYTES as _MAX_SIZE  # noqa: E402  (imports no jax)
 from envs_mjx._cache import cache_dir as _cache_dir  # noqa: E402
+from envs_mjx._cache import prune as _prune  # noqa: E402
 
 _CACHE = _cache_dir()
 if _CACHE is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
@@ -21,7 +22,7 @@ if _CACHE is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-        os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(_MAX_SIZE))  # LRU + file lock
+        _prune(_CACHE, _MAX_SIZE)
     except OSError:
         pass
 

@@ -146,7 +146,7 @@ def test_gather_two_views_stacks_wrist_then_front_and_augments():
     idx = D.sample_indices(jax.random.PRNGKey(2), jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start),
                            jnp.asarray(tab.step_ep), 6, 3, True)
     one = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
-    two = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=2)
+    two = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=("wrist", "front"))
     assert two["frames"].shape == one["frames"].shape[:-1] + (6,)
     np.testing.assert_array_equal(two["frames"][..., :3], one["frames"])
     np.testing.assert_array_equal(two["frames"][..., 3:], arrays["front"][np.asarray(idx["frame_idx"])])

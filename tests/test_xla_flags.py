@@ -23,13 +23,15 @@ def test_flag_is_appended_not_replacing(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
 
 
-def test_cache_entries_without_atime_are_repaired(tmp_path):
-    """An entry written without jax's size limit (no -atime file) would make every later
-    cache write of a size-limited process fail; enabling the cache gives it one."""
-    from envs_mjx._cache import _add_missing_atimes
-    (tmp_path / "jit_f-abc-cache").write_bytes(b"x")
-    (tmp_path / "jit_g-def-cache").write_bytes(b"y")
-    (tmp_path / "jit_g-def-atime").write_bytes(b"12345678")
-    _add_missing_atimes(tmp_path)
-    assert (tmp_path / "jit_f-abc-atime").exists()
-    assert (tmp_path / "jit_g-def-atime").read_bytes() == b"12345678"
+def test_cache_is_pruned_oldest_first(tmp_path):
+    """The size of the compilation cache is kept without jax's file lock: the least recently
+    written entries (and their -atime files) go first."""
+    from envs_mjx._cache import prune
+    for i, name in enumerate(("jit_a-1", "jit_b-2", "jit_c-3")):
+        (tmp_path / f"{name}-cache").write_bytes(b"x" * 100)
+        (tmp_path / f"{name}-atime").write_bytes(b"12345678")
+        os.utime(tmp_path / f"{name}-cache", ns=(10**18 + i, 10**18 + i))
+    assert prune(tmp_path, 250) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "jit_b-2-atime", "jit_b-2-cache", "jit_c-3-atime", "jit_c-3-cache"]
+    assert prune(tmp_path, 1000) == 0

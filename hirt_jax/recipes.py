@@ -60,8 +60,8 @@ class Recipe:
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe(
         name="cpu",
-        summary="the main job on a 2-core CPU, about 15 minutes: HiRT tiny at 32 px with a "
-                "2-frame context, reach + button (record ~2.5 min, train ~8 min, evaluate ~5 min)",
+        summary="the main job on a 2-core CPU, ~16 minutes cold: HiRT tiny at 32 px with a "
+                "2-frame context, reach + button (record ~4 min, train ~9 min, evaluate ~3.5 min)",
         tasks=("reach", "button"), episodes_per_task=128, image_size=32,
         model_sets=(f"policy.stages={_STAGES_32PX}", "vit.image_size=32", "policy.context_len=2",
                     "policy.use_front=true"),

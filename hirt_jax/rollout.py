@@ -310,7 +310,7 @@ class RolloutResult(NamedTuple):
 def _distances(st: dict):
     """Privileged state [B, ...] -> (|ee - target| [B], min over distractors |ee - d| [B]),
     or None when the task has no target / distractor positions."""
-    if not {"ee_pos", "target_pos", "distractor_pos"} <= set(st):
+    if not {"ee_pos", "target_pos", "distractor_pos"} <= set(st) or st["distractor_pos"].shape[-1] % 3:
         return None
     ee = st["ee_pos"]
     d = st["distractor_pos"].reshape(ee.shape[0], -1, 3)

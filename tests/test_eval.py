@@ -240,3 +240,20 @@ def test_rollout_compiler_options_gpu_only_and_user_flags_win(monkeypatch):
     monkeypatch.setattr(R.jax, "default_backend", lambda: "gpu")
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=4")
     assert R.rollout_compiler_options() == {"xla_gpu_enable_triton_gemm": False}
+
+
+def test_failure_counts_and_closest_approaches():
+    from hirt_jax import rollout as R
+    succ = np.array([True, False, False, False, False])
+    near_t = np.array([0.01, 0.04, 0.20, 0.30, 0.02])
+    near_d = np.array([0.30, 0.01, 0.01, 0.30, 0.01])
+    # success; near target (and a distractor); wrong object; never near; near target
+    assert E.failure_counts(succ, near_t, near_d) == {
+        "wrong_object": 1, "near_not_finished": 2, "never_near": 1}
+    st = {"ee_pos": jnp.zeros((2, 3)), "target_pos": jnp.array([[0.0, 0.0, 0.1], [0.3, 0.4, 0.0]]),
+          "distractor_pos": jnp.array([[0.0, 0.2, 0.0, 0.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0, 0.0, 2.0]])}
+    dt, dd = R._distances(st)
+    np.testing.assert_allclose(dt, [0.1, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(dd, [0.05, 1.0], rtol=1e-6)
+    assert R._distances({**st, "distractor_pos": jnp.zeros((2, 2))}) is None
+    assert R._distances({"ee_pos": st["ee_pos"]}) is None

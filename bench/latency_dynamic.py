@@ -1,5 +1,5 @@
 """Latency-aware evaluation of the scripted expert: does a VLM-every-step controller lose on
-moving targets? (issue 6; the paper's real-world dynamic experiment, subsection "Performance on real-world
+moving targets? (the paper's real-world dynamic experiment, subsection "Performance on real-world
 dynamic manipulation tasks", table tab:dynamics.)
 
 The scripted expert (privileged state, no learning) is the decision-maker; it acts through

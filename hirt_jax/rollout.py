@@ -77,7 +77,7 @@ LATENCY_MODES = ("none", "parallel", "in-turn")
 # seconds: GEMMs on cuBLAS instead of Triton (no Triton kernel is compiled per candidate
 # tiling) and autotuning without its buffer initialisation and correctness checks. On one
 # H100, 8 base-preset rollout programs compiled at once took 112-135 s instead of 292-334 s
-# (BENCHMARKS.md, session 7); autotuning off altogether (level 0) compiled as fast but ran the
+# (BENCHMARKS.md, "GPU compile options"); autotuning off altogether (level 0) compiled as fast but ran the
 # episodes several times slower.
 GPU_ROLLOUT_COMPILE_OPTIONS = {"xla_gpu_enable_triton_gemm": False, "xla_gpu_autotune_level": 1}
 

@@ -1,4 +1,4 @@
-"""Task families of issue 4: colour/split draws, instructions, and a small expert check.
+"""Task families: colour/split draws, instructions, and a small expert check.
 
 The expert check is the CI-sized version of `python -m envs_mjx.check_experts`: 4
 episodes per family, physics only (no rendering), each family must succeed on all but at

@@ -1,4 +1,4 @@
-"""push / drawer_open / drawer_close task families (issue 4): registration, layouts,
+"""push / drawer_open / drawer_close task families: registration, layouts,
 colours, instructions and success predicates, all host-side or on small jitted-free calls
 (no env compile). The expert success rates are measured with
 `python -m envs_mjx.check_experts --tasks push,drawer_open,drawer_close` (a compiled

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-FORMAT_VERSION = 1
 from envs_mjx.seeds import DEMO_SEED_BASE, RANGES as _RANGES
 
+FORMAT_VERSION = 1
 EVAL_SEED_BASE = _RANGES["reporting"]
 META_NAME = "meta.json"
 SHARD_FMT = "shard-{:05d}.h5"

@@ -20,7 +20,6 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from flax import traverse_util
 
 from hirt_jax import text as _text
 
@@ -112,5 +111,5 @@ def policy_action(cfg: StatePolicyConfig, params: Any, frames: jax.Array, frame_
 
 
 def trainable_mask(cfg: StatePolicyConfig, params: Any) -> dict:
-    flat = traverse_util.flatten_dict(params)
-    return traverse_util.unflatten_dict({k: True for k in flat})
+    """Everything trains."""
+    return jax.tree_util.tree_map(lambda _: True, params)

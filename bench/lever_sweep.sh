@@ -5,18 +5,19 @@
 #   usage: bash bench/lever_sweep.sh [LEVER_FILE]   (default bench/levers_reach_button.txt)
 #   each line of LEVER_FILE: NAME TRAIN.PY-FLAGS...  (added to --recipe $RECIPE)
 #   env: RECIPE (gpu), TASKS (reach,button), EPS demos per task (1000), STEPS (6000),
-#        TRAIN_S cap per run in seconds (270), EVAL_EPS episodes per task (64), OUT (out/levers)
+#        TRAIN_S cap per run in seconds (270), RECORD_S / EVAL_S caps of those phases (170 / 150),
+#        EVAL_EPS episodes per task (64), OUT (out/levers)
 set -uo pipefail
 LEVERS=${1:-bench/levers_reach_button.txt}
 OUT=${OUT:-out/levers}; mkdir -p "$OUT/logs"
 RECIPE=${RECIPE:-gpu}; TASKS=${TASKS:-reach,button}; EPS=${EPS:-1000}; STEPS=${STEPS:-6000}
-TRAIN_S=${TRAIN_S:-270}; EVAL_EPS=${EVAL_EPS:-64}
+TRAIN_S=${TRAIN_S:-270}; RECORD_S=${RECORD_S:-170}; EVAL_S=${EVAL_S:-150}; EVAL_EPS=${EVAL_EPS:-64}
 WORK=${WORK:-$OUT/work}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo "[t=$(( $(date +%s) - T0 ))s] $*"; }
 nvidia-smi -L 2>/dev/null
 el record
-python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 \
+timeout "$RECORD_S" python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 \
   --out "$WORK/demos" --no-progress > "$OUT/logs/record.log" 2>&1 || { tail -20 "$OUT/logs/record.log"; exit 1; }
 tail -1 "$OUT/logs/record.log"; el recorded
 while read -r name flags; do
@@ -29,7 +30,7 @@ done < "$LEVERS"
 wait; el trained
 for d in "$WORK"/runs/*; do
   n=$(basename "$d")
-  python eval.py --ckpt "$d" --seeds selection --episodes "$EVAL_EPS" --batch-size "$EVAL_EPS" \
+  timeout "$EVAL_S" python eval.py --ckpt "$d" --seeds selection --episodes "$EVAL_EPS" --batch-size "$EVAL_EPS" \
     --intervals 1 --out "$WORK/evals/$n" -q > "$OUT/logs/$n.eval.log" 2>&1 &
 done
 wait; el evaluated

@@ -117,6 +117,14 @@ def policy_state(demos: Any, keys: tuple[str, ...] = POLICY_STATE_KEYS) -> np.nd
     return out
 
 
+def aux_targets(demos: Any, steps: np.ndarray) -> np.ndarray:
+    """float32 [N, 3]: every step's privileged target position, standardised per axis by its
+    mean and std over `steps` (the training steps): the auxiliary target loss's labels."""
+    pos = policy_state(demos, ("target_pos",))
+    mean, std = pos[steps].mean(0), np.maximum(pos[steps].std(0), 1e-6)
+    return ((pos - mean) / std).astype(np.float32)
+
+
 def demos_image_size(demos: Any) -> int:
     return int(np.shape(demos.wrist)[1])
 
@@ -268,15 +276,19 @@ def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",))
     views: the policy's per-step inputs, stacked on the last axis as the rollout's
     `policy_image` does: ("wrist",) -> frames [B,T,H,W,3]; ("wrist", "front") -> [B,T,H,W,6]
     (the models' `use_front` layout); ("state",) -> [B,T,F]. Also returns frame_mask [B,T],
-    image [B,H,W,3], tokens [B,L], action [B,4]."""
+    image [B,H,W,3], tokens [B,L], action [B,4], and aux_target [B,3] when arrays hold it
+    (`aux_targets`)."""
     take = (lambda a, i: xp.take(a, i, axis=0))
     frames = [take(arrays[v], idx["frame_idx"]) for v in views]
     frames = frames[0] if len(frames) == 1 else xp.concatenate(frames, axis=-1)
-    return {"frames": frames,
-            "frame_mask": idx["frame_mask"],
-            "image": take(arrays["front"], idx["vlm_idx"]),
-            "tokens": take(arrays["tokens"], idx["ep"]),
-            "action": take(arrays["action"], idx["step_idx"])}
+    out = {"frames": frames,
+           "frame_mask": idx["frame_mask"],
+           "image": take(arrays["front"], idx["vlm_idx"]),
+           "tokens": take(arrays["tokens"], idx["ep"]),
+           "action": take(arrays["action"], idx["step_idx"])}
+    if "aux_target" in arrays:
+        out["aux_target"] = take(arrays["aux_target"], idx["step_idx"])
+    return out
 
 
 # ----------------------------------------------------------------------------- augmentation

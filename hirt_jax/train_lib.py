@@ -82,6 +82,9 @@ class TrainConfig:
     keep_last: int = 3              # checkpoints kept besides the best-by-val
     aug_shift: int = 0              # random shift in pixels (0 = off)
     aug_jitter: float = 0.0         # colour jitter strength (0 = off)
+    # Weight of the auxiliary target loss: MSE of the policy's aux head (policy.aux_target)
+    # against the demos' privileged target position, normalised per axis (0 = off).
+    aux_target_weight: float = 0.0
     data_on_device: str = "auto"    # auto | device | host
     device_data_max_frac: float = 0.5   # 'auto' keeps data on device if it uses < this share
     prefetch: int = 2               # host loader queue depth
@@ -101,7 +104,7 @@ class TrainConfig:
         for name in ("warmup_steps", "aug_shift", "image_size"):
             check_int(name, getattr(self, name), 0)
         check_int("seed", self.seed, 0, 2 ** 31 - 1)
-        for name in ("lr_policy", "lr_vlm", "weight_decay", "clip_norm"):   # clip_norm 0 = off
+        for name in ("lr_policy", "lr_vlm", "weight_decay", "clip_norm", "aux_target_weight"):  # 0 = off
             check_float(name, getattr(self, name), 0.0)
         for name in ("end_lr_frac", "aug_jitter", "device_data_max_frac"):
             check_float(name, getattr(self, name), 0.0, 1.0)
@@ -222,7 +225,7 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
     return types.SimpleNamespace(
         name=name, get_config=m.get_config, config_from_dict=from_dict, init_params=m.init_params,
         vlm_latent=m.vlm_latent, policy_action=m.policy_action, trainable_mask=m.trainable_mask,
-        tokenize=tokenize)
+        tokenize=tokenize, policy_action_aux=getattr(m, "policy_action_aux", None))
 
 
 def config_to_dict(cfg) -> dict:
@@ -304,17 +307,35 @@ def freeze(params, trainable):
     return jax.tree_util.tree_map(lambda p, t: p if t else jax.lax.stop_gradient(p), params, trainable)
 
 
-def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict):
-    """Returns (loss scalar f32, {'mse', 'bce'}). batch: frames uint8 [B,T,H,W,3],
-    frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32 [B,4]."""
+def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict, aux_weight: float = 0.0):
+    """Returns (loss scalar f32, {'mse', 'bce'} (+ 'aux')). batch: frames uint8 [B,T,H,W,3],
+    frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32 [B,4];
+    with aux_weight > 0 also aux_target f32 [B,3] (normalised target position), and the loss
+    adds aux_weight * its squared error summed over the axes. The reported mse + bce is the
+    behaviour-cloning loss alone, comparable across runs."""
     p = params if dtype == "float32" else cast_floating(params, jnp.dtype(dtype))
     latent = api.vlm_latent(mcfg, p, batch["image"], batch["tokens"])
-    dxyz, logit = api.policy_action(mcfg, p, batch["frames"], batch["frame_mask"], latent)
+    if aux_weight > 0:
+        dxyz, logit, aux = api.policy_action_aux(mcfg, p, batch["frames"], batch["frame_mask"], latent)
+    else:
+        dxyz, logit = api.policy_action(mcfg, p, batch["frames"], batch["frame_mask"], latent)
     target = D.normalise_action(batch["action"], stats)
     mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
     grip = (batch["action"][:, 3] > 0.5).astype(jnp.float32)
     bce = optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip)
-    return jnp.mean(mse + bce), {"mse": jnp.mean(mse), "bce": jnp.mean(bce)}
+    metrics = {"mse": jnp.mean(mse), "bce": jnp.mean(bce)}
+    loss = jnp.mean(mse + bce)
+    if aux_weight > 0:
+        metrics["aux"] = jnp.mean(jnp.sum((aux - batch["aux_target"]) ** 2, -1))
+        loss = loss + aux_weight * metrics["aux"]
+    return loss, metrics
+
+
+def _bc_loss(out):
+    """(loss, metrics) -> (behaviour-cloning loss mse + bce, metrics): validation losses (and the
+    best checkpoint) compare runs with and without auxiliary terms on the same scale."""
+    _, m = out
+    return m["mse"] + m["bce"], m
 
 
 @dataclasses.dataclass
@@ -400,7 +421,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         batch = jax.lax.with_sharding_constraint(batch, shard)
         if "state" not in mcfg.policy_inputs:
             batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
-        lf = functools.partial(loss_fn, api, mcfg, dtype, stats)
+        lf = functools.partial(loss_fn, api, mcfg, dtype, stats, aux_weight=tcfg.aux_target_weight)
         # Frozen leaves (the base VLM under LoRA) get no gradient: XLA then drops their
         # weight-gradient products, which otherwise are computed and thrown away.
         (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(
@@ -433,7 +454,8 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
 
     fns = {"tx": tx,
            "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl)),
-           "eval": jax.jit(lambda params, batch, stats: loss_fn(api, mcfg, dtype, stats, params, batch),
+           "eval": jax.jit(lambda params, batch, stats: _bc_loss(loss_fn(
+               api, mcfg, dtype, stats, params, batch, tcfg.aux_target_weight)),
                            out_shardings=repl),
            "init": init_fn}
     if len(_FN_CACHE) > 8:
@@ -463,6 +485,12 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
             raise TrainError("image augmentation (aug_shift, aug_jitter) does not apply to a state "
                              "policy; set both to 0")
         arrays["state"] = D.policy_state(demos)
+    if tcfg.aux_target_weight > 0:
+        if getattr(api, "policy_action_aux", None) is None or not getattr(
+                getattr(mcfg, "policy", None), "aux_target", False):
+            raise TrainError("aux_target_weight > 0 needs a model with an auxiliary target head "
+                             "(--set policy.aux_target=true)")
+        arrays["aux_target"] = D.aux_targets(demos, tables.train_steps)
     tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
     nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
     if tcfg.data_on_device == "auto":

@@ -110,6 +110,9 @@ class PolicyConfig:
     context_len: int = 6          # T frames
     use_front: bool = False       # frames carry [wrist, front] stacked on the channel axis
     max_spatial_tokens: int = 64  # size of the learned spatial position table
+    # A linear head on the pooled feature that predicts the target's position (training
+    # only: the loss term is train_lib's aux_target_weight; the rollout never reads it).
+    aux_target: bool = False
 
 
 @dataclass(frozen=True)

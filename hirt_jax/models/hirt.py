@@ -6,6 +6,8 @@
   latent = vlm_latent(cfg, params, image, tokens, qformer_tokens)   # + Q-Former ids int32 [B,Lq]
   dxyz, grip = policy_action(cfg, params, frames, frame_mask, latent)
                                                            # uint8 [B,T,H,W,3V], bool [B,T], [B,Dz] -> f32 [B,3], [B]
+  dxyz, grip, target = policy_action_aux(cfg, params, frames, frame_mask, latent)
+                                                           # + aux target head f32 [B,3] (training only)
   mask = trainable_mask(cfg, params)                       # same tree, bool (False = frozen)
 
 ``cfg`` is hashable/static: ``jax.jit(functools.partial(vlm_latent, cfg))``. Each function
@@ -46,8 +48,8 @@ class HiRT(nn.Module):
         -> f32 [B, latent_dim]."""
         return self.vlm(image, tokens, qformer_tokens).astype(jnp.float32)
 
-    def act(self, frames, frame_mask, latent):
-        return self.policy(frames, frame_mask, latent)
+    def act(self, frames, frame_mask, latent, with_aux=False):
+        return self.policy(frames, frame_mask, latent, with_aux)
 
     def __call__(self, image, tokens, frames, frame_mask):
         return self.act(frames, frame_mask, self.encode(image, tokens))
@@ -127,6 +129,15 @@ def policy_action(cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask
     vanilla-vla: frames and frame_mask are ignored."""
     return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent,
                            method=HiRT.act)
+
+
+def policy_action_aux(cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array,
+                      latent: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """policy_action plus the auxiliary target head (``policy.aux_target``): -> (dxyz f32 [B,3],
+    grip_logit f32 [B], target f32 [B,3] in the trainer's normalised target units). Training
+    only; ValueError when the config has no aux head."""
+    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent,
+                           True, method=HiRT.act)
 
 
 def trainable_mask(cfg: HiRTConfig, params: Params) -> Params:

@@ -49,12 +49,27 @@ def _action_mlp(x, hidden, kw):
     return out[:, :3], out[:, 3]
 
 
+def _heads(x, cfg, kw, with_aux):
+    """Action (dxyz, grip_logit) from the pooled feature x [B, D]; with `with_aux` also the
+    auxiliary target prediction f32 [B, 3]. The aux head exists whenever the config asks for
+    it, so init creates it; policy_action never evaluates it (XLA drops the unused output)."""
+    out = _action_mlp(x, cfg.policy.head_hidden, kw)
+    if cfg.policy.aux_target:
+        aux = nn.Dense(3, name="aux_target", **kw)(nn.LayerNorm(name="aux_ln", **kw)(x))
+        if with_aux:
+            return (*out, aux.astype(jnp.float32))
+    elif with_aux:
+        raise ValueError("policy has no auxiliary target head (set policy.aux_target=true)")
+    return out
+
+
 class FastPolicy(nn.Module):
-    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, 3], [B]) f32."""
+    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, 3], [B]) f32
+    (+ the aux target prediction [B, 3] with `with_aux`)."""
     cfg: HiRTConfig
 
     @nn.compact
-    def __call__(self, frames, frame_mask, latent):
+    def __call__(self, frames, frame_mask, latent, with_aux: bool = False):
         c, p = self.cfg, self.cfg.policy
         kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
         b, t, hh, ww, ch = frames.shape
@@ -87,7 +102,7 @@ class FastPolicy(nn.Module):
             x = jnp.concatenate([prefix, x], axis=1)
             mask = jnp.concatenate([jnp.ones((b, 1), bool), mask], axis=1)
         pooled = MAPHead(p.map_heads, p.map_mlp_dim, name="map", **kw)(x, mask)   # [B, D]
-        return _action_mlp(pooled, p.head_hidden, kw)
+        return _heads(pooled, c, kw, with_aux)
 
 
 class LatentActionHead(nn.Module):
@@ -95,8 +110,8 @@ class LatentActionHead(nn.Module):
     cfg: HiRTConfig
 
     @nn.compact
-    def __call__(self, frames, frame_mask, latent):
+    def __call__(self, frames, frame_mask, latent, with_aux: bool = False):
         del frames, frame_mask
         c = self.cfg
         kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
-        return _action_mlp(latent.astype(kw["dtype"]), c.policy.head_hidden, kw)
+        return _heads(latent.astype(kw["dtype"]), c, kw, with_aux)

@@ -318,15 +318,22 @@ def _distances(st: dict):
             jnp.linalg.norm(ee[:, None] - d, axis=-1).min(-1))
 
 
-def _push(frames, mask, new):
-    """frames [B,T,...], mask [B,T], new [B,...] -> history shifted left, newest last."""
+def push_frame(frames, mask, new):
+    """Appends one tick's policy input to a frame history (the rollout and the speed probe's
+    agent step both use this one function).
+
+    frames [B,T,...] (uint8 camera frames [B,T,H,W,C] or float32 state features [B,T,F]),
+    mask bool [B,T], new [B,...] of the frames' dtype -> (frames, mask) of the same shapes and
+    dtypes: shifted left by one, `new` last, its mask entry True."""
     frames = jnp.concatenate([frames[:, 1:], new[:, None]], axis=1)
     mask = jnp.concatenate([mask[:, 1:], jnp.ones_like(mask[:, :1])], axis=1)
     return frames, mask
 
 
 def init_history(wrist0, context: int):
-    """wrist0 uint8 [B,H,W,3] -> frames [B,T,H,W,3] (o_0 repeated), mask [B,T] (last only)."""
+    """The frame history at episode start. wrist0 [B,...] (uint8 [B,H,W,C] images or float32
+    [B,F] features) -> frames [B,T,...] of its dtype (o_0 repeated T = context times), mask
+    bool [B,T] (True at the last entry only)."""
     frames = jnp.repeat(wrist0[:, None], context, axis=1)
     mask = jnp.zeros(frames.shape[:2], bool).at[:, -1].set(True)
     return frames, mask
@@ -404,7 +411,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         succ_now = counting & nst.success.astype(bool)
         steps = c["steps"] + counting.astype(jnp.int32)
         finished = c["finished"] | succ_now | nst.done.astype(bool)
-        frames, fmask = _push(c["frames"], c["mask"], policy_image(nst.obs, views))
+        frames, fmask = push_frame(c["frames"], c["mask"], policy_image(nst.obs, views))
         near = c["near"]
         if near is not None:
             near = tuple(jnp.where(counting, jnp.minimum(a, b), a)

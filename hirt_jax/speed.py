@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hirt_jax.rollout import as_jit_arg
+from hirt_jax.rollout import as_jit_arg, push_frame
 
 MIN_CALLS = 100
 
@@ -81,6 +81,10 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     """Ahead-of-time compiles the three programs `measure_modules` times, `workers` at a time
     (threads: XLA compiles outside the GIL), so a caller can compile them while it compiles
     other programs and time them later (`time_modules`) on a quiet machine.
+    vlm_fn(image uint8 [1,H,W,3], tokens int32 [1,L]) -> latent [1,D]; policy_fn(frames
+    [1,T,...], mask bool [1,T], latent [1,D]) -> action float32 [1,4]; image_hw: (H, W) in
+    pixels; context: T frames; token_len: L tokens. "step" is the k = 1 agent step: VLM,
+    `rollout.push_frame` of the newest frame, policy.
     compiler_options: XLA options for these compiles (evaluation passes the rollouts' own).
     frame_spec: shape/dtype of one per-tick policy input (`rollout.policy_input_spec`);
     default uint8 [H, W, 3 * views] camera images.
@@ -113,8 +117,7 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
 
     def agent_step(vlm_p, pol_p, frames, mask, image, wrist, tokens):
         z = vlm_p(image, tokens)
-        frames = jnp.concatenate([frames[:, 1:], wrist[:, None]], 1)
-        mask = jnp.concatenate([mask[:, 1:], jnp.ones_like(mask[:, :1])], 1)
+        frames, mask = push_frame(frames, mask, wrist)
         return pol_p(frames, mask, z), frames, mask
 
     jobs = (("vlm", apply, (vlm_p, image, tokens)),

@@ -170,7 +170,7 @@ class Agent:
     """What the rollout needs from a checkpoint (or the expert)."""
     name: str
     vlm_fn: Callable
-    policy: Callable | R.Policy | None     # None: expert (built per env)
+    policy: Callable | R.Policy | R.ExpertPolicy   # R.EXPERT: the env's scripted expert
     context: int
     max_text_len: int
     tokenize: Callable
@@ -179,6 +179,11 @@ class Agent:
     vlm_every_step: bool = False
     views: tuple[str, ...] = ("wrist",)
     meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def is_expert(self) -> bool:
+        """True for the scripted experts (no models: nothing to time, the latent is ignored)."""
+        return isinstance(self.policy, R.ExpertPolicy)
 
 
 def load_agent(ckpt_path: str, which: str = "best") -> Agent:
@@ -260,7 +265,7 @@ def _ignored_text_tokenize(texts, max_len):
 
 
 def expert_agent(tasks, env_config=None) -> Agent:
-    return Agent(name="expert", vlm_fn=R.null_vlm, policy=None, context=1, max_text_len=8,
+    return Agent(name="expert", vlm_fn=R.null_vlm, policy=R.EXPERT, context=1, max_text_len=8,
                  tokenize=_ignored_text_tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
                  meta={"ckpt": "expert"})
 
@@ -603,7 +608,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     if agent.vlm_every_step and intervals != (1,):
         log(f"[eval] {agent.name}: the VLM drives every action; evaluating interval 1 only")
         intervals = (1,)
-    if agent.policy is None and latency_mode == "none":
+    if agent.is_expert and latency_mode == "none":
         intervals = (1,)   # the expert ignores the latent; k matters only for latency-aware timing
 
     envs = {}
@@ -620,7 +625,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
     # compiled, with the rollouts' compile options (so the latencies are those of the kernels
     # the episodes run); the timed calls run once those compiles are done.
     probe = None
-    if agent.policy is not None and baseline is None and _measured is None:
+    if not agent.is_expert and baseline is None and _measured is None:
         log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
         probe = _Background(speed.compile_modules, agent.vlm_fn, agent.policy,
                             _image_hw(envs[tasks[0]]), agent.context, agent.max_text_len,
@@ -697,9 +702,8 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
             tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
         except TextTooLong as e:
             raise EvalError(f"{agent.name}: {e}") from None
-        policy = R.expert_policy(env) if agent.policy is None else agent.policy
         settings = [(k, False) for k in intervals]
-        if with_baseline and baseline is None and agent.policy is not None:
+        if with_baseline and baseline is None and not agent.is_expert:
             settings.append((1, True))
         settings = [(k, zero, schedule(env, k, zero)) for k, zero in settings]
         runs: dict = {}
@@ -711,7 +715,7 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
             for nframes in frame_counts:
                 ck = (nframes, sch.length, sch.n_slots)
                 if ck not in runs:
-                    runs[ck] = R.make_rollout(env, agent.vlm_fn, policy, sch, agent.context,
+                    runs[ck] = R.make_rollout(env, agent.vlm_fn, agent.policy, sch, agent.context,
                                               record_frames=nframes, views=agent.views)
         return tokens_all, settings, runs
 

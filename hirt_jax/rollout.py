@@ -5,7 +5,8 @@ The rollout joins an env and a model only through two pure functions:
     vlm_fn(image uint8 [B,H,W,3], tokens int32 [B,L]) -> latent float32 [B,D]
     policy_fn(frames uint8 [B,T,H,W,3], frame_mask bool [B,T], latent [B,D]) -> action f32 [B,4]
 
-(or a stateful `Policy`, used for the scripted experts). `env` is anything with the Env API of
+(or a stateful `Policy`; `EXPERT`, an `ExpertPolicy`, stands for the env's own scripted
+expert and becomes `expert_policy(env)` in `make_rollout`). `env` is anything with the Env API of
 docs/ARCHITECTURE.md: `reset(key) -> State`, `step(State, action[4]) -> State` for ONE env
 (the rollout vmaps them), `State.obs["front"|"wrist"]` uint8 [H,W,3], `State.success`,
 `State.done`.
@@ -254,9 +255,24 @@ def from_policy_fn(policy_fn: PolicyFn) -> Policy:
                       policy_fn(frames, mask, latent).astype(jnp.float32), carry))
 
 
+@dataclasses.dataclass(frozen=True)
+class ExpertPolicy:
+    """The scripted expert of whichever env a rollout is built for: `make_rollout(env, ...,
+    EXPERT, ...)` runs `expert_policy(env)`. Lets one agent (`evaluate.expert_agent`) name the
+    expert of every task before any env exists."""
+
+    def for_env(self, env) -> Policy:
+        """`expert_policy(env)`."""
+        return expert_policy(env)
+
+
+EXPERT = ExpertPolicy()
+
+
 def expert_policy(env) -> Policy:
     """The env's scripted expert as a Policy (uses privileged `obs["state"]`, ignores the
-    latent and frames), so `--expert` runs through the same rollout code path."""
+    latent and frames), so `--expert` runs through the same rollout code path.
+    act returns action float32 [B, 4] (Δxyz in m per control tick, gripper 0/1)."""
     def init(state):
         b = state.success.shape[0]
         e0 = env.expert_init() if hasattr(env, "expert_init") else jnp.zeros((), jnp.int32)
@@ -436,24 +452,89 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
                          ys.get("actions"), front, wrist, *near)
 
 
-def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedule,
-                 context: int, record_actions: bool = False, record_frames: int = 0,
-                 shard: bool = True, views: tuple[str, ...] = ("wrist",)):
-    """Returns `run(keys [B,2] or [B] key array, tokens int32 [B,L], schedule=None,
-    zero_action=False) -> RolloutResult` that resets B envs and runs one whole episode
-    (`schedule.length` ticks) in one lax.scan, jitted once.
+@dataclasses.dataclass(frozen=True, eq=False)
+class Rollout:
+    """A batched closed-loop episode program, built by `make_rollout`.
 
-    The schedule's per-tick arrays are *traced arguments*, not constants: `run(keys, tokens,
-    other_schedule)` reuses the compiled program for any schedule with the same length and
-    n_slots (e.g. the ideal schedules of every interval k with d = 0). `zero_action=True`
-    (traced too) applies the zero action every tick: the do-nothing baseline on the same
-    program. The conds stay real conditionals (their predicates are unbatched scanned scalars).
+    rollout(keys, tokens, schedule=None, zero_action=False) -> RolloutResult resets B envs and
+    runs one whole episode (`schedule.length` control ticks) in one jitted `lax.scan`:
+      keys         uint32 [B, 2] (or a typed key array [B]): one PRNG key per env
+      tokens       int32 [B, L]: instruction tokens
+      schedule     a `Schedule` `compatible` with `self.schedule` (default: that one); its
+                   per-tick arrays are traced arguments, so every such schedule (e.g. the ideal
+                   schedules of every interval k with d = 0) runs on one compiled program
+      zero_action  bool (traced): apply the zero action every tick, the do-nothing baseline on
+                   the same program (the models still run)
+
+    Fields: `schedule`, the Schedule it was built for; `jitted`, the `jax.jit` of the episode
+    function (arguments keys, tokens, schedule xs, zero_action, fns); `fns`, the (VLM, policy)
+    jit arguments (`as_jit_arg` Partials; policy None for a `Policy`, which is closed over);
+    `n_devices`, the local devices the batch axis is sharded over (B must be a multiple of it;
+    1: not sharded). `precompile` fills an internal table of ahead-of-time executables keyed by
+    the (keys, tokens) shapes and dtypes; calls with those shapes run the executable.
+    """
+    schedule: Schedule
+    jitted: Any
+    fns: tuple
+    n_devices: int = 1
+    _executables: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    def args(self, keys, tokens, schedule: Schedule | None = None, zero_action=False) -> tuple:
+        """The `jitted` arguments of a call (ValueError for a schedule that does not fit)."""
+        sch = self.schedule if schedule is None else schedule
+        if not compatible(sch, self.schedule):
+            raise ValueError(f"schedule (length {sch.length}, n_slots {sch.n_slots}) does not "
+                             f"fit this rollout (length {self.schedule.length}, n_slots "
+                             f"{self.schedule.n_slots}); build another with make_rollout")
+        return keys, tokens, sch.xs(), jnp.asarray(zero_action, bool), self.fns
+
+    def __call__(self, keys, tokens, schedule: Schedule | None = None,
+                 zero_action=False) -> RolloutResult:
+        a = self.args(keys, tokens, schedule, zero_action)
+        exe = self._executables.get(_arg_shapes(a))
+        return exe(*a) if exe is not None else self.jitted(*a)
+
+    def lower(self, keys, tokens, schedule: Schedule | None = None,
+              zero_action=False) -> jax.stages.Lowered:
+        """`jitted.lower` for these arguments (HLO inspection, compile timing)."""
+        return self.jitted.lower(*self.args(keys, tokens, schedule, zero_action))
+
+    def precompile(self, keys, tokens, compiler_options: dict | None = None) -> None:
+        """Compiles ahead of time for the shapes of keys (uint32 [B, 2]) and tokens (int32
+        [B, L]); later calls with those shapes run the executable. Thread-safe, so several
+        rollouts can compile at once. compiler_options: XLA options for this compile (e.g.
+        `rollout_compiler_options()`)."""
+        a = self.args(keys, tokens)
+        self._executables[_arg_shapes(a)] = self.jitted.lower(*a).compile(
+            compiler_options=compiler_options or None)
+
+
+def _arg_shapes(args: tuple) -> tuple:
+    """Key of a call's AOT executable: shapes and dtypes of its keys and tokens."""
+    return tuple((x.shape, str(x.dtype)) for x in args[:2])
+
+
+def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn | ExpertPolicy,
+                 schedule: Schedule, context: int, record_actions: bool = False,
+                 record_frames: int = 0, shard: bool = True,
+                 views: tuple[str, ...] = ("wrist",)) -> Rollout:
+    """Builds the `Rollout` of `env` with these models for schedules like `schedule` (jitted
+    once, compiled on the first call or by `Rollout.precompile`).
+
+    vlm_fn(image uint8 [B,H,W,3], tokens int32 [B,L]) -> latent [B,D]; policy: a stateless
+    policy_fn(frames [B,T,...], frame_mask bool [B,T], latent [B,D]) -> action float32 [B,4]
+    (Δxyz in m per control tick, gripper), a stateful `Policy`, or `EXPERT` (the env's scripted
+    expert); context: T >= 1 frames of history; record_actions / record_frames: see
+    `RolloutResult`; views: the cameras (or ("state",)) of the policy's per-tick input.
+    The conds stay real conditionals (their predicates are unbatched scanned scalars).
 
     With shard=True and several local devices, B is split over a 1-D Mesh ("batch") of all
     local devices (B must then be a multiple of the device count; `rollout` pads for you).
     """
     if context < 1:
         raise ValueError(f"context (frames) must be >= 1, got {context}")
+    if isinstance(policy, ExpertPolicy):
+        policy = policy.for_env(env)
     # Learned models travel as traced arguments (Partials whose leaves are their params),
     # never as constants closed over by the jitted program (see `as_jit_arg`). A `Policy`
     # (the scripted experts: no weights) is closed over.
@@ -473,42 +554,8 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, schedule: Schedu
         in_s, repl = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
         jitted = jax.jit(run, in_shardings=(in_s, in_s, repl, repl, repl))
         fns = jax.device_put(fns, repl)   # weights replicated once, not re-sent every call
-    else:
-        jitted = jax.jit(run)
-
-    def args(keys, tokens, sch, zero_action):
-        sch = schedule if sch is None else sch
-        if not compatible(sch, schedule):
-            raise ValueError(f"schedule (length {sch.length}, n_slots {sch.n_slots}) does not "
-                             f"fit this rollout (length {schedule.length}, n_slots "
-                             f"{schedule.n_slots}); build another with make_rollout")
-        return keys, tokens, sch.xs(), jnp.asarray(zero_action, bool), fns
-
-    compiled: dict = {}    # argument shapes -> AOT executable (`precompile`)
-
-    def shapes(a):
-        return tuple((x.shape, str(x.dtype)) for x in a[:2])
-
-    def call(keys, tokens, sch: Schedule | None = None, zero_action=False):
-        a = args(keys, tokens, sch, zero_action)
-        exe = compiled.get(shapes(a))
-        return exe(*a) if exe is not None else jitted(*a)
-
-    def precompile(keys, tokens, compiler_options: dict | None = None) -> None:
-        """Compiles ahead of time for the shapes of (keys, tokens); later calls with those
-        shapes run the executable. Thread-safe, so several rollouts can compile at once.
-        compiler_options: XLA options for this compile (e.g. `rollout_compiler_options()`)."""
-        a = args(keys, tokens, None, False)
-        compiled[shapes(a)] = jitted.lower(*a).compile(compiler_options=compiler_options or None)
-
-    call.schedule = schedule
-    call.jitted = jitted
-    call.precompile = precompile
-    call.lower = lambda keys, tokens, sch=None, zero_action=False: jitted.lower(  # noqa: E731
-        *args(keys, tokens, sch, zero_action))
-    if shard and len(devices) > 1:
-        call.n_devices = len(devices)
-    return call
+        return Rollout(schedule, jitted, fns, len(devices))
+    return Rollout(schedule, jax.jit(run), fns)
 
 
 def compatible(a: Schedule, b: Schedule) -> bool:
@@ -516,11 +563,13 @@ def compatible(a: Schedule, b: Schedule) -> bool:
     return a.length == b.length and a.n_slots == b.n_slots
 
 
-def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn, keys, tokens, schedule: Schedule,
-            context: int, record_actions: bool = False, record_frames: int = 0,
-            shard: bool = True, views: tuple[str, ...] = ("wrist",)) -> RolloutResult:
+def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn | ExpertPolicy, keys, tokens,
+            schedule: Schedule, context: int, record_actions: bool = False,
+            record_frames: int = 0, shard: bool = True,
+            views: tuple[str, ...] = ("wrist",)) -> RolloutResult:
     """Convenience: build, pad the batch to a multiple of the local device count, run, and
-    strip the padding. keys: [B] typed key array or uint32 [B,2]; tokens int32 [B,L]."""
+    strip the padding. keys: [B] typed key array or uint32 [B,2]; tokens int32 [B,L]; the
+    other arguments as for `make_rollout`. Returns the RolloutResult of the B envs."""
     n_dev = len(jax.local_devices()) if shard else 1
     B = keys.shape[0]
     pad = (-B) % n_dev

@@ -180,7 +180,7 @@ def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):
     one = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, compile_workers=1, **kw)]
     two = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, compile_workers=2, **kw)]
     assert len(built) == 4 and all(r.jitted._cache_size() == 0 for r in built)
-    monkeypatch.setattr(R, "make_rollout", lambda *a, **k: _no_precompile(make(*a, **k)))
+    monkeypatch.setattr(R.Rollout, "precompile", lambda self, keys, tokens, options=None: None)
     plain = [{k: r[k] for k in keep} for r in E.evaluate(tiny_ckpt, **kw)]
     assert one == two == plain
     # One worker process per task (the module-level fake factory is imported there): the
@@ -193,11 +193,6 @@ def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):
     assert [(r["task"], r["variant"], r["interval"]) for r in one] == [
         ("fake", "hirt", 1), ("fake", "hirt", 2), ("fake", "do-nothing", 1),
         ("fake2", "hirt", 1), ("fake2", "hirt", 2), ("fake2", "do-nothing", 1)]
-
-
-def _no_precompile(run):
-    run.precompile = lambda keys, tokens, options=None: None
-    return run
 
 
 def worker_failing_factory(task, split):

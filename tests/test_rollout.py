@@ -104,7 +104,7 @@ def feedback_policy(frames, mask, latent):
 import numpy as np
 import pytest
 
-from hirt_jax.rollout import Schedule, expert_policy, from_policy_fn, make_rollout, null_vlm, rollout
+from hirt_jax.rollout import EXPERT, Schedule, from_policy_fn, make_rollout, null_vlm, rollout
 
 T_CTX = 3
 B = 4
@@ -189,7 +189,7 @@ def test_envs_in_batch_are_independent():
 
 def test_expert_through_same_path_and_success_stops_counting():
     env = FakeEnv(episode_length=30, tol=0.03)
-    res = rollout(env, null_vlm, expert_policy(env), _keys(range(6)), _tokens(6),
+    res = rollout(env, null_vlm, EXPERT, _keys(range(6)), _tokens(6),
                   Schedule.ideal(30, 4), T_CTX, record_frames=2)
     assert bool(res.success.all())
     # target within 0.3 per axis, 0.05 per step -> at most 6 ticks

@@ -3,8 +3,10 @@ processes > 1): evaluates its share of the tasks and writes their records.
 
     python -m hirt_jax.eval_worker SPEC.json OUT.json
 
-SPEC.json is written by `evaluate` (agent, env factory, keyword arguments, tasks); OUT.json
-gets {"records": [...]}, written atomically. Log lines go to stdout; the parent relays them.
+SPEC.json is written by `evaluate.evaluate_in_processes` (`evaluate.worker_spec`: agent
+source, env factory, settings, speed timings; and the worker's tasks) and run by
+`evaluate.evaluate_spec`; OUT.json gets {"records": [...]}, written atomically. Log lines go
+to stdout; the parent relays them.
 """
 from __future__ import annotations
 

@@ -6,6 +6,18 @@ One record per task x interval x latency x split: successes, episodes, rate, 95%
 mean steps to success, the measured per-module latencies (ms, batch 1) and effective control
 rates (Hz), VLM / policy calls per episode and the rollout's env-steps/s. `eval.py` is the CLI.
 
+`evaluate` runs these steps, each a function of its own (tests call them alone):
+
+    EvalSettings.checked(...)        checked settings (frozen)
+    prepare(settings, source, ...)   -> EvalJob: agent, tasks, envs, intervals evaluated
+    run_job(job)                     speed probe, then in this process or in workers:
+      plan_evaluation(job, timings)  -> EvalPlan: seeds, keys, chunks, per task the
+                                        instruction tokens, settings, schedules, programs
+      compile_rollouts(plan)         -> one `rollout.Rollout` per program, AOT-compiled
+      run_plan(plan, rollouts, ...)  -> records (`run_setting`, then `setting_record`)
+    evaluate_in_processes(job, ...)  the same per group of tasks in worker processes
+                                     (`hirt_jax.eval_worker`, `evaluate_spec`)
+
 Seeds (`envs_mjx.seeds`): episode i of evaluation seed s uses `PRNGKey(base + 100_000 * s + i)`
 (the instruction template too), base from the `seeds` range: "selection" to choose settings,
 "reporting" for the numbers a table reports; neither range ever holds a demo seed. The same
@@ -145,6 +157,52 @@ def episode_seeds(episodes: int, seed: int = 0, seed_range: str = "reporting") -
         raise EvalError(str(e)) from None
 
 
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    """The checked settings of one evaluation, shared by all its tasks; each field is the
+    `evaluate` argument of that name (units there). Build it with `EvalSettings.checked`.
+    In an `EvalJob`, `intervals` are the VLM refresh intervals actually evaluated
+    (`effective_intervals`)."""
+    intervals: tuple[int, ...] = (1,)
+    episodes: int = 50
+    split: str = "seen"
+    latency: int = 0
+    latency_mode: str = "none"
+    seed: int = 0
+    seed_range: str = "reporting"
+    videos: int = 0
+    out_dir: str | None = None
+    time_scale: float = 1.0
+    timings_ms: dict | None = None
+    batch_size: int = 64
+    speed_calls: int = 100
+    with_baseline: bool = False
+    compile_workers: int | None = None
+
+    @classmethod
+    def checked(cls, *, processes: int | None = None, with_baseline: bool = False,
+                **kw) -> "EvalSettings":
+        """The settings of `kw` (`check_args` keyword arguments) after `check_args` (EvalError
+        for a bad one); `processes` is checked too but is no setting (see `prepare`)."""
+        intervals = check_args(processes=processes, **kw)
+        return cls(**{**kw, "intervals": intervals, "with_baseline": with_baseline})
+
+    def to_json(self) -> dict:
+        """The settings as JSON values (a worker process's spec; `EvalSettings.checked` reads
+        them back)."""
+        return dict(intervals=[int(k) for k in self.intervals], episodes=int(self.episodes),
+                    split=self.split, latency=int(self.latency), latency_mode=self.latency_mode,
+                    seed=int(self.seed), seed_range=self.seed_range, videos=int(self.videos),
+                    out_dir=None if self.out_dir is None else os.fspath(self.out_dir),
+                    time_scale=float(self.time_scale),
+                    timings_ms={k: float(v) for k, v in self.timings_ms.items()}
+                    if self.timings_ms else None,
+                    batch_size=int(self.batch_size), speed_calls=int(self.speed_calls),
+                    with_baseline=bool(self.with_baseline),
+                    compile_workers=None if self.compile_workers is None
+                    else int(self.compile_workers))
+
+
 def _default_env_factory(env_config: dict | None):
     from envs_mjx import env as E
     fields = {f.name for f in dataclasses.fields(E.EnvConfig)}
@@ -167,7 +225,12 @@ def _default_env_factory(env_config: dict | None):
 # ----------------------------------------------------------------------------- agents
 @dataclasses.dataclass
 class Agent:
-    """What the rollout needs from a checkpoint (or the expert)."""
+    """What the rollout needs from a checkpoint (or the expert): vlm_fn(image uint8
+    [B,H,W,3], tokens int32 [B,L]) -> latent [B,D]; policy: policy_fn(frames [B,T,...],
+    mask bool [B,T], latent [B,D]) -> action float32 [B,4] (Δxyz m per control tick, gripper
+    0/1), a `rollout.Policy`, or `rollout.EXPERT` for the env's scripted expert; context: T
+    frames; tokenize(texts, max_text_len) -> int32 [N, max_text_len]; views: the policy's
+    per-tick input (cameras, or ("state",))."""
     name: str
     vlm_fn: Callable
     policy: Callable | R.Policy | R.ExpertPolicy   # R.EXPERT: the env's scripted expert
@@ -283,10 +346,307 @@ def zero_agent(tasks, env_config=None) -> Agent:
                  meta={"ckpt": "do-nothing"})
 
 
-# ----------------------------------------------------------------------------- running
-def _instructions(env, keys, seeds) -> list[str]:
-    """One instruction per episode, from the task layouts alone when the env can draw them
-    without a reset (`sample_task`: a small program instead of a whole reset's compile)."""
+@dataclasses.dataclass(frozen=True)
+class AgentSource:
+    """What to evaluate, in the form a worker process rebuilds it from: a checkpoint (`ckpt`
+    path, `which` of its checkpoints), the scripted experts (`expert`, or no checkpoint), the
+    do-nothing baseline (`baseline` = "zero", on the checkpoint's tasks and env config) or a
+    preset with random weights (`random_weights`: `random_agent` keyword arguments)."""
+    ckpt: str | None = None
+    which: str = "best"
+    expert: bool = False
+    baseline: str | None = None
+    random_weights: dict | None = None
+
+    def to_json(self) -> dict:
+        """The source as JSON values (a worker process's spec)."""
+        return {**dataclasses.asdict(self),
+                "ckpt": None if self.ckpt is None else os.fspath(self.ckpt)}
+
+
+def resolve_agent(source: AgentSource, agent: Agent | None = None,
+                  tasks: Sequence[str] | None = None,
+                  log: Callable = print) -> tuple[Agent, tuple[str, ...]]:
+    """The Agent to evaluate (`agent` itself, or built from `source`) and its tasks (the given
+    ones, deduplicated in order, else the checkpoint's). EvalError for contradictory or
+    missing inputs, an unknown baseline or an unreadable checkpoint."""
+    if (agent is not None) + (source.random_weights is not None) + \
+            (source.ckpt is not None or source.expert or source.baseline is not None) > 1:
+        raise EvalError("give one of agent=, random_weights= or a checkpoint / expert / baseline")
+    if (agent is not None or source.random_weights is not None) and not tasks:
+        raise EvalError(f"{'agent' if agent is not None else 'random_weights'}= needs tasks")
+    if source.random_weights is not None:
+        try:
+            agent = random_agent(**source.random_weights)
+        except TypeError as e:
+            raise EvalError(f"random_weights={source.random_weights!r}: {e}") from None
+        log(f"[eval] {agent.name}: random weights ready")
+    if source.baseline not in (None, "zero"):
+        raise EvalError(f"unknown baseline {source.baseline!r}; choose zero")
+    if source.baseline == "zero":
+        tasks, env_cfg = _tasks_and_env_config(source.ckpt, source.which, tasks,
+                                               "the do-nothing baseline")
+        agent = zero_agent(tasks, env_cfg)
+    elif agent is None and (source.expert or source.ckpt is None):
+        tasks, env_cfg = _tasks_and_env_config(source.ckpt, source.which, tasks, "--expert")
+        agent = expert_agent(tasks, env_cfg)
+    elif agent is None:
+        agent = load_agent(source.ckpt, source.which)
+    tasks = tuple(dict.fromkeys(tasks or agent.tasks))
+    if not tasks:
+        raise EvalError("no tasks given and the checkpoint names none")
+    return agent, tasks
+
+
+def _tasks_and_env_config(ckpt_path, which, tasks, who: str):
+    """(tasks, env config) for a policy-free agent: given tasks win, else the checkpoint's."""
+    env_cfg = {}
+    if ckpt_path is not None:
+        a = load_agent(ckpt_path, which)
+        tasks, env_cfg = tasks or a.tasks, a.env_config
+    if not tasks:
+        raise EvalError(f"{who} needs --tasks (or a checkpoint to take them from)")
+    return tasks, env_cfg
+
+
+# ----------------------------------------------------------------------------- job
+@dataclasses.dataclass(frozen=True, eq=False)
+class EvalJob:
+    """An evaluation with every input resolved and checked (`prepare`): the agent, its tasks
+    and their envs (built, so unknown tasks have failed already), the settings (`intervals`
+    as evaluated), the envs' control period `ctrl_dt` (s per tick), the `source` a worker
+    process rebuilds the agent from, the number of worker `processes` (1: this process) and
+    the "module:qualname" of a user env factory the workers import (None: default envs)."""
+    agent: Agent
+    tasks: tuple[str, ...]
+    envs: dict
+    settings: EvalSettings
+    ctrl_dt: float
+    source: AgentSource
+    processes: int = 1
+    env_factory_path: str | None = None
+
+    @property
+    def is_baseline(self) -> bool:
+        """True when the agent is the do-nothing baseline of `source` (its speed fields are zeros)."""
+        return self.source.baseline is not None
+
+
+def prepare(settings: EvalSettings, source: AgentSource = AgentSource(),
+            tasks: Sequence[str] | None = None, *, agent: Agent | None = None,
+            env_factory: Callable | None = None, processes: int | None = None,
+            log: Callable = print) -> EvalJob:
+    """The first step: resolves the agent and tasks (`resolve_agent`), the worker-process
+    count (`_n_processes`: see `evaluate`), the intervals evaluated (`effective_intervals`)
+    and builds every env with env_factory(task, split) -> env (default: `envs_mjx.env.make_env`
+    with the agent's env config). Compiles nothing."""
+    resolved, tasks = resolve_agent(source, agent, tasks, log)
+    factory_path = None if env_factory is None else _import_path(env_factory)
+    n_proc = _n_processes(processes, len(tasks), agent is None, env_factory, factory_path)
+    if env_factory is None:
+        env_factory = _default_env_factory(resolved.env_config)
+    intervals = effective_intervals(resolved, settings.intervals, settings.latency_mode,
+                                    source.baseline is not None, log)
+    return EvalJob(resolved, tasks, build_envs(env_factory, tasks, settings.split),
+                   dataclasses.replace(settings, intervals=intervals),
+                   getattr(env_factory, "ctrl_dt", 0.05), source, n_proc, factory_path)
+
+
+def effective_intervals(agent: Agent, intervals: tuple[int, ...], latency_mode: str,
+                        baseline: bool = False, log: Callable = print) -> tuple[int, ...]:
+    """The VLM refresh intervals worth evaluating: (1,) for the do-nothing baseline, for a
+    policy whose VLM drives every action (logged), and for the expert in latency mode "none"
+    (it ignores the latent; k matters only for latency-aware timing); else `intervals`."""
+    if baseline:
+        return (1,)
+    if agent.vlm_every_step and intervals != (1,):
+        log(f"[eval] {agent.name}: the VLM drives every action; evaluating interval 1 only")
+        return (1,)
+    if agent.is_expert and latency_mode == "none":
+        return (1,)
+    return intervals
+
+
+def build_envs(env_factory: Callable, tasks: Sequence[str], split: str) -> dict:
+    """{task: env_factory(task, split)}, every env built first so that unknown tasks fail
+    before any long run (ValueError -> EvalError)."""
+    envs = {}
+    for task in tasks:
+        try:
+            envs[task] = env_factory(task, split)
+        except EvalError:
+            raise
+        except ValueError as e:
+            raise EvalError(str(e)) from None
+    return envs
+
+
+# ----------------------------------------------------------------------------- speed probe
+def start_speed_probe(job: EvalJob, log: Callable = print) -> _Background | None:
+    """Starts compiling the batch-1 speed probe of a learned agent (`speed.compile_modules`:
+    VLM, policy, agent step) in a background thread, with the rollouts' compile options (so
+    the latencies are those of the kernels the episodes run); None for the experts and the
+    baseline, which cost nothing by definition. The thread does not see the caller's
+    thread-local jax config contexts."""
+    agent = job.agent
+    if agent.is_expert or job.is_baseline:
+        return None
+    env = job.envs[job.tasks[0]]
+    log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
+    return _Background(speed.compile_modules, agent.vlm_fn, agent.policy, _image_hw(env),
+                       agent.context, agent.max_text_len, views=len(agent.views),
+                       compiler_options=R.rollout_compiler_options(),
+                       frame_spec=R.policy_input_spec(env, agent.views))
+
+
+def speed_timings(job: EvalJob, probe: _Background | None = None, measured: dict | None = None,
+                  log: Callable = print) -> dict:
+    """The timings a job's records report: {'vlm_ms', 'policy_ms', 'step_ms'} (median ms per
+    call at batch 1; zeros without a probe), `speed.hardware_info()`, then `measured` (timings
+    another process took; nothing is logged then), the probe's timed calls
+    (`settings.speed_calls` each) and the given `settings.timings_ms`, later ones winning."""
+    agent, st = job.agent, job.settings
+    sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(),
+          **(measured or {})}
+    if probe is not None:
+        log(f"[eval] {agent.name}: timing the modules at batch 1 ({st.speed_calls} calls each)")
+        sp = speed.time_modules(probe.result(), n=st.speed_calls)
+    if st.timings_ms:
+        sp = {**sp, **{k: float(v) for k, v in st.timings_ms.items()}, "timings_given": True}
+    if measured is None:
+        log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
+            f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})")
+    return sp
+
+
+def _image_hw(env) -> tuple[int, int]:
+    """(H, W) of the env's wrist images, from its config or else from a traced reset."""
+    size = getattr(getattr(env, "cfg", None), "image_size", None)
+    if size:
+        return int(size), int(size)
+    st = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 1))
+    return tuple(st.obs["wrist"].shape[1:3])
+
+
+def _speed_fields(sp: dict, k: int, zero: bool = False) -> dict:
+    """A record's speed-protocol fields for interval k (zeros for the do-nothing baseline)."""
+    v, p, s = (0.0, 0.0, 0.0) if zero else (sp["vlm_ms"], sp["policy_ms"], sp["step_ms"])
+    return {"vlm_ms": v, "policy_ms": p, "step_ms": s,
+            "hz_in_turn": speed.effective_hz(p, v, k, "in-turn"),
+            "hz_parallel": speed.effective_hz(p, v, k, "parallel"),
+            "device_kind": sp["device_kind"], "cpu": sp["cpu"]}
+
+
+# ----------------------------------------------------------------------------- plan
+ProgramKey = tuple[int, int, int]   # (record_frames, schedule length, ring size): one program
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One evaluated setting of a task: VLM refresh interval k, whether it is the do-nothing
+    baseline run through the agent's program (`zero`), its per-tick Schedule, and the
+    `variant` / `latency_mode` names its record carries."""
+    interval: int
+    zero: bool
+    schedule: R.Schedule
+    variant: str
+    latency_mode: str
+
+    def program(self, record_frames: int = 0) -> ProgramKey:
+        """The key of the rollout program this setting runs on (recording that many envs' frames)."""
+        return record_frames, self.schedule.length, self.schedule.n_slots
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TaskPlan:
+    """One task of an EvalPlan: its env, the instruction tokens of every episode (int32
+    [episodes, L]), its settings (the agent's intervals in order, then the baseline) and the
+    distinct rollout programs they run on, in build order."""
+    task: str
+    env: Any
+    tokens: np.ndarray
+    settings: tuple[Setting, ...]
+    programs: tuple[ProgramKey, ...]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EvalPlan:
+    """What an evaluation runs (`plan_evaluation`): the agent and settings, the episode seeds
+    (int64 [E]) and PRNG keys (uint32 [E, 2]), the chunk size `batch` (episodes per rollout
+    call, a multiple of the local device count), `video_episodes` (GIFs of that many first
+    episodes per setting, from the first chunk's program; 0: none) under `video_dir`, each
+    task's plan, and whether the agent is the do-nothing baseline."""
+    agent: Agent
+    settings: EvalSettings
+    seeds: np.ndarray
+    keys: jax.Array
+    batch: int
+    video_episodes: int
+    video_dir: str | None
+    tasks: tuple[TaskPlan, ...]
+    baseline: bool = False
+
+    def chunks(self) -> list[tuple[np.ndarray, int]]:
+        """(episode indices int [batch], real episodes) per chunk: the last chunk is padded
+        with repeats of the last episode."""
+        e = self.settings.episodes
+        return [(np.minimum(np.arange(c0, c0 + self.batch), e - 1), min(self.batch, e - c0))
+                for c0 in range(0, e, self.batch)]
+
+
+def video_dir(settings: EvalSettings) -> str | None:
+    """out_dir/videos when GIFs are asked for and there is an out_dir, else None."""
+    return os.path.join(settings.out_dir, "videos") if settings.videos and settings.out_dir \
+        else None
+
+
+def chunk_layout(episodes: int, batch_size: int, n_devices: int, videos: int,
+                 with_videos: bool) -> tuple[int, int]:
+    """(episodes per chunk: min(batch_size, episodes) rounded up to a multiple of n_devices,
+    GIF episodes from the first chunk: min(videos, chunk) when with_videos, else 0)."""
+    batch = -(-min(batch_size, episodes) // n_devices) * n_devices
+    return batch, (min(videos, batch) if with_videos else 0)
+
+
+def setting_schedule(settings: EvalSettings, episode_length: int, interval: int, zero: bool,
+                     timings: dict | None, ctrl_dt: float) -> R.Schedule:
+    """The Schedule of one setting: ideal (latency `settings.latency` control ticks; none for
+    the baseline) in latency mode "none" and for the baseline, else latency-aware from the
+    batch-1 timings (ms: timings['vlm_ms'], ['policy_ms']) x time_scale, ctrl_dt s per tick."""
+    if zero or settings.latency_mode == "none":
+        return R.Schedule.ideal(episode_length, interval, 0 if zero else settings.latency)
+    return R.Schedule.latency_aware(episode_length, interval, timings["vlm_ms"] / 1e3,
+                                    timings["policy_ms"] / 1e3, ctrl_dt=ctrl_dt,
+                                    mode=settings.latency_mode, time_scale=settings.time_scale)
+
+
+def task_settings(settings: EvalSettings, agent_name: str, episode_length: int,
+                  with_baseline: bool, timings: dict | None = None,
+                  ctrl_dt: float = 0.05) -> tuple[Setting, ...]:
+    """One Setting per interval of `settings`, then (with_baseline) the do-nothing baseline at
+    interval 1 on the ideal schedule; episode_length in control ticks."""
+    pairs = [(k, False) for k in settings.intervals] + ([(1, True)] if with_baseline else [])
+    return tuple(Setting(k, zero, setting_schedule(settings, episode_length, k, zero, timings,
+                                                   ctrl_dt),
+                         "do-nothing" if zero else agent_name,
+                         "none" if zero else settings.latency_mode) for k, zero in pairs)
+
+
+def program_keys(settings: Sequence[Setting], video_episodes: int, episodes: int,
+                 batch: int) -> tuple[ProgramKey, ...]:
+    """The distinct rollout programs of a task's settings, in order: one per (frames recorded,
+    schedule length, ring size), shared by the intervals and the baseline. GIFs come from the
+    first chunk's program; the plain one serves the other chunks (needed when there are)."""
+    frame_counts = [video_episodes] if video_episodes else []
+    if not video_episodes or episodes > batch:
+        frame_counts.append(0)
+    return tuple(dict.fromkeys(s.program(n) for s in settings for n in frame_counts))
+
+
+def episode_instructions(env, keys, seeds) -> list[str]:
+    """One instruction per episode (keys uint32 [E, 2], seeds int [E]), from the task layouts
+    alone when the env can draw them without a reset (`sample_task`: a small program instead
+    of a whole reset's compile)."""
     if hasattr(env, "sample_task"):
         info = jax.jit(jax.vmap(env.sample_task))(keys)
     else:
@@ -298,6 +658,46 @@ def _instructions(env, keys, seeds) -> list[str]:
     return out
 
 
+def instruction_tokens(agent: Agent, texts: Sequence[str]) -> np.ndarray:
+    """int32 [len(texts), agent.max_text_len]: the agent's tokens of each instruction
+    (EvalError naming the agent for a text longer than it reads)."""
+    try:
+        return np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
+    except TextTooLong as e:
+        raise EvalError(f"{agent.name}: {e}") from None
+
+
+def plan_evaluation(job: EvalJob, timings: dict | None = None, log: Callable = print,
+                    instructions: Callable = episode_instructions) -> EvalPlan:
+    """The plan step: episode seeds and keys, chunking, and per task the instruction tokens
+    (instructions(env, keys, seeds) -> [E] strings), the settings with their schedules and
+    the rollout programs they need. timings: batch-1 ms ('vlm_ms', 'policy_ms') for the
+    latency-aware schedules (unused in latency mode "none"). Tasks are planned in
+    `compile_workers` threads: each compiles its env's layout draw outside the GIL (seconds
+    per task on a GPU host); nothing else is compiled."""
+    st, agent = job.settings, job.agent
+    seeds = episode_seeds(st.episodes, st.seed, st.seed_range)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2 ** 32), jnp.uint32))
+    vids = video_dir(st)
+    batch, n_video = chunk_layout(st.episodes, st.batch_size, len(jax.local_devices()),
+                                  st.videos, vids is not None)
+    with_baseline = st.with_baseline and not job.is_baseline and not agent.is_expert
+
+    def plan_task(task: str) -> TaskPlan:
+        env = job.envs[task]
+        sets = task_settings(st, agent.name, int(env.episode_length), with_baseline, timings,
+                             job.ctrl_dt)
+        return TaskPlan(task, env, instruction_tokens(agent, instructions(env, keys, seeds)),
+                        sets, program_keys(sets, n_video, st.episodes, batch))
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(_n_workers(len(job.tasks), st.compile_workers)) as ex:
+        tasks = tuple(ex.map(plan_task, job.tasks))
+    log(f"[eval] planned {len(job.tasks)} task(s) in {time.perf_counter() - t0:.1f}s")
+    return EvalPlan(agent, st, seeds, keys, batch, n_video, vids, tasks, job.is_baseline)
+
+
+# ----------------------------------------------------------------------------- compile
 MAX_COMPILE_WORKERS = 8   # default bound on concurrent compiles (host memory of big presets)
 
 
@@ -306,12 +706,33 @@ def _n_workers(n_jobs: int, workers: int | None) -> int:
     return max(1, min(n_jobs, workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
 
 
-def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
-    """AOT-compiles every planned rollout program for the chunk shape of `keys` [B, 2],
-    `workers` at a time (threads: lowering traces in Python, XLA compiles outside the GIL).
-    Returns the wall seconds."""
-    jobs = [(run, jnp.asarray(tokens_all[np.minimum(np.arange(len(keys)), len(tokens_all) - 1)]))
-            for tokens_all, _, runs in plans.values() for run in runs.values()]
+def compile_rollouts(plan: EvalPlan, workers: int | None = None,
+                     log: Callable = print) -> tuple[dict[tuple[str, ProgramKey], R.Rollout], float]:
+    """The compile step: builds the `Rollout` of every (task, program) of the plan and
+    compiles them all ahead of time for the first chunk's shapes (keys uint32 [batch, 2],
+    tokens int32 [batch, L]) before any episode runs, `workers` at a time (default: one per
+    program, at most min(CPU count, 8)); on a GPU with `rollout_compiler_options()`.
+    XLA compiles outside the GIL, so those overlap; tracing and lowering (~16 s a program on
+    2 CPU cores, see bench/compile_phases.py) hold it and run one after another. The worker
+    threads call `log` one at a time and do not see the caller's thread-local jax config
+    contexts. Returns ({(task, program): Rollout}, wall seconds of the compiles)."""
+    a = plan.agent
+    first, _ = plan.chunks()[0]
+    rollouts, jobs = {}, []
+    for tp in plan.tasks:
+        tokens = jnp.asarray(tp.tokens[first])
+        for key in tp.programs:
+            sch = next(s.schedule for s in tp.settings if s.program(key[0]) == key)
+            rollouts[(tp.task, key)] = R.make_rollout(tp.env, a.vlm_fn, a.policy, sch, a.context,
+                                                      record_frames=key[0], views=a.views)
+            jobs.append((rollouts[(tp.task, key)], tokens))
+    return rollouts, _compile_all(jobs, plan.keys[first], workers, log)
+
+
+def _compile_all(jobs: list[tuple[R.Rollout, jax.Array]], keys, workers: int | None,
+                 log: Callable) -> float:
+    """`Rollout.precompile(keys, tokens)` of every (rollout, tokens) job, `workers` threads at
+    a time (lowering traces in Python, XLA compiles outside the GIL); returns the wall seconds."""
     n = _n_workers(len(jobs), workers)
     options = R.rollout_compiler_options()
     log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time"
@@ -338,7 +759,67 @@ def _precompile(plans: dict, keys, workers: int | None, log: Callable) -> float:
     return dt
 
 
+# ----------------------------------------------------------------------------- run
+@dataclasses.dataclass(frozen=True, eq=False)
+class SettingOutcome:
+    """The episodes of one setting, run (`run_setting`): success bool [E], steps int32 [E]
+    (control ticks to success, else ticks counted), the closest approaches to the target and
+    to any distractor (float32 [E] m; None for tasks without them), VLM / policy calls per
+    episode, the wall seconds of all chunks (GIF writing included) and of the first chunk."""
+    success: np.ndarray
+    steps: np.ndarray
+    near_target: np.ndarray | None
+    near_distractor: np.ndarray | None
+    vlm_calls: int
+    policy_calls: int
+    wall_s: float
+    first_chunk_s: float
+
+
+def run_setting(plan: EvalPlan, tp: TaskPlan, setting: Setting,
+                rollouts: dict[tuple[str, ProgramKey], R.Rollout]) -> SettingOutcome:
+    """The run step of one setting: its episodes chunk by chunk on the compiled programs
+    (`compile_rollouts`), the first chunk's GIFs written under plan.video_dir."""
+    nv = plan.video_episodes
+    run_v = rollouts[(tp.task, setting.program(nv))] if nv else None
+    run = rollouts.get((tp.task, setting.program(0)))
+    succ, steps, near_t, near_d = [], [], [], []
+    n_vlm = n_pol = 0
+    t0 = time.perf_counter()
+    first_s = 0.0
+    for c, (idx, n_real) in enumerate(plan.chunks()):
+        fn = run_v if (c == 0 and run_v is not None) else run
+        tc = time.perf_counter()
+        res = jax.device_get(fn(plan.keys[idx], jnp.asarray(tp.tokens[idx]), setting.schedule,
+                                zero_action=setting.zero))
+        if c == 0:
+            first_s = time.perf_counter() - tc  # first chunk (compiled beforehand)
+        succ.append(np.asarray(res.success)[:n_real])
+        steps.append(np.asarray(res.steps)[:n_real])
+        if res.near_target is not None:
+            near_t.append(np.asarray(res.near_target)[:n_real])
+            near_d.append(np.asarray(res.near_distractor)[:n_real])
+        n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
+        if fn is run_v:
+            _write_setting_gifs(plan, tp, setting, res, min(nv, n_real))
+    return SettingOutcome(np.concatenate(succ), np.concatenate(steps),
+                          np.concatenate(near_t) if near_t else None,
+                          np.concatenate(near_d) if near_d else None,
+                          n_vlm, n_pol, time.perf_counter() - t0, first_s)
+
+
+def _write_setting_gifs(plan: EvalPlan, tp: TaskPlan, setting: Setting, res, n: int) -> None:
+    """GIFs of the first n episodes of a chunk's RolloutResult (host arrays)."""
+    sch = setting.schedule
+    for i in range(n):
+        name = (f"{setting.variant}_{tp.task.replace('/', '-')}_{plan.settings.split}_"
+                f"k{setting.interval}_d{sch.vlm_delay}_{setting.latency_mode}_ep{i}.gif")
+        _write_gif(os.path.join(plan.video_dir, name), np.asarray(res.front[:, i]),
+                   np.asarray(res.wrist[:, i]), int(res.steps[i]))
+
+
 def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: int, fps: int = 10):
+    """front (and wrist) uint8 [N+1, H, W, 3] -> a GIF of frames o_0 .. o_steps (side by side)."""
     import imageio.v2 as imageio
     frames = front[: steps + 1]
     if wrist is not None:
@@ -349,33 +830,188 @@ def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: in
     imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
 
 
-def _tasks_and_env_config(ckpt_path, which, tasks, who: str):
-    """(tasks, env config) for a policy-free agent: given tasks win, else the checkpoint's."""
-    env_cfg = {}
-    if ckpt_path is not None:
-        a = load_agent(ckpt_path, which)
-        tasks, env_cfg = tasks or a.tasks, a.env_config
-    if not tasks:
-        raise EvalError(f"{who} needs --tasks (or a checkpoint to take them from)")
-    return tasks, env_cfg
+def setting_record(plan: EvalPlan, tp: TaskPlan, setting: Setting, out: SettingOutcome,
+                   timings: dict, compile_s: float) -> dict:
+    """The records step of one setting: its JSON-ready record (see the module doc) from the
+    outcome, the speed timings (`speed_timings`) and the compile seconds of all tasks."""
+    st, agent, zero = plan.settings, plan.agent, setting.zero
+    s, e, n_steps = int(out.success.sum()), st.episodes, int(tp.env.episode_length)
+    lo, hi = wilson_interval(s, e)
+    return {"variant": setting.variant, "ckpt": "do-nothing" if zero else agent.meta.get("ckpt"),
+            "ckpt_step": None if zero else agent.meta.get("step"), "task": tp.task,
+            "split": st.split, "interval": int(setting.interval),
+            "latency": int(setting.schedule.vlm_delay), "latency_mode": setting.latency_mode,
+            "time_scale": float(st.time_scale), "episodes": int(e), "successes": s,
+            "rate": s / e, "ci_low": lo, "ci_high": hi,
+            "mean_steps": float(out.steps[out.success].mean()) if s else None,
+            "mean_steps_all": float(out.steps.mean()), "episode_length": n_steps,
+            "vlm_calls_per_episode": out.vlm_calls, "policy_calls_per_episode": out.policy_calls,
+            **_speed_fields(timings, setting.interval, zero or plan.baseline),
+            "seed": int(st.seed), "seed_range": st.seed_range, "seed_first": int(plan.seeds[0]),
+            "wall_s": out.wall_s, "first_chunk_s": out.first_chunk_s,
+            "compile_s_all_tasks": compile_s, "env_steps_per_s": e * n_steps / out.wall_s,
+            "failures": None if out.near_target is None
+            else failure_counts(out.success, out.near_target, out.near_distractor)}
 
 
-def _image_hw(env) -> tuple[int, int]:
-    """(H, W) of the env's wrist images, from its config or else from a traced reset."""
-    size = getattr(getattr(env, "cfg", None), "image_size", None)
-    if size:
-        return int(size), int(size)
-    st = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 1))
-    return tuple(st.obs["wrist"].shape[1:3])
+def run_plan(plan: EvalPlan, rollouts: dict[tuple[str, ProgramKey], R.Rollout], timings: dict,
+             compile_s: float = 0.0, log: Callable = print) -> list[dict]:
+    """The run and records steps: every setting of every task in plan order (`run_setting`),
+    one record each (`setting_record`), a log line each."""
+    records = []
+    for tp in plan.tasks:
+        for setting in tp.settings:
+            rec = setting_record(plan, tp, setting, run_setting(plan, tp, setting, rollouts),
+                                 timings, compile_s)
+            records.append(rec)
+            log(f"[eval] {rec['variant']} {tp.task} {rec['split']} k={rec['interval']} "
+                f"d={rec['latency']} {rec['latency_mode']}: {rec['successes']}/{rec['episodes']}"
+                f" = {rec['rate']:.2f} [{rec['ci_low']:.2f}, {rec['ci_high']:.2f}] "
+                f"({rec['wall_s']:.1f}s)")
+    return records
 
 
-def _speed_fields(sp: dict, k: int, zero: bool = False) -> dict:
-    """A record's speed-protocol fields for interval k (zeros for the do-nothing baseline)."""
-    v, p, s = (0.0, 0.0, 0.0) if zero else (sp["vlm_ms"], sp["policy_ms"], sp["step_ms"])
-    return {"vlm_ms": v, "policy_ms": p, "step_ms": s,
-            "hz_in_turn": speed.effective_hz(p, v, k, "in-turn"),
-            "hz_parallel": speed.effective_hz(p, v, k, "parallel"),
-            "device_kind": sp["device_kind"], "cpu": sp["cpu"]}
+# ----------------------------------------------------------------------------- pipeline
+def evaluate_in_process(job: EvalJob, timings: Callable[[], dict],
+                        log: Callable = print) -> list[dict]:
+    """plan -> compile -> run -> records, all in this process. timings() -> the speed timings
+    (`speed_timings`; called before planning in the latency-aware modes, whose schedules need
+    them, else after the compiles, on a quieter machine)."""
+    sp = timings() if job.settings.latency_mode != "none" else None
+    if vids := video_dir(job.settings):
+        os.makedirs(vids, exist_ok=True)
+    plan = plan_evaluation(job, sp, log)
+    rollouts, compile_s = compile_rollouts(plan, job.settings.compile_workers, log)
+    return run_plan(plan, rollouts, timings(), compile_s, log)
+
+
+def run_job(job: EvalJob, measured: dict | None = None, log: Callable = print) -> list[dict]:
+    """Evaluates a prepared job: starts the speed probe (unless `measured`, timings taken by
+    another process, are given), then runs in this process or, for job.processes > 1, in
+    worker processes (`evaluate_in_processes`). Returns the records in task order."""
+    probe = start_speed_probe(job, log) if measured is None else None
+    timings = functools.cache(functools.partial(speed_timings, job, probe, measured, log))
+    if job.processes > 1:
+        return evaluate_in_processes(job, timings, log)
+    return evaluate_in_process(job, timings, log)
+
+
+def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
+             episodes: int = 50, split: str = "seen", latency: int = 0,
+             latency_mode: str = "none", seed: int = 0, seed_range: str = "reporting",
+             videos: int = 0,
+             out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
+             timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
+             env_factory: Callable | None = None, which: str = "best",
+             log: Callable = print, baseline: str | None = None,
+             with_baseline: bool = False, compile_workers: int | None = None,
+             agent: "Agent | None" = None, random_weights: dict | None = None,
+             processes: int | None = None) -> list[dict]:
+    """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
+    with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
+    Returns one record (a JSON-ready dict, see the module doc) per task x setting, in task
+    order. Bad inputs raise EvalError before any work. The steps, each usable alone:
+    `EvalSettings.checked` -> `prepare` (EvalJob) -> `run_job`: speed probe, then
+    `plan_evaluation` (EvalPlan) -> `compile_rollouts` -> `run_plan` (records), in this
+    process (`evaluate_in_process`) or in worker processes (`evaluate_in_processes`).
+
+    ckpt_path: run dir, its checkpoints dir or one step dir (None: the experts, or with
+        `agent` / `random_weights` nothing). which: "best" or "latest" checkpoint of a run.
+    tasks: task names (default: the checkpoint's training tasks).
+    intervals: VLM refresh intervals k >= 1 (policy calls per VLM call).
+    episodes: episodes per task and setting (the same episodes for every setting).
+    split: "seen", "unseen-scene" or "unseen-combo".
+    latency: d >= 0 control ticks of VLM staleness (latency_mode "none").
+    latency_mode: "none" (ideal schedule), "parallel" or "in-turn": d and the policy's hold
+        come from the batch-1 latencies (measured, or `timings_ms`) x time_scale, turned into
+        control ticks (see hirt_jax.rollout).
+    seed, seed_range: evaluation seed s in [0, 10) of the "reporting" (default) or "selection"
+        range of `envs_mjx.seeds`: choose settings on "selection", report on "reporting".
+    videos: GIFs of the first N episodes per setting under out_dir/videos (needs out_dir).
+    out_dir: directory for the GIFs (None: nothing written; `write_outputs` writes the tables).
+    expert: evaluate the scripted experts (their tasks and env config from ckpt_path if given).
+    time_scale: simulated hardware factor > 0 on the latencies (4.0: 4x slower than measured).
+    timings_ms: {'vlm_ms', 'policy_ms'} (ms at batch 1) to use instead of the measured ones.
+    batch_size: episodes per rollout call (rounded up to a multiple of the local devices).
+    speed_calls: timed calls per module of the speed probe (median reported).
+    env_factory: env_factory(task, split) -> env (tests); default: envs_mjx.env.make_env with
+        the checkpoint's env config.
+    log: called with each progress line ("[eval] ..."), from worker threads too.
+    baseline: "zero" evaluates the do-nothing baseline instead (interval 1, variant
+        "do-nothing"), on the checkpoint's tasks and env config.
+    with_baseline: also run the do-nothing baseline on the same episodes through the *same
+        compiled rollout* as the checkpoint (zero_action flag; saves one compile per task).
+    compile_workers: rollout programs compiled (and tasks planned) at once (default: one per
+        program, at most min(CPU count, 8)); see `compile_rollouts`.
+    agent: evaluate this Agent instead of a checkpoint, in this process; `tasks` must be given.
+    random_weights: evaluate `random_agent(**random_weights)` (e.g. {"preset": "base"}; for
+        timing), which worker processes can rebuild; `tasks` must be given.
+    processes: evaluate the tasks in this many worker processes (`evaluate_in_processes`).
+        Default: min(tasks, CPU count // 2, 8) when the agent and envs can be rebuilt in a
+        child process (a checkpoint, the expert, the baseline or random_weights; default envs
+        or a module-level env_factory) and the GPU is not preallocated, else 1.
+    """
+    settings = EvalSettings.checked(
+        intervals=intervals, episodes=episodes, split=split, latency=latency,
+        latency_mode=latency_mode, seed=seed, seed_range=seed_range, videos=videos,
+        out_dir=out_dir, time_scale=time_scale, timings_ms=timings_ms, batch_size=batch_size,
+        speed_calls=speed_calls, with_baseline=with_baseline, compile_workers=compile_workers,
+        processes=processes)
+    source = AgentSource(ckpt_path, which, expert, baseline, random_weights)
+    job = prepare(settings, source, tasks, agent=agent, env_factory=env_factory,
+                  processes=processes, log=log)
+    return run_job(job, log=log)
+
+
+# ----------------------------------------------------------------------------- worker processes
+def evaluate_in_processes(job: EvalJob, timings: Callable[[], dict],
+                          log: Callable = print) -> list[dict]:
+    """The multi-process wrapper: job.processes worker processes (`hirt_jax.eval_worker`, one
+    group of tasks each, every job.processes-th task), so that their tracing, which holds the
+    GIL, runs in parallel too. The workers share the device and rebuild the agent from
+    job.source; this process compiles the speed probe meanwhile and times it after they
+    finish, on a quiet machine (latency-aware modes time it first: their schedules need it),
+    and writes its timings (timings() -> `speed_timings`) into every record. Per-setting
+    `wall_s` and `env_steps_per_s` then include the sharing of the device with the other
+    workers, and `compile_s_all_tasks` is that worker's own. Returns the records in task order."""
+    sp = timings() if job.settings.latency_mode != "none" else None   # schedules need it now
+    n_proc, tasks = job.processes, job.tasks
+    spec = worker_spec(job, {k: float(sp[k]) for k in ("vlm_ms", "policy_ms", "step_ms")}
+                       if sp else {})
+    log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
+    if _gpu_preallocated():
+        log("[eval] note: this process preallocated most of the GPU memory and the workers "
+            "share the rest; set XLA_PYTHON_CLIENT_PREALLOCATE=false before jax starts, as "
+            "eval.py does")
+    groups = [tasks[i::n_proc] for i in range(n_proc)]
+    recs = _run_workers([(g, {**spec, "tasks": list(g)}) for g in groups], log)
+    sp = timings()
+    step = job.agent.meta.get("step")
+    if any(r["ckpt_step"] not in (None, step) for r in recs if r["variant"] != "do-nothing"):
+        raise EvalError(f"a worker loaded another checkpoint step than this process ({step}): "
+                        "was the run still training? evaluate a finished run or one step dir")
+    by_task = {t: [r for r in recs if r["task"] == t] for t in tasks}
+    return [{**r, **_speed_fields(sp, r["interval"], r["variant"] == "do-nothing")}
+            for t in tasks for r in by_task[t]]
+
+
+def worker_spec(job: EvalJob, measured: dict) -> dict:
+    """The JSON spec of a worker process (less its "tasks"): the agent source, the env
+    factory's import path, the settings and the speed timings measured here (ms; {} when
+    they are taken after the workers finish)."""
+    return {"source": job.source.to_json(), "env_factory": job.env_factory_path,
+            "settings": job.settings.to_json(), "measured": measured}
+
+
+def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
+    """Runs one worker's share of an evaluation (`hirt_jax.eval_worker`): `spec` is the JSON
+    that `evaluate_in_processes` wrote for it (`worker_spec` and its "tasks"), run in this
+    process with the given speed timings."""
+    factory = _import_object(spec["env_factory"]) if spec.get("env_factory") else None
+    settings = EvalSettings.checked(processes=1, **spec["settings"])
+    job = prepare(settings, AgentSource(**spec["source"]), spec["tasks"], env_factory=factory,
+                  processes=1, log=log)
+    return run_job(job, measured=spec["measured"], log=log)
 
 
 def _import_path(fn) -> str | None:
@@ -432,15 +1068,6 @@ def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_fa
             raise EvalError("processes > 1 needs env_factory to be a module-level function "
                             "(workers import it); use processes=1")
     return min(processes, n_tasks)
-
-
-def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
-    """Runs one worker's share of an evaluation (`hirt_jax.eval_worker`): `spec` is the JSON
-    that `evaluate` wrote for it (agent, env factory, keyword arguments, its tasks)."""
-    factory = _import_object(spec["env_factory"]) if spec.get("env_factory") else None
-    return evaluate(spec["ckpt"], which=spec["which"], expert=spec["expert"],
-                    baseline=spec["baseline"], random_weights=spec["random_weights"],
-                    env_factory=factory, processes=1, log=log, **spec["kwargs"])
 
 
 def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> list[dict]:
@@ -513,281 +1140,6 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
                 p.kill()
                 p.wait()
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
-             episodes: int = 50, split: str = "seen", latency: int = 0,
-             latency_mode: str = "none", seed: int = 0, seed_range: str = "reporting",
-             videos: int = 0,
-             out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
-             timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
-             env_factory: Callable | None = None, which: str = "best",
-             log: Callable = print, baseline: str | None = None,
-             with_baseline: bool = False, compile_workers: int | None = None,
-             agent: "Agent | None" = None, random_weights: dict | None = None,
-             processes: int | None = None, _measured: dict | None = None) -> list[dict]:
-    """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
-    with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
-
-    tasks: default = the checkpoint's training tasks. intervals: VLM refresh intervals k >= 1.
-    seed, seed_range: evaluation seed s in [0, 10) of the "reporting" (default) or "selection"
-    range of `envs_mjx.seeds`: choose settings on "selection", report on "reporting".
-    latency: d control steps of VLM staleness (latency_mode "none"). latency_mode "parallel" /
-    "in-turn": d and the policy's hold come from the measured (or `timings_ms` =
-    {'vlm_ms', 'policy_ms'}) batch-1 latencies x time_scale, see hirt_jax.rollout.
-    videos: GIFs of the first N episodes per setting under out_dir/videos.
-    env_factory(task, split) -> env (tests); default: envs_mjx.env.make_env with the
-    checkpoint's env config. with_baseline: also run the do-nothing baseline (records with
-    variant "do-nothing") on the same episodes through the *same compiled rollout* as the
-    checkpoint (zero_action flag; saves one compile per task). Returns a list of records
-    (dicts, JSON-ready).
-
-    Compilation: one rollout program per (task, schedule length, ring size); the intervals
-    (and the baseline) of a task share it, their schedules being traced arguments. All
-    programs are compiled before the first episode runs, `compile_workers` at a time
-    (default: one per program, at most min(CPU count, 8)). XLA compiles outside the GIL, so
-    those overlap; tracing and lowering (~16 s a program on 2 CPU cores, see
-    bench/compile_phases.py) hold it and run one after another.
-    Tasks are planned (task layouts drawn for the instructions) the same number at a time.
-    Planning and compiling run in worker threads, which call `log` (serialised by a lock
-    while compiling) and do not see the caller's thread-local jax config contexts.
-    agent: evaluate this Agent instead of a checkpoint, in this process; `tasks` must then
-    be given. random_weights: evaluate `random_agent(**random_weights)` (e.g. {"preset":
-    "base"}; for timing), which worker processes can rebuild; `tasks` must be given.
-
-    processes: evaluate the tasks in this many worker processes (`hirt_jax.eval_worker`, one
-    group of tasks each), so that their tracing, which holds the GIL, runs in parallel too.
-    Default: min(tasks, CPU count // 2, 8) when the agent and envs can be rebuilt in a child
-    process (a checkpoint, the expert, the baseline or random_weights; default envs or a
-    module-level env_factory), else 1.
-    Workers share the device; this process compiles the speed probe meanwhile and times it
-    after they finish, on a quiet machine (latency-aware modes time it first: their
-    schedules need it), and writes its timings into every record. Per-setting `wall_s` and
-    `env_steps_per_s` then include the sharing of the device with the other workers, and
-    `compile_s_all_tasks` is that worker's own. The probe compiles in a background thread,
-    which does not see the caller's thread-local jax config contexts either.
-    """
-    intervals = check_args(intervals=intervals, episodes=episodes, split=split, latency=latency,
-                           latency_mode=latency_mode, seed=seed, seed_range=seed_range, videos=videos,
-                           time_scale=time_scale, batch_size=batch_size, speed_calls=speed_calls,
-                           timings_ms=timings_ms, compile_workers=compile_workers,
-                           processes=processes, out_dir=out_dir)
-    seeds = episode_seeds(episodes, seed, seed_range)
-    rebuildable = agent is None
-    if (agent is not None) + (random_weights is not None) + \
-            (ckpt_path is not None or expert or baseline is not None) > 1:
-        raise EvalError("give one of agent=, random_weights= or a checkpoint / expert / baseline")
-    if (agent is not None or random_weights is not None) and not tasks:
-        raise EvalError(f"{'agent' if agent is not None else 'random_weights'}= needs tasks")
-    if random_weights is not None:
-        try:
-            agent = random_agent(**random_weights)
-        except TypeError as e:
-            raise EvalError(f"random_weights={random_weights!r}: {e}") from None
-        log(f"[eval] {agent.name}: random weights ready")
-    if baseline not in (None, "zero"):
-        raise EvalError(f"unknown baseline {baseline!r}; choose zero")
-    if baseline == "zero":
-        tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "the do-nothing baseline")
-        agent = zero_agent(tasks, env_cfg)
-        intervals = (1,)
-    elif agent is None and (expert or ckpt_path is None):
-        tasks, env_cfg = _tasks_and_env_config(ckpt_path, which, tasks, "--expert")
-        agent = expert_agent(tasks, env_cfg)
-    elif agent is None:
-        agent = load_agent(ckpt_path, which)
-    tasks = tuple(dict.fromkeys(tasks or agent.tasks))
-    if not tasks:
-        raise EvalError("no tasks given and the checkpoint names none")
-    user_factory = env_factory
-    factory_path = None if user_factory is None else _import_path(user_factory)
-    n_proc = _n_processes(processes, len(tasks), rebuildable, user_factory, factory_path)
-    if env_factory is None:
-        env_factory = _default_env_factory(agent.env_config)
-    ctrl_dt = getattr(env_factory, "ctrl_dt", 0.05)
-    if agent.vlm_every_step and intervals != (1,):
-        log(f"[eval] {agent.name}: the VLM drives every action; evaluating interval 1 only")
-        intervals = (1,)
-    if agent.is_expert and latency_mode == "none":
-        intervals = (1,)   # the expert ignores the latent; k matters only for latency-aware timing
-
-    envs = {}
-    for task in tasks:   # build every env first: unknown tasks fail before any long run
-        try:
-            envs[task] = env_factory(task, split)
-        except EvalError:
-            raise
-        except ValueError as e:
-            raise EvalError(str(e)) from None
-
-    # Speed protocol at batch 1 on this hardware (the expert costs nothing by definition):
-    # its three programs compile in the background while the rollouts are planned and
-    # compiled, with the rollouts' compile options (so the latencies are those of the kernels
-    # the episodes run); the timed calls run once those compiles are done.
-    probe = None
-    if not agent.is_expert and baseline is None and _measured is None:
-        log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
-        probe = _Background(speed.compile_modules, agent.vlm_fn, agent.policy,
-                            _image_hw(envs[tasks[0]]), agent.context, agent.max_text_len,
-                            views=len(agent.views), compiler_options=R.rollout_compiler_options(),
-                            frame_spec=R.policy_input_spec(envs[tasks[0]], agent.views))
-
-    def finish_probe() -> dict:
-        sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(),
-              **(_measured or {})}
-        if probe is not None:
-            log(f"[eval] {agent.name}: timing the modules at batch 1 ({speed_calls} calls each)")
-            sp = speed.time_modules(probe.result(), n=speed_calls)
-        if timings_ms:
-            sp = {**sp, **{k: float(v) for k, v in timings_ms.items()}, "timings_given": True}
-        if _measured is None:
-            log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
-                f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})")
-        return sp
-
-    sp = finish_probe() if latency_mode != "none" else None   # their schedules need it now
-
-    if n_proc > 1:
-        groups = [tasks[i::n_proc] for i in range(n_proc)]
-        kwargs = dict(intervals=list(intervals), episodes=int(episodes), split=split,
-                      latency=int(latency), latency_mode=latency_mode, seed=int(seed),
-                      seed_range=seed_range, videos=int(videos), out_dir=None if out_dir is None else os.fspath(out_dir),
-                      time_scale=float(time_scale), batch_size=int(batch_size),
-                      timings_ms={k: float(v) for k, v in timings_ms.items()} if timings_ms else None,
-                      with_baseline=bool(with_baseline), compile_workers=compile_workers,
-                      _measured={k: float(sp[k]) for k in ("vlm_ms", "policy_ms", "step_ms")} if sp else {})
-        spec = {"ckpt": None if ckpt_path is None else os.fspath(ckpt_path), "which": which,
-                "expert": bool(expert), "baseline": baseline,
-                "random_weights": random_weights,
-                "env_factory": factory_path}
-        log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
-        if _gpu_preallocated():
-            log("[eval] note: this process preallocated most of the GPU memory and the workers "
-                "share the rest; set XLA_PYTHON_CLIENT_PREALLOCATE=false before jax starts, as "
-                "eval.py does")
-        recs = _run_workers([(g, {**spec, "kwargs": {**kwargs, "tasks": list(g)}}) for g in groups],
-                            log)
-        sp = sp or finish_probe()
-        step = agent.meta.get("step")
-        if any(r["ckpt_step"] not in (None, step) for r in recs if r["variant"] != "do-nothing"):
-            raise EvalError(f"a worker loaded another checkpoint step than this process ({step}): "
-                            "was the run still training? evaluate a finished run or one step dir")
-        by_task = {t: [r for r in recs if r["task"] == t] for t in tasks}
-        return [{**r, **_speed_fields(sp, r["interval"], r["variant"] == "do-nothing")}
-                for t in tasks for r in by_task[t]]
-
-    vid_dir = None
-    if videos and out_dir:
-        vid_dir = os.path.join(out_dir, "videos")
-        os.makedirs(vid_dir, exist_ok=True)
-
-    n_dev = len(jax.local_devices())
-    bsz = -(-min(batch_size, episodes) // n_dev) * n_dev
-    nv_first = min(videos, bsz) if vid_dir else 0
-    keys_all = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2 ** 32), jnp.uint32))
-
-    def schedule(env, k, zero):
-        n_steps = int(env.episode_length)
-        if zero or latency_mode == "none":
-            return R.Schedule.ideal(n_steps, k, 0 if zero else latency)
-        return R.Schedule.latency_aware(n_steps, k, sp["vlm_ms"] / 1e3, sp["policy_ms"] / 1e3,
-                                        ctrl_dt=ctrl_dt, mode=latency_mode, time_scale=time_scale)
-
-    # Plan every task's settings and rollout programs first: one program per (record_frames,
-    # schedule length, ring size), shared by the intervals and the baseline of a task.
-    def plan(task):
-        env = envs[task]
-        texts = _instructions(env, keys_all, seeds)
-        try:
-            tokens_all = np.asarray(agent.tokenize(texts, agent.max_text_len), np.int32)
-        except TextTooLong as e:
-            raise EvalError(f"{agent.name}: {e}") from None
-        settings = [(k, False) for k in intervals]
-        if with_baseline and baseline is None and not agent.is_expert:
-            settings.append((1, True))
-        settings = [(k, zero, schedule(env, k, zero)) for k, zero in settings]
-        runs: dict = {}
-        # GIFs come from the first chunk's program; the plain one serves the other chunks.
-        frame_counts = [nv_first] if nv_first else []
-        if not nv_first or episodes > bsz:
-            frame_counts.append(0)
-        for _, _, sch in settings:
-            for nframes in frame_counts:
-                ck = (nframes, sch.length, sch.n_slots)
-                if ck not in runs:
-                    runs[ck] = R.make_rollout(env, agent.vlm_fn, agent.policy, sch, agent.context,
-                                              record_frames=nframes, views=agent.views)
-        return tokens_all, settings, runs
-
-    # Tasks planned in threads: each compiles its env's reset (for the instructions) outside
-    # the GIL; on a GPU host that is seconds per task.
-    t_plan = time.perf_counter()
-    with ThreadPoolExecutor(_n_workers(len(tasks), compile_workers)) as ex:
-        plans = dict(zip(tasks, ex.map(plan, tasks)))
-    log(f"[eval] planned {len(tasks)} task(s) in {time.perf_counter() - t_plan:.1f}s")
-    compile_s = _precompile(plans, keys_all[np.minimum(np.arange(bsz), episodes - 1)],
-                            compile_workers, log)
-    sp = sp or finish_probe()
-
-    records = []
-    for task in tasks:
-        env = envs[task]
-        n_steps = int(env.episode_length)
-        tokens_all, settings, runs = plans[task]
-        for k, zero, sch in settings:
-            name_k = "do-nothing" if zero else agent.name
-            mode_k = "none" if zero else latency_mode
-            succ, steps, near_t, near_d = [], [], [], []
-            n_vlm = n_pol = 0
-            run_v = runs[(nv_first, sch.length, sch.n_slots)] if nv_first else None
-            run = runs.get((0, sch.length, sch.n_slots))
-            t0 = time.perf_counter()
-            first_s = 0.0
-            for c0 in range(0, episodes, bsz):
-                idx = np.minimum(np.arange(c0, c0 + bsz), episodes - 1)  # pad the last chunk
-                n_real = min(bsz, episodes - c0)
-                fn = run_v if (c0 == 0 and run_v is not None) else run
-                tc = time.perf_counter()
-                res = jax.device_get(fn(keys_all[idx], jnp.asarray(tokens_all[idx]), sch,
-                                        zero_action=zero))
-                if c0 == 0:
-                    first_s = time.perf_counter() - tc  # first chunk (compiled beforehand)
-                succ.append(np.asarray(res.success)[:n_real])
-                steps.append(np.asarray(res.steps)[:n_real])
-                if res.near_target is not None:
-                    near_t.append(np.asarray(res.near_target)[:n_real])
-                    near_d.append(np.asarray(res.near_distractor)[:n_real])
-                n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
-                if fn is run_v:
-                    for i in range(min(nv_first, n_real)):
-                        st = int(res.steps[i])
-                        name = (f"{name_k}_{task.replace('/', '-')}_{split}_k{k}_"
-                                f"d{sch.vlm_delay}_{mode_k}_ep{i}.gif")
-                        _write_gif(os.path.join(vid_dir, name), np.asarray(res.front[:, i]),
-                                   np.asarray(res.wrist[:, i]), st)
-            wall = time.perf_counter() - t0
-            succ, steps = np.concatenate(succ), np.concatenate(steps)
-            s = int(succ.sum())
-            lo, hi = wilson_interval(s, episodes)
-            rec = {"variant": name_k, "ckpt": "do-nothing" if zero else agent.meta.get("ckpt"),
-                   "ckpt_step": None if zero else agent.meta.get("step"), "task": task, "split": split,
-                   "interval": int(k), "latency": int(sch.vlm_delay), "latency_mode": mode_k,
-                   "time_scale": float(time_scale), "episodes": int(episodes), "successes": s,
-                   "rate": s / episodes, "ci_low": lo, "ci_high": hi,
-                   "mean_steps": float(steps[succ].mean()) if s else None,
-                   "mean_steps_all": float(steps.mean()), "episode_length": n_steps,
-                   "vlm_calls_per_episode": n_vlm, "policy_calls_per_episode": n_pol,
-                   **_speed_fields(sp, k, zero or baseline is not None), "seed": int(seed),
-                   "seed_range": seed_range, "seed_first": int(seeds[0]), "wall_s": wall, "first_chunk_s": first_s,
-                   "compile_s_all_tasks": compile_s,
-                   "env_steps_per_s": episodes * n_steps / wall,
-                   "failures": failure_counts(succ, np.concatenate(near_t), np.concatenate(near_d))
-                   if near_t else None}
-            records.append(rec)
-            log(f"[eval] {name_k} {task} {split} k={k} d={sch.vlm_delay} "
-                f"{mode_k}: {s}/{episodes} = {rec['rate']:.2f} "
-                f"[{lo:.2f}, {hi:.2f}] ({wall:.1f}s)")
-    return records
 
 
 # ----------------------------------------------------------------------------- reporting

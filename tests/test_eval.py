@@ -1,6 +1,7 @@
 """Evaluation: Wilson intervals, the evaluate() library function and the eval.py CLI end to
 end on a tiny (toy-model) checkpoint built here with the checkpoint module, in the fake env."""
 import hirt_jax  # noqa: F401
+import dataclasses
 import json
 import os
 import sys
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from hirt_jax import evaluate as E
+from hirt_jax import rollout as R
 from test_rollout import FakeEnv
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -166,7 +168,6 @@ def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):
     # Two tasks' rollouts compiled in two threads, then run: the same results as compiling
     # one at a time and as plain jit (precompile disabled); with precompile every chunk runs
     # the ahead-of-time executable, so no rollout's jit cache ever compiles.
-    from hirt_jax import rollout as R
     kw = dict(tasks=["fake", "fake2"], intervals=(1, 2), episodes=6, batch_size=4,
               env_factory=fake_factory, speed_calls=3, log=lambda *a: None, with_baseline=True)
     keep = ("task", "variant", "interval", "successes", "mean_steps_all", "vlm_calls_per_episode")
@@ -215,7 +216,6 @@ def test_failed_worker_is_one_clear_error(tiny_ckpt, monkeypatch):
 
 
 def test_precompiled_rollout_skips_the_jit_cache():
-    from hirt_jax import rollout as R
     env = FakeEnv(episode_length=5)
     run = R.make_rollout(env, R.null_vlm, lambda f, m, z: jnp.zeros((f.shape[0], 4)),
                          R.Schedule.ideal(5, 1), 1, shard=False)
@@ -230,7 +230,6 @@ def test_precompiled_rollout_skips_the_jit_cache():
 
 
 def test_rollout_compiler_options_gpu_only_and_user_flags_win(monkeypatch):
-    from hirt_jax import rollout as R
     assert R.rollout_compiler_options() == {}                      # CPU backend here
     monkeypatch.setattr(R.jax, "default_backend", lambda: "gpu")
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=4")
@@ -238,7 +237,6 @@ def test_rollout_compiler_options_gpu_only_and_user_flags_win(monkeypatch):
 
 
 def test_failure_counts_and_closest_approaches():
-    from hirt_jax import rollout as R
     succ = np.array([True, False, False, False, False])
     near_t = np.array([0.01, 0.04, 0.20, 0.30, 0.02])
     near_d = np.array([0.30, 0.01, 0.01, 0.30, 0.01])
@@ -252,3 +250,90 @@ def test_failure_counts_and_closest_approaches():
     np.testing.assert_allclose(dd, [0.05, 1.0], rtol=1e-6)
     assert R._distances({**st, "distractor_pos": jnp.zeros((2, 2))}) is None
     assert R._distances({"ee_pos": st["ee_pos"]}) is None
+
+
+# -- the steps of `evaluate`, each alone ------------------------------------------------
+def _stub_agent(**kw):
+    """A learned agent's shape without weights: planning it compiles nothing."""
+    return E.Agent(name="stub", vlm_fn=R.null_vlm, policy=E.zero_policy, context=1,
+                   max_text_len=8, tokenize=E._ignored_text_tokenize, tasks=(), env_config={},
+                   **kw)
+
+
+def _texts(env, keys, seeds):
+    """Stand-in for `episode_instructions` (which compiles the env's layout draw)."""
+    return ["reach the target" if int(s) % 2 else "go to the target" for s in seeds]
+
+
+def test_plan_step_alone(tmp_path):
+    st = E.EvalSettings.checked(intervals=(1, 4, 1), episodes=5, batch_size=2, videos=1,
+                                out_dir=str(tmp_path), with_baseline=True, seed=2,
+                                seed_range="selection")
+    assert st.intervals == (1, 4) and st.with_baseline
+    job = E.prepare(st, tasks=["fake", "fake2", "fake"], agent=_stub_agent(),
+                    env_factory=fake_factory, log=lambda *a: None)
+    assert job.tasks == ("fake", "fake2") and job.processes == 1 and not job.is_baseline
+    plan = E.plan_evaluation(job, log=lambda *a: None, instructions=_texts)
+    np.testing.assert_array_equal(plan.seeds, E.episode_seeds(5, 2, "selection"))
+    assert plan.keys.shape == (5, 2) and plan.keys.dtype == jnp.uint32
+    assert (plan.batch, plan.video_episodes) == E.chunk_layout(5, 2, len(jax.local_devices()), 1, True)
+    assert plan.video_dir == os.path.join(str(tmp_path), "videos")
+    b = plan.batch
+    assert [n for _, n in plan.chunks()] == [min(b, 5 - c) for c in range(0, 5, b)]
+    last, _ = plan.chunks()[-1]
+    assert len(last) == b and last.max() == 4          # padded with the last episode
+    tp = plan.tasks[0]
+    assert [t.task for t in plan.tasks] == ["fake", "fake2"]
+    assert tp.tokens.shape == (5, 8) and tp.tokens.dtype == np.int32
+    assert [(s.interval, s.zero, s.variant, s.latency_mode) for s in tp.settings] == [
+        (1, False, "stub", "none"), (4, False, "stub", "none"), (1, True, "do-nothing", "none")]
+    assert tp.settings[1].schedule == R.Schedule.ideal(8, 4)
+    # one program per (frames recorded, schedule length, ring size), shared by the settings:
+    # the GIF-recording one for the first chunk, the plain one for the others
+    expected = ((1, 8, 1), (0, 8, 1)) if b < 5 else ((1, 8, 1),)
+    assert plan.video_episodes == 1 and tp.programs == expected
+    assert not os.path.exists(plan.video_dir)          # planning writes nothing
+
+
+def test_plan_step_latency_aware_and_intervals_collapse():
+    log = []
+    st = E.EvalSettings.checked(intervals=(1, 2), episodes=3, latency_mode="in-turn",
+                                with_baseline=True)
+    job = E.prepare(st, tasks=["fake"], agent=_stub_agent(), env_factory=fake_factory,
+                    log=log.append)
+    # VLM 120 ms + policy 10 ms, 50 ms ticks: a VLM call takes 3 ticks; the baseline is ideal
+    sets = E.plan_evaluation(job, {"vlm_ms": 120.0, "policy_ms": 10.0}, log.append,
+                             _texts).tasks[0].settings
+    assert sets[0].schedule.call_ticks[:3] == (3, 3, 3) and sets[1].schedule.call_ticks[:2] == (3, 1)
+    assert sets[2].zero and sets[2].schedule == R.Schedule.ideal(8, 1) and sets[2].latency_mode == "none"
+    # the VLM drives every action: interval 1 only, said once
+    every = E.prepare(st, tasks=["fake"], agent=_stub_agent(vlm_every_step=True),
+                      env_factory=fake_factory, log=log.append)
+    assert every.settings.intervals == (1,) and "interval 1 only" in log[-1]
+    # the expert ignores the latent: one interval without latency-aware timing, no baseline
+    ex = E.prepare(dataclasses.replace(st, latency_mode="none"), tasks=["fake"],
+                   agent=E.expert_agent(["fake"]), env_factory=fake_factory)
+    assert ex.settings.intervals == (1,)
+    assert [s.zero for s in E.plan_evaluation(ex, None, log.append, _texts).tasks[0].settings] == [False]
+    zero = E.prepare(st, E.AgentSource(baseline="zero"), ["fake"], env_factory=fake_factory)
+    assert zero.is_baseline and zero.agent.name == "do-nothing" and zero.settings.intervals == (1,)
+
+
+def test_records_step_alone():
+    st = E.EvalSettings.checked(intervals=(2,), episodes=4, seed=1)
+    plan = E.plan_evaluation(E.prepare(st, tasks=["fake"], agent=_stub_agent(),
+                                       env_factory=fake_factory), None, lambda *a: None, _texts)
+    tp = plan.tasks[0]
+    out = E.SettingOutcome(success=np.array([True, False, True, False]),
+                           steps=np.array([3, 8, 5, 8], np.int32),
+                           near_target=np.array([0.0, 0.01, 0.0, 0.3], np.float32),
+                           near_distractor=np.array([0.2, 0.2, 0.2, 0.01], np.float32),
+                           vlm_calls=4, policy_calls=8, wall_s=2.0, first_chunk_s=1.0)
+    sp = {"vlm_ms": 30.0, "policy_ms": 10.0, "step_ms": 40.0, "device_kind": "cpu", "cpu": "x"}
+    r = E.setting_record(plan, tp, tp.settings[0], out, sp, compile_s=5.0)
+    assert (r["variant"], r["task"], r["interval"], r["successes"], r["episodes"]) == ("stub", "fake", 2, 2, 4)
+    assert r["mean_steps"] == 4.0 and r["mean_steps_all"] == 6.0 and r["rate"] == 0.5
+    assert (r["ci_low"], r["ci_high"]) == E.wilson_interval(2, 4)
+    assert r["hz_in_turn"] == pytest.approx(1e3 / 25) and r["hz_parallel"] == pytest.approx(1e3 / 15)
+    assert r["env_steps_per_s"] == 4 * 8 / 2.0 and r["seed_first"] == int(plan.seeds[0])
+    assert r["failures"] == {"wrong_object": 1, "near_not_finished": 1, "never_near": 0}

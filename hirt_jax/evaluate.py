@@ -328,6 +328,8 @@ def _ignored_text_tokenize(texts, max_len):
 
 
 def expert_agent(tasks, env_config=None) -> Agent:
+    """The scripted experts as an Agent (`rollout.EXPERT`: each env's own expert, through the
+    same rollout path as a checkpoint; no models, so nothing to time)."""
     return Agent(name="expert", vlm_fn=R.null_vlm, policy=R.EXPERT, context=1, max_text_len=8,
                  tokenize=_ignored_text_tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
                  meta={"ckpt": "expert"})

@@ -456,8 +456,9 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
 class Rollout:
     """A batched closed-loop episode program, built by `make_rollout`.
 
-    rollout(keys, tokens, schedule=None, zero_action=False) -> RolloutResult resets B envs and
-    runs one whole episode (`schedule.length` control ticks) in one jitted `lax.scan`:
+    run = make_rollout(...); run(keys, tokens, schedule=None, zero_action=False) ->
+    RolloutResult resets B envs and runs one whole episode (`schedule.length` control ticks)
+    in one jitted `lax.scan`:
       keys         uint32 [B, 2] (or a typed key array [B]): one PRNG key per env
       tokens       int32 [B, L]: instruction tokens
       schedule     a `Schedule` `compatible` with `self.schedule` (default: that one); its

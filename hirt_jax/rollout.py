@@ -323,10 +323,10 @@ class RolloutResult(NamedTuple):
     near_distractor: jax.Array | None = None
 
 
-def _distances(st: dict):
+def _distances(st: dict | None):
     """Privileged state [B, ...] -> (|ee - target| [B], min over distractors |ee - d| [B]),
-    or None when the task has no target / distractor positions."""
-    if not {"ee_pos", "target_pos", "distractor_pos"} <= set(st) or st["distractor_pos"].shape[-1] % 3:
+    or None when the env has no privileged state or its task no target / distractor positions."""
+    if st is None or not {"ee_pos", "target_pos", "distractor_pos"} <= set(st) or st["distractor_pos"].shape[-1] % 3:
         return None
     ee = st["ee_pos"]
     d = st["distractor_pos"].reshape(ee.shape[0], -1, 3)
@@ -396,7 +396,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
     pcarry = policy.init(state0)
     a_shape = jax.eval_shape(lambda c: policy.act(c, state0, frames, mask, ring[0])[0], pcarry)
     zero_a = jnp.zeros(a_shape.shape, jnp.float32)
-    near0 = _distances(state0.obs["state"])
+    near0 = _distances(state0.obs.get("state"))
     carry = dict(state=state0, frames=frames, mask=mask, ring=ring, pcarry=pcarry,
                  pending=zero_a, applied=zero_a, success=jnp.zeros(B, bool),
                  finished=jnp.zeros(B, bool), steps=jnp.zeros(B, jnp.int32),
@@ -431,7 +431,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         near = c["near"]
         if near is not None:
             near = tuple(jnp.where(counting, jnp.minimum(a, b), a)
-                         for a, b in zip(near, _distances(nst.obs["state"])))
+                         for a, b in zip(near, _distances(nst.obs.get("state"))))
         out = {}
         if record_actions:
             out["actions"] = applied

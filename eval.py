@@ -9,11 +9,12 @@ table (success with 95% Wilson intervals per task and interval, and the average)
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (sets the XLA flag before jax initialises)
-
 import argparse
 import os
 import sys
+
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 
 # Evaluation worker processes share the accelerator with this one: allocate as needed.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -48,17 +49,16 @@ def parse_args(argv=None):
     p.add_argument("--processes", type=int, default=None,
                    help="worker processes, one group of tasks each (default: min(tasks, CPU count // 2, 8))")
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
-    from hirt_jax.console import add_verbosity_args
+    from envs_mjx.console import add_verbosity_args
     add_verbosity_args(p)   # -q: the table only; -v: third-party notices too
     return p.parse_args(argv)
 
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    from hirt_jax.console import apply_verbosity
+    from envs_mjx.console import apply_verbosity
     say = apply_verbosity(a)
-    from envs_mjx._cache import enable_compilation_cache
-    enable_compilation_cache()   # a repeated sweep loads its programs (HIRT_JAX_CACHE_DIR=off: none)
+    runtime.enable_compilation_cache()   # a repeated sweep loads its programs (HIRT_JAX_CACHE_DIR=off: none)
     from hirt_jax import evaluate as E
     if not a.ckpt and not a.expert and not a.zero:
         print("eval.py: error: give --ckpt RUN_DIR (or --expert / --zero --tasks ...)", file=sys.stderr)

@@ -25,7 +25,8 @@ import os
 import sys
 import time
 
-import hirt_jax  # noqa: F401  (XLA flags before jax)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 from hirt_jax import recipes as RC
 
 T_START = time.perf_counter()
@@ -64,7 +65,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="skip the do-nothing baseline of the final evaluation")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress (a bar on a terminal, a line every 30 s otherwise)")
-    from hirt_jax.console import add_verbosity_args
+    from envs_mjx.console import add_verbosity_args
     add_verbosity_args(p)   # -q / -v
     p.add_argument("--model-api", default=None,
                    help="Models API: hirt_jax.models, hirt_jax.models.state_policy or 'toy' (a tiny "
@@ -211,10 +212,9 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True,
 def main(argv=None) -> dict:
     args = parse_args(argv)
     intervals = check_args(args)
-    from hirt_jax.console import apply_verbosity
+    from envs_mjx.console import apply_verbosity
     say = apply_verbosity(args)   # print, or nothing under --quiet
-    from envs_mjx._cache import enable_compilation_cache
-    enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
+    runtime.enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
     vlm_sets = []
     if args.vlm_weights is not None:
         from hirt_jax.weights import instructblip as W

@@ -11,12 +11,12 @@ Prints one JSON line and a table.
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flags before jax)
-
 import argparse
 import json
 import time
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 

@@ -12,7 +12,8 @@ import json
 import sys
 import time
 
-import envs_mjx  # noqa: F401  (XLA CPU flag before jax)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 

@@ -12,8 +12,6 @@ one JSON line.
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flag before jax)
-
 import argparse
 import json
 import os
@@ -21,6 +19,8 @@ import time
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")   # workers share the device
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 from hirt_jax import speed
 
 
@@ -45,8 +45,7 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
 
-    from envs_mjx._cache import enable_compilation_cache
-    enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
+    runtime.enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
     from hirt_jax.models import parse_sets

@@ -38,13 +38,13 @@ Prints a table (success, 95% Wilson CI, mean steps to success, ticks per action)
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flag before jax)
-
 import argparse
 import datetime
 import json
 import time
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 import numpy as np

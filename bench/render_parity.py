@@ -12,7 +12,8 @@ import argparse
 import json
 import sys
 
-import envs_mjx  # noqa: F401  (XLA flags before jax)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import numpy as np
 

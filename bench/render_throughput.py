@@ -11,7 +11,8 @@ import argparse
 import json
 import time
 
-import envs_mjx  # noqa: F401  (XLA flags before jax)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 import mujoco

@@ -17,7 +17,8 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import hirt_jax  # noqa: E402,F401  (XLA flags before jax)
+from envs_mjx import runtime  # noqa: E402
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

@@ -12,12 +12,12 @@ Prints a table and one JSON line.
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flag before jax)
-
 import argparse
 import json
 import time
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 import numpy as np

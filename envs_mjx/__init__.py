@@ -1,6 +1,4 @@
-"""Batched MuJoCo MJX Franka Panda environments with a pure-JAX camera renderer."""
-from hirt_jax._xla import configure_xla_flags as _configure_xla_flags
-from hirt_jax.console import install_filters as _install_filters
+"""Batched MuJoCo MJX Franka Panda environments with a pure-JAX camera renderer.
 
-_configure_xla_flags()
-_install_filters()   # third-party start-up noise (hirt_jax/console.py)
+A program that uses the package sets its process up first (`envs_mjx.runtime.setup()`,
+before jax is imported)."""

@@ -14,7 +14,8 @@ import os
 import sys
 import time
 
-import envs_mjx  # noqa: F401  (sets the XLA CPU flag before jax initialises)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -12,7 +12,8 @@ import pathlib
 import sys
 import time
 
-import envs_mjx  # noqa: F401  (sets the XLA CPU flag before jax initialises)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import numpy as np
 

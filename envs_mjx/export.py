@@ -37,6 +37,8 @@ import json
 import os
 import sys
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import numpy as np
 
 from envs_mjx import dataset as ds

@@ -27,13 +27,15 @@ import re
 import sys
 import time
 
-import envs_mjx  # noqa: F401  (sets the XLA CPU flag before jax initialises)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import dataset as ds
 from envs_mjx._paths import dir_problem
+from envs_mjx.console import add_verbosity_args, apply_verbosity, progress_bar
 from envs_mjx.check_experts import resolve_tasks
 from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.seeds import check_demo_seeds
@@ -165,8 +167,6 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
     the DART noise added to the executed Δxyz (labels stay clean; see make_batch_fn).
     progress: a bar on a terminal, periodic lines otherwise; log: where the per-task lines
     go (None: nowhere)."""
-    from hirt_jax.console import progress_bar
-
     cfg = cfg or EnvConfig()
     if not cfg.render:
         raise ValueError("record needs EnvConfig(render=True): demos store camera frames")
@@ -280,15 +280,13 @@ def main(argv=None) -> int:
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)")
     p.add_argument("--no-progress", action="store_true")
-    from hirt_jax.console import add_verbosity_args, apply_verbosity
     add_verbosity_args(p)
     a = p.parse_args(argv)
     if problem := dir_problem(a.out):
         print(f"error: --out {a.out}: {problem}", file=sys.stderr)
         return 2
     apply_verbosity(a)
-    from envs_mjx._cache import enable_compilation_cache
-    enable_compilation_cache()   # a second recording reuses the compiled expert rollouts
+    runtime.enable_compilation_cache()   # a second recording reuses the compiled expert rollouts
     try:
         if a.gif:
             for path in export_gifs(a.gif, a.out):

@@ -1,8 +1,6 @@
-"""hirt-jax: HiRT (Hierarchical Robot Transformers) in JAX/Flax."""
-from hirt_jax._xla import configure_xla_flags as _configure_xla_flags
-from hirt_jax.console import install_filters as _install_filters
+"""hirt-jax: HiRT (Hierarchical Robot Transformers) in JAX/Flax.
 
-_configure_xla_flags()
-_install_filters()   # third-party start-up noise (hirt_jax/console.py)
+A program that uses the package sets its process up first (`envs_mjx.runtime.setup()`,
+before jax is imported)."""
 
 __version__ = "0.1.0"

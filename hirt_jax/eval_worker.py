@@ -8,7 +8,8 @@ gets {"records": [...]}, written atomically. Log lines go to stdout; the parent 
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flags before jax)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 
 import json
 import os
@@ -23,7 +24,7 @@ def main(argv=None) -> int:
     spec_path, out_path = argv
     with open(spec_path) as f:
         spec = json.load(f)
-    from envs_mjx._cache import enable_compilation_cache
+    from envs_mjx.runtime import enable_compilation_cache
     enable_compilation_cache()      # the parent passes its cache dir (or "off") in the env
     from hirt_jax import evaluate as E
     try:

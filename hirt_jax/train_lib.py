@@ -608,7 +608,7 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
     loader = None if setup.on_device or step >= end else host_loader(setup, step)
     bar = None
     if progress:   # a tqdm bar on a terminal, plain periodic lines otherwise
-        from hirt_jax.console import progress_bar
+        from envs_mjx.console import progress_bar
         bar = progress_bar(total=tcfg.steps, initial=step, desc="train", unit="step", log=log)
     history, val_loss, pending = [], None, []
     last_t, last_s = time.perf_counter(), step

@@ -54,7 +54,8 @@ def counter(run: str, counts: dict, kill: tuple | None = None):
 
 
 def main(spec: dict) -> None:
-    import hirt_jax  # noqa: F401  (XLA flags before jax)
+    from envs_mjx import runtime
+    runtime.setup()   # before jax: XLA flags, third-party noise filters
     from hirt_jax import data as D
     from hirt_jax import train_lib as TL
 

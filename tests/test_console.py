@@ -1,5 +1,5 @@
-"""CLI output: third-party start-up noise filtered at its source, real warnings kept,
--q / -v, progress bars only on a terminal."""
+"""CLI output: third-party start-up noise filtered at its source (envs_mjx.runtime), real
+warnings kept, -q / -v, progress bars only on a terminal (envs_mjx.console)."""
 import importlib.util
 import io
 import logging
@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from hirt_jax import console
+from envs_mjx import console, runtime
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -65,11 +65,11 @@ def test_warp_notice_filter(monkeypatch, capsys):
             print("Failed to import warp: CUDA driver too old")      # a real problem: kept
             print("something else")
 
-    monkeypatch.setenv(console.VERBOSE_ENV, "0")
-    console._FilteredLoader(Loader()).exec_module(None)
+    monkeypatch.setenv(runtime.VERBOSE_ENV, "0")
+    runtime._FilteredLoader(Loader()).exec_module(None)
     assert capsys.readouterr().out == "Failed to import warp: CUDA driver too old\nsomething else\n"
-    monkeypatch.setenv(console.VERBOSE_ENV, "1")
-    console._FilteredLoader(Loader()).exec_module(None)
+    monkeypatch.setenv(runtime.VERBOSE_ENV, "1")
+    runtime._FilteredLoader(Loader()).exec_module(None)
     assert capsys.readouterr().out.count("Failed to import") == 3
 
 
@@ -78,7 +78,7 @@ def test_orbax_read_only_manager_is_quiet(tmp_path, monkeypatch):
 
     from hirt_jax import checkpoint as C
 
-    monkeypatch.setenv(console.VERBOSE_ENV, "0")
+    monkeypatch.setenv(runtime.VERBOSE_ENV, "0")
     records = []
     h = logging.Handler(logging.WARNING)
     h.emit = records.append
@@ -93,10 +93,22 @@ def test_orbax_read_only_manager_is_quiet(tmp_path, monkeypatch):
 
 
 @pytest.mark.skipif(importlib.util.find_spec("warp") is not None, reason="NVIDIA Warp is installed")
-def test_mjx_import_prints_nothing():
-    code = "import envs_mjx, mujoco.mjx, sys; sys.stdout.write('ok')"
+def test_set_up_process_is_quiet_and_fast_on_cpu():
+    """In a fresh process: the packages import no jax, and the packages that hold an entry
+    point (`python -m envs_mjx.tasks`, `hirt_jax.models.summary`, `hirt_jax.weights`) start no
+    jax backend, so the entry point's `runtime.setup()` still comes first; it sets the XLA CPU
+    flag, and MJX's import then prints nothing."""
+    code = ("import sys, os; import hirt_jax, envs_mjx, envs_mjx.console\n"
+            "assert 'jax' not in sys.modules, 'a package imported jax'\n"
+            "import envs_mjx.tasks, hirt_jax.models, hirt_jax.weights\n"
+            "from jax._src import xla_bridge\n"
+            "assert not xla_bridge._backends, 'importing a package started a jax backend'\n"
+            "from envs_mjx import runtime; runtime.setup()\n"
+            "assert runtime._accelerator_expected() or runtime.CPU_FLAG in os.environ['XLA_FLAGS'].split()\n"
+            "import mujoco.mjx; sys.stdout.write('ok')")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
+                         cwd=ROOT, env={**env, "PYTHONPATH": ROOT})
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout == "ok" and "warp" not in out.stderr
 
@@ -104,7 +116,7 @@ def test_mjx_import_prints_nothing():
 def test_verbosity_flags(monkeypatch):
     import argparse
 
-    monkeypatch.setenv(console.VERBOSE_ENV, "0")
+    monkeypatch.setenv(runtime.VERBOSE_ENV, "0")
     p = argparse.ArgumentParser()
     console.add_verbosity_args(p)
     assert console.apply_verbosity(p.parse_args([])) is print
@@ -112,6 +124,6 @@ def test_verbosity_flags(monkeypatch):
     with pytest.raises(SystemExit):
         p.parse_args(["-q", "-v"])
     console.apply_verbosity(p.parse_args(["-v"]))
-    assert console.verbose()
+    assert runtime.verbose()
     from absl import logging as absl_logging
     absl_logging.set_verbosity(absl_logging.WARNING)

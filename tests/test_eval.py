@@ -1,6 +1,5 @@
 """Evaluation: Wilson intervals, the evaluate() library function and the eval.py CLI end to
 end on a tiny (toy-model) checkpoint built here with the checkpoint module, in the fake env."""
-import hirt_jax  # noqa: F401
 import json
 import os
 import sys

@@ -1,6 +1,4 @@
 """Unit tests of hirt_jax.models (tiny preset, batch 2, 32x32 images; big presets abstractly)."""
-import hirt_jax  # noqa: F401  (XLA flags before jax)
-
 import dataclasses
 import functools
 

@@ -1,6 +1,4 @@
 """Two instruction streams in vlm_latent: LM ids (``tokens``) and Q-Former ids (``qformer_tokens``)."""
-import hirt_jax  # noqa: F401  (XLA flags before jax)
-
 import functools
 
 import jax

@@ -4,7 +4,6 @@ import os
 import numpy as np
 import pytest
 
-import envs_mjx  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import mujoco

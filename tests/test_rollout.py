@@ -6,7 +6,6 @@ wrist[..., 0] = step_count, wrist[..., 1] = quantised pos y, wrist[..., 2] = qua
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flag before jax)
 import jax
 import jax.numpy as jnp
 from flax import struct

@@ -1,6 +1,5 @@
 """Speed protocol: effective Hz formulas, latency measurement, and that non-due VLM compute
 is a real conditional in the compiled rollout (not a batched select)."""
-import hirt_jax  # noqa: F401
 import jax
 import jax.numpy as jnp
 import pytest

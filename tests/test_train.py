@@ -87,7 +87,9 @@ def test_non_finite_loss_stops_and_keeps_last_good(tmp_path):
 def test_four_devices_equal_one_device(overfit, tmp_path):
     mcfg, tcfg, _, short, _ = overfit
     script = textwrap.dedent(f"""
-        import hirt_jax, json, sys
+        import json, sys
+        from envs_mjx import runtime
+        runtime.setup()
         import jax, numpy as np
         from hirt_jax import data as D, train_lib as TL
         assert jax.device_count() == 4

@@ -5,8 +5,6 @@ No download: a tiny random InstructBlipForConditionalGeneration is built from a 
 and saved with ``save_pretrained``. torch / transformers are test-only (the ``parity`` extra);
 tests that need them skip cleanly when absent.
 """
-import hirt_jax  # noqa: F401  (sets XLA flags before jax)
-
 import json
 import shutil
 from pathlib import Path

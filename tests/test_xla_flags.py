@@ -1,10 +1,28 @@
+"""Process set-up (envs_mjx/runtime.py): the XLA CPU flag is in force before jax initialises,
+every entry point sets its process up before it imports jax, and the compilation cache keeps
+its size."""
+import ast
+import glob
 import os
 
 import conftest
 import jax
 import jax.numpy as jnp
+import pytest
 
-from hirt_jax._xla import CPU_FLAG, configure_xla_flags
+from envs_mjx.runtime import CPU_FLAG, configure_xla_flags
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Every program a user runs: the top-level scripts, `python -m` modules, the benchmarks.
+ENTRY_POINTS = sorted(
+    ["train.py", "eval.py", "hirt_jax/eval_worker.py", "hirt_jax/weights/__main__.py",
+     "hirt_jax/models/summary.py", "envs_mjx/tasks/__main__.py"]
+    + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "hirt_jax", "cli", "*.py"))
+       if not p.endswith("__init__.py")]
+    + [f"envs_mjx/{m}.py" for m in ("record", "check_experts", "demo", "export")]
+    + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "*.py"))])
+# Modules whose import may touch XLA (or import what does) before the set-up.
+_AFTER_SETUP = ("jax", "flax", "optax", "orbax", "mujoco", "hirt_jax", "envs_mjx")
 
 
 def test_cpu_flag_in_force_for_this_process():
@@ -23,10 +41,36 @@ def test_flag_is_appended_not_replacing(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
 
 
+def _is_setup_call(node) -> bool:
+    return (isinstance(node, ast.Expr) and isinstance(node.value, ast.Call)
+            and ast.unparse(node.value.func) == "runtime.setup")
+
+
+def _imported(node) -> list[str]:
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module != "__future__":
+        return [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+    return []
+
+
+@pytest.mark.parametrize("path", ENTRY_POINTS)
+def test_entry_point_sets_up_before_jax(path):
+    """`runtime.setup()` runs at the top of the module, before any module-level import that
+    may reach jax (`from envs_mjx import runtime` alone comes first)."""
+    with open(os.path.join(ROOT, path), encoding="utf-8") as f:
+        body = ast.parse(f.read()).body
+    setup = next((i for i, n in enumerate(body) if _is_setup_call(n)), None)
+    assert setup is not None, f"{path}: no module-level runtime.setup()"
+    early = [name for n in body[:setup] for name in _imported(n)
+             if name.split(".")[0] in _AFTER_SETUP and name not in ("envs_mjx", "envs_mjx.runtime")]
+    assert not early, f"{path}: imported before runtime.setup(): {early}"
+
+
 def test_cache_is_pruned_oldest_first(tmp_path):
     """The size of the compilation cache is kept without jax's file lock: the least recently
     written entries (and their -atime files) go first."""
-    from envs_mjx._cache import prune
+    from envs_mjx.runtime import prune
     for i, name in enumerate(("jit_a-1", "jit_b-2", "jit_c-3")):
         (tmp_path / f"{name}-cache").write_bytes(b"x" * 100)
         (tmp_path / f"{name}-atime").write_bytes(b"12345678")

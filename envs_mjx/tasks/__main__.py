@@ -1,6 +1,7 @@
 import sys
 
-import envs_mjx  # noqa: F401  (XLA flag before jax)
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 from envs_mjx.tasks import main
 
 sys.exit(main())

@@ -175,9 +175,10 @@ def block_pos(fam, data, name: str) -> jax.Array:
 
 # Pick-and-place phase machine (expert state = (phase, timer) int32). Phases:
 APPROACH, DESCEND, CLOSE, CARRY, LOWER, RELEASE = range(6)
+_NO_LEAD = np.zeros(3, np.float32)   # a host constant: importing a task starts no jax backend
 
 
-def pick_place_expert(ee, width, block, goal, es, lead=jnp.zeros(3), carry_h=0.10, place_z=None):
+def pick_place_expert(ee, width, block, goal, es, lead=_NO_LEAD, carry_h=0.10, place_z=None):
     """Scripted grasp of `block` [3] and transport to above `goal` [3] (then lower to
     place_z and release; place_z=None: just hold it at goal). Returns (action [4], es)."""
     phase, timer = es

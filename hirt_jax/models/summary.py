@@ -8,11 +8,11 @@ FLOPs come from XLA's cost analysis of the lowered jitted functions
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flags before jax)
-
 import argparse
 import functools
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 from flax import traverse_util

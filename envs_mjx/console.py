@@ -1,116 +1,23 @@
-"""What the command-line tools print: third-party start-up noise silenced where it starts,
-one `-q` / `-v` convention, and progress bars only on a terminal.
+"""What the command-line tools print: one `-q` / `-v` convention, and progress bars only on
+a terminal. (The third-party noise filters that `-v` turns off are process set-up:
+`envs_mjx.runtime`.)
 
-Silenced by `install_filters()` (run by `import hirt_jax` and `import envs_mjx`, before
-MJX or Orbax load), nothing else:
-- MJX's `Failed to import warp: No module named 'warp'` and `Failed to import mujoco_warp:
-  No module named 'warp'`, which `mujoco.mjx` prints (print, not logging) at import when the
-  optional NVIDIA Warp backend is not installed; this project never uses that backend. The
-  import's other output, and the same lines with another cause (Warp installed but broken),
-  still reach stdout.
-- Orbax's absl warning `Given directory is read only=...`, logged for every read-only
-  CheckpointManager (`checkpoint.load_policy` opens one per checkpoint it reads). Orbax's
-  other read-only notices are avoided at the source: `checkpoint._manager` passes options
-  that `read_only=True` has nothing to override.
-`-v` on a CLI, or HIRT_JAX_VERBOSE=1 in the environment, turns both filters off and lets
-absl (Orbax) log at INFO.
-
-Verbosity of the CLIs (train.py, eval.py, `python -m envs_mjx.record`): default as before;
-`-q/--quiet` keeps warnings, errors and the results (tables, summaries) and drops progress
-and phase lines; `-v/--verbose` adds the third-party output above.
+Verbosity of the CLIs (train.py, eval.py, `python -m envs_mjx.record`): by default phase
+lines, progress, warnings and results; `-q/--quiet` keeps warnings, errors and the results (tables, summaries) and drops progress
+and phase lines; `-v/--verbose` adds the third-party output that `runtime.install_filters`
+hides and lets absl (Orbax) log at INFO.
 
 Progress (`progress_bar`): a tqdm bar when stderr is a terminal; otherwise (a log file, CI,
 a pipe) one plain line every `every_s` seconds and one at the end, on stdout.
 """
 from __future__ import annotations
 
-import contextlib
-import importlib.abc
-import io
-import logging
 import os
-import re
 import sys
 import time
 from typing import Callable
 
-VERBOSE_ENV = "HIRT_JAX_VERBOSE"
-_WARP_MODULE = "mujoco.mjx.warp"
-_WARP_NOISE = re.compile(r"^Failed to import (warp|mujoco_warp): No module named 'warp'$")
-_ORBAX_READ_ONLY = "Given directory is read only"
-
-
-def verbose() -> bool:
-    """True when the noise filters are off (-v or HIRT_JAX_VERBOSE=1)."""
-    return os.environ.get(VERBOSE_ENV, "").strip().lower() not in ("", "0", "false", "off", "no")
-
-
-# ----------------------------------------------------------------------------- noise filters
-
-
-class _FilteredLoader(importlib.abc.Loader):
-    """Runs the real loader of `mujoco.mjx.warp` with stdout captured, then writes back
-    every captured line except the two 'Warp is not installed' notices."""
-
-    def __init__(self, loader):
-        self._loader = loader
-
-    def __getattr__(self, name):          # get_resource_reader, is_package, ...
-        return getattr(self._loader, name)
-
-    def create_module(self, spec):
-        return self._loader.create_module(spec)
-
-    def exec_module(self, module):
-        if verbose():
-            return self._loader.exec_module(module)
-        buf = io.StringIO()
-        try:
-            with contextlib.redirect_stdout(buf):
-                self._loader.exec_module(module)
-        finally:
-            kept = [ln for ln in buf.getvalue().splitlines(keepends=True)
-                    if not _WARP_NOISE.match(ln.rstrip("\r\n"))]
-            if kept:
-                sys.stdout.write("".join(kept))
-
-
-class _WarpNoticeFinder(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path, target=None):
-        if name != _WARP_MODULE:
-            return None
-        for finder in sys.meta_path:
-            if finder is self or not hasattr(finder, "find_spec"):
-                continue
-            spec = finder.find_spec(name, path, target)
-            if spec is not None:
-                if spec.loader is not None:
-                    spec.loader = _FilteredLoader(spec.loader)
-                return spec
-        return None
-
-
-class _OrbaxReadOnlyFilter(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return verbose() or not (isinstance(record.msg, str) and record.msg.startswith(_ORBAX_READ_ONLY))
-
-
-_installed = False
-
-
-def install_filters() -> None:
-    """Install the two filters above (idempotent; cheap: imports neither jax nor MJX)."""
-    global _installed
-    if _installed:
-        return
-    _installed = True
-    if _WARP_MODULE not in sys.modules:
-        sys.meta_path.insert(0, _WarpNoticeFinder())
-    try:   # the absl logger itself (created by absl, so it keeps absl's logger class)
-        from absl import logging as absl_logging
-        absl_logging.get_absl_logger().addFilter(_OrbaxReadOnlyFilter())
-    except ImportError:  # pragma: no cover - absl comes with orbax and mjx
-        pass
+from envs_mjx.runtime import VERBOSE_ENV
 
 
 # ----------------------------------------------------------------------------- -q / -v

@@ -1,6 +1,6 @@
 """Training library: config, loss, data-parallel jitted step, the training loop.
 
-    api = model_api("hirt_jax.models")            # or "toy" (tiny stand-in, tests/benches)
+    api = model_api("hirt_jax.models")            # or "toy" (hirt_jax.testing: tests/benches)
     mcfg, tcfg = make_configs(api, "tiny", "hirt", steps=..., sets=["lr_policy=1e-3"])
     result = train(run_dir, api, mcfg, tcfg, demos, resume=False)
 
@@ -121,99 +121,23 @@ RESUME_MAY_CHANGE = ("steps", "log_every", "data_on_device", "prefetch", "device
 # ----------------------------------------------------------------------------- model API
 
 
-@dataclasses.dataclass(frozen=True)
-class ToyConfig:
-    """Config of the toy model: the fields the pipeline reads from a HiRTConfig."""
-    preset: str = "toy"
-    variant: str = "hirt"
-    context_len: int = 3
-    async_sampling: bool = True
-    latent_dim: int = 16
-    hidden: int = 64
-    max_text_len: int = 32
-    compute_dtype: str = "float32"
-    policy_inputs = ("wrist",)
-
-    def __post_init__(self):
-        for name in ("context_len", "latent_dim", "hidden", "max_text_len"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}={v!r}: want an integer >= 1")
-        if self.compute_dtype not in ("float32", "bfloat16", "float16"):
-            raise ValueError(f"compute_dtype={self.compute_dtype!r}; choose float32, bfloat16 or float16")
-
-
-def _toy_init(cfg: ToyConfig, key):
-    k = jax.random.split(key, 6)
-    n = lambda kk, s, sc=0.3: sc * jax.random.normal(kk, s, jnp.float32)  # noqa: E731
-    feat = 4 * 4 * 3
-    return {"vlm": {"base": {"tok": n(k[0], (259, 8))},
-                    "head": {"w": n(k[1], (feat + 8, cfg.latent_dim)), "b": jnp.zeros(cfg.latent_dim)}},
-            "policy": {"w1": n(k[2], (2 * feat + cfg.latent_dim, cfg.hidden)), "b1": jnp.zeros(cfg.hidden),
-                       "w2": n(k[3], (cfg.hidden, 4), 0.1), "b2": jnp.zeros(4)}}
-
-
-def _pool(img):  # uint8 [..., H, W, 3] -> f32 [..., 48]
-    x = img.astype(jnp.float32) / 255.0
-    H, W = x.shape[-3], x.shape[-2]
-    x = x.reshape(*x.shape[:-3], 4, H // 4, 4, W // 4, 3).mean((-4, -2))
-    return x.reshape(*x.shape[:-3], 48)
-
-
-def _toy_vlm_latent(cfg, params, image, tokens):
-    p = params["vlm"]
-    emb = jnp.take(p["base"]["tok"], tokens, axis=0)
-    m = (tokens != 0)[..., None].astype(emb.dtype)
-    txt = (emb * m).sum(1) / jnp.maximum(m.sum(1), 1)
-    h = jnp.concatenate([_pool(image).astype(emb.dtype), txt], -1)
-    return jnp.tanh(h @ p["head"]["w"] + p["head"]["b"])
-
-
-def _toy_policy_action(cfg, params, frames, frame_mask, latent):
-    p = params["policy"]
-    f = _pool(frames).astype(p["w1"].dtype)                       # [B, T, 48]
-    m = frame_mask[..., None].astype(f.dtype)
-    mean = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
-    h = jax.nn.gelu(jnp.concatenate([f[:, -1], mean, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])
-    out = h @ p["w2"] + p["b2"]
-    return out[:, :3], out[:, 3]
-
-
-def _toy_trainable(cfg, params):
-    t = jax.tree_util.tree_map(lambda _: True, params)
-    t["vlm"]["base"] = jax.tree_util.tree_map(lambda _: False, params["vlm"]["base"])
-    return t
-
-
-def _toy_get_config(preset="toy", variant="hirt", **overrides):
-    cfg = ToyConfig(variant=variant, async_sampling=variant != "hirt-as",
-                    context_len=1 if variant in ("hirt-ic", "vanilla-vla") else 3)
-    names = [f.name for f in dataclasses.fields(ToyConfig)]
-    bad = [k for k in overrides if k not in names]
-    if bad:
-        raise ValueError(f"unknown config field {bad[0]!r}; valid: {names}")
-    return dataclasses.replace(cfg, **overrides)
-
-
-# Registered Models APIs: a name from the command line or a checkpoint must be one of these;
-# no module is ever imported from a free string (a checkpoint is data, not code).
-MODEL_APIS = ("hirt_jax.models", "hirt_jax.models.state_policy", "toy")
+# Registered Models APIs, name -> module: a name from the command line or a checkpoint must be
+# one of these; no module is ever imported from a free string (a checkpoint is data, not code).
+_API_MODULES = {"hirt_jax.models": "hirt_jax.models",
+                "hirt_jax.models.state_policy": "hirt_jax.models.state_policy",
+                "toy": "hirt_jax.testing"}
+MODEL_APIS = tuple(_API_MODULES)
 
 
 def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
     """The Models API of docs/ARCHITECTURE.md as a namespace: name, get_config(preset,
     variant, **overrides), config_from_dict(d), init_params, vlm_latent, policy_action,
-    trainable_mask, tokenize. "toy" is a tiny pure-jnp stand-in with the same contract.
-    A name outside MODEL_APIS raises TrainError."""
+    trainable_mask, tokenize. "toy" is a tiny pure-jnp stand-in with the same contract
+    (hirt_jax.testing). A name outside MODEL_APIS raises TrainError."""
     if not isinstance(name, str) or name not in MODEL_APIS:
         raise TrainError(f"unknown model API {name!r}; registered: {', '.join(MODEL_APIS)}")
     from hirt_jax.text import tokenize
-    if name == "toy":
-        return types.SimpleNamespace(
-            name="toy", get_config=_toy_get_config, config_from_dict=lambda d: ToyConfig(**d),
-            init_params=_toy_init, vlm_latent=_toy_vlm_latent, policy_action=_toy_policy_action,
-            trainable_mask=_toy_trainable, tokenize=tokenize)
-    m = importlib.import_module(name)
+    m = importlib.import_module(_API_MODULES[name])
 
     def from_dict(d):
         d = dict(d)
@@ -288,10 +212,6 @@ def truncate_metrics(path: str, step: int) -> None:
     with open(tmp, "w") as f:
         f.writelines(keep)
     os.replace(tmp, path)
-
-
-def compute_dtype(mcfg, tcfg) -> str:
-    return getattr(mcfg, "compute_dtype", "float32") or "float32"
 
 
 def cast_floating(tree, dtype):
@@ -387,7 +307,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
                               warmup_steps=tcfg.warmup_steps, total_steps=tcfg.steps,
                               weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm,
                               end_lr_frac=tcfg.end_lr_frac, grad_accum=tcfg.grad_accum)
-    dtype = compute_dtype(mcfg, tcfg)
+    dtype = mcfg.compute_dtype
     key = jax.random.PRNGKey(tcfg.seed)
 
     def step_fn(state, data, step, stats):

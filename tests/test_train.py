@@ -1,6 +1,6 @@
 """Training: overfitting, frozen weights, host == device path, bf16 + accumulation,
 non-finite stop, 4 devices == 1 device, CLI bad-input errors. Uses the toy model of the
-Models API contract (hirt_jax.train_lib.model_api("toy")) so everything compiles in seconds."""
+Models API contract (hirt_jax.testing, model_api("toy")) so everything compiles in seconds."""
 import json
 import os
 import subprocess

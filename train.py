@@ -225,6 +225,7 @@ def main(argv=None) -> dict:
         vlm_sets = [f"{k}={json.dumps(v)}" for k, v in overrides.items()] + [f"vlm_weights={args.vlm_weights}"]
     from hirt_jax import checkpoint as C
     from hirt_jax import data as D
+    from hirt_jax import train_config as TC
     from hirt_jax import train_lib as TL
 
     import jax
@@ -233,15 +234,15 @@ def main(argv=None) -> dict:
 
     kw = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size}
     try:
-        api = TL.model_api(args.model_api)
-    except TL.TrainError as e:
+        api = TC.model_api(args.model_api)
+    except TC.TrainError as e:
         _fail(f"--model-api: {e}")
     except ImportError as e:
         _fail(f"cannot import hirt_jax.models ({e})")
     try:
         sets = list(args.recipe_sets) + vlm_sets + list(args.sets)
-        mcfg, tcfg = TL.make_configs(api, args.preset, args.variant, sets, **kw)
-    except TL.TrainError as e:
+        mcfg, tcfg = TC.make_configs(api, args.preset, args.variant, sets, **kw)
+    except TC.TrainError as e:
         _fail(str(e))
     if tcfg.batch_size % jax.device_count():
         _fail(f"batch size {tcfg.batch_size} is not divisible by the {jax.device_count()} devices")
@@ -262,7 +263,7 @@ def main(argv=None) -> dict:
     try:
         res = TL.train(run_dir, api, mcfg, tcfg, demos, resume=args.resume,
                        meta_extra={"data": os.path.abspath(data), "recipe": args.recipe}, progress=progress, log=say)
-    except (TL.TrainError, D.DataError, C.CheckpointError) as e:
+    except (TC.TrainError, D.DataError, C.CheckpointError) as e:
         _fail(str(e))
     dt = time.perf_counter() - t0
     hist = res["history"]

@@ -24,6 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hirt_jax import data as D  # noqa: E402
+from hirt_jax import train_config as TC  # noqa: E402
 from hirt_jax import train_lib as TL  # noqa: E402
 
 
@@ -40,7 +41,7 @@ def _time(fn, n: int, warmup: int = 2) -> float:
 
 def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_size: int,
           episodes: int, length: int, sets=(), paths=("device", "host")) -> dict:
-    api = TL.model_api(model)
+    api = TC.model_api(model)
     demos = D.synthetic_demos(episodes, length, image_size)
     res = {"model": model if model == "toy" else f"{preset}/{variant}", "batch_size": batch,
            "image_size": image_size, "steps_timed": steps, "n_steps_data": int(len(demos.action)),
@@ -48,7 +49,7 @@ def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_s
            "platform": jax.devices()[0].platform}
     res["sets"] = list(sets)
     for path in paths:
-        mcfg, tcfg = TL.make_configs(api, preset, variant, list(sets), steps=10_000, batch_size=batch,
+        mcfg, tcfg = TC.make_configs(api, preset, variant, list(sets), steps=10_000, batch_size=batch,
                                      val_fraction=0.0, data_on_device=path)
         s = TL.build(api, mcfg, tcfg, demos)
         res["data_mb"] = round(s.data_bytes / 2 ** 20, 1)

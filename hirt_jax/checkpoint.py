@@ -32,6 +32,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as cm
 
+from hirt_jax import train_config
+
 ITEMS = ("params", "opt_state", "train_state", "config", "norm_stats", "meta")
 JSON_ITEMS = ("config", "norm_stats", "meta")
 COMMIT_MARKER = "commit_success.txt"    # written by orbax into a step just before its final rename
@@ -207,11 +209,9 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 def check_compatible(saved_config: dict, config: dict, saved_meta: dict, demos) -> None:
     """Raise CheckpointError unless a run with `config` may resume from `saved_config`."""
-    from hirt_jax.train_lib import RESUME_MAY_CHANGE
-
     diffs = _diff(saved_config.get("model"), config.get("model"), "model.")
-    st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in RESUME_MAY_CHANGE}
-    ct = {k: v for k, v in (config.get("train") or {}).items() if k not in RESUME_MAY_CHANGE}
+    st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in train_config.RESUME_MAY_CHANGE}
+    ct = {k: v for k, v in (config.get("train") or {}).items() if k not in train_config.RESUME_MAY_CHANGE}
     diffs += _diff(st, ct, "train.")
     if saved_config.get("model_api") != config.get("model_api"):
         diffs.append("model_api")
@@ -257,11 +257,9 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
     params pytree (f32, on the default device), {'mean': [3], 'std': [3]} and the meta dict
     (tasks, env_config, image_size, preset, variant, step, val_loss, train config...).
     The model API comes from `model_api` or the checkpoint's registered name
-    (`train_lib.MODEL_APIS`); a checkpoint never names code to import. Raises
+    (`train_config.MODEL_APIS`); a checkpoint never names code to import. Raises
     CheckpointError (one line).
     """
-    from hirt_jax import train_lib
-
     if which not in ("best", "latest"):
         raise CheckpointError(f"which={which!r}; choose best or latest")
     directory, step = _resolve(path)
@@ -282,8 +280,8 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
         config, stats, meta = js["config"], js["norm_stats"], dict(js["meta"])
         if model_api is None:
             try:
-                model_api = train_lib.model_api(config.get("model_api", "hirt_jax.models"))
-            except train_lib.TrainError as e:
+                model_api = train_config.model_api(config.get("model_api", "hirt_jax.models"))
+            except train_config.TrainError as e:
                 raise CheckpointError(f"{where}: {e}") from None
         try:
             cfg = model_api.config_from_dict(config["model"])

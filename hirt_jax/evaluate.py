@@ -184,13 +184,13 @@ class Agent:
 def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     """Checkpoint -> Agent whose vlm_fn / policy_fn are Partials bound to its params (policy
     de-normalises: Δxyz = out * std + mean, grip = 1 if logit > 0 else 0)."""
-    from hirt_jax import checkpoint, train_lib
+    from hirt_jax import checkpoint, train_config
     if not os.path.exists(ckpt_path):
         raise EvalError(f"no checkpoint at {ckpt_path!r}")
     try:
         cfg, params, stats, meta = checkpoint.load_policy(ckpt_path, which=which)
-        api = train_lib.model_api(meta.get("model_api", "hirt_jax.models"))
-    except (checkpoint.CheckpointError, train_lib.TrainError) as e:
+        api = train_config.model_api(meta.get("model_api", "hirt_jax.models"))
+    except (checkpoint.CheckpointError, train_config.TrainError) as e:
         raise EvalError(str(e)) from None
     mean = jnp.asarray(stats["mean"], jnp.float32)
     std = jnp.asarray(stats["std"], jnp.float32)

@@ -6,9 +6,9 @@ size, DART noise), the model (Models API, preset, variant, config overrides), th
 refresh intervals). `train.py` flags and `--set KEY=VALUE` override any part; Python code
 gets the same run from `get_recipe(name)` (see `Recipe.configs`).
 
-    from hirt_jax import recipes, train_lib
+    from hirt_jax import recipes, train_config
     r = recipes.get_recipe("cpu")
-    mcfg, tcfg = r.configs(train_lib.model_api(r.model_api))
+    mcfg, tcfg = r.configs(train_config.model_api(r.model_api))
 
 Measured success and wall time of each recipe: docs/RESULTS.md.
 """
@@ -24,7 +24,7 @@ _STAGES_32PX = "[[1,3,1,8,1],[3,3,2,16,1],[3,3,2,24,1],[3,3,1,32,1]]"
 
 @dataclasses.dataclass(frozen=True)
 class Recipe:
-    """One complete training setup. `model_sets` and `train_sets` are `train_lib.make_configs`
+    """One complete training setup. `model_sets` and `train_sets` are `train_config.make_configs`
     overrides ("key=value") of the model config (e.g. policy.context_len=2) and of the
     TrainConfig (e.g. lr_policy=1e-3)."""
     name: str
@@ -51,9 +51,9 @@ class Recipe:
 
     def configs(self, api, variant: str | None = None, sets=(), **train_kwargs):
         """(model config, TrainConfig) of this recipe; `sets` and `train_kwargs` win."""
-        from hirt_jax import train_lib as TL
+        from hirt_jax import train_config
         kw = {"steps": self.steps, "batch_size": self.batch_size, **train_kwargs}
-        return TL.make_configs(api, self.preset, variant or self.variant,
+        return train_config.make_configs(api, self.preset, variant or self.variant,
                                [*self.model_sets, *self.train_sets, *sets], **kw)
 
 

@@ -57,11 +57,12 @@ def main(spec: dict) -> None:
     from envs_mjx import runtime
     runtime.setup()   # before jax: XLA flags, third-party noise filters
     from hirt_jax import data as D
+    from hirt_jax import train_config as TC
     from hirt_jax import train_lib as TL
 
     run = os.path.abspath(spec["run"])
-    api = TL.model_api("toy")
-    mcfg, tcfg = TL.make_configs(api, "toy", "hirt", **CFG)
+    api = TC.model_api("toy")
+    mcfg, tcfg = TC.make_configs(api, "toy", "hirt", **CFG)
     demos = D.synthetic_demos(6, (6, 10), 16, seed=1)
     counts = {"any": 0, "save": 0, "delete": 0}
     sys.addaudithook(counter(run, counts, tuple(spec["kill"])))

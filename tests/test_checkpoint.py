@@ -8,9 +8,10 @@ import pytest
 
 from hirt_jax import checkpoint as C
 from hirt_jax import data as D
+from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
-API = TL.model_api("toy")
+API = TC.model_api("toy")
 DEMOS = D.synthetic_demos(6, (6, 10), 16, seed=1)
 
 
@@ -18,7 +19,7 @@ def _cfg(**kw):
     base = dict(steps=8, batch_size=4, val_every=4, log_every=2, warmup_steps=2, val_fraction=0.2,
                 val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, aug_shift=1, aug_jitter=0.1)
     base.update(kw)
-    return TL.make_configs(API, "toy", "hirt", **base)
+    return TC.make_configs(API, "toy", "hirt", **base)
 
 
 def _equal(a, b):
@@ -61,9 +62,9 @@ def test_refusals(tmp_path):
     mcfg, tcfg = _cfg()
     TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False, stop_after=2)
     before = sorted(os.listdir(tmp_path / "checkpoints"))
-    with pytest.raises(TL.TrainError, match="already holds checkpoints"):
+    with pytest.raises(TC.TrainError, match="already holds checkpoints"):
         TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False)
-    m2, _ = TL.make_configs(API, "toy", "hirt", ["latent_dim=8"], steps=2, batch_size=4)
+    m2, _ = TC.make_configs(API, "toy", "hirt", ["latent_dim=8"], steps=2, batch_size=4)
     with pytest.raises(C.CheckpointError, match="another config.*latent_dim"):
         TL.train(str(tmp_path), API, m2, tcfg, DEMOS, progress=False, resume=True)
     assert sorted(os.listdir(tmp_path / "checkpoints")) == before
@@ -79,3 +80,16 @@ def test_keeps_last_n_and_best(tmp_path):
     assert sorted(ck.mngr.all_steps()) == [2, 4, 5]   # last two + best (val 0.5)
     assert ck.best_val() == 0.5
     ck.close()
+
+
+def test_loading_a_policy_imports_no_training_code():
+    """checkpoint.py and what it builds on (train_config.py) import neither the training
+    library nor the optimiser, anywhere in the file: inference loads checkpoints without them."""
+    import ast
+    for mod in (C, TC):
+        tree = ast.parse(open(mod.__file__, encoding="utf-8").read())
+        names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        names |= {f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+                  for a in n.names}
+        assert not {x for x in names if "train_lib" in x or x.startswith(("optax", "hirt_jax.optim"))}, \
+            (mod.__name__, names)

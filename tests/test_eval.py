@@ -55,15 +55,15 @@ def test_demo_seeds_stay_in_the_demo_range():
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
-    from hirt_jax import checkpoint, train_lib
-    api = train_lib.model_api("toy")
+    from hirt_jax import checkpoint, train_config
+    api = train_config.model_api("toy")
     cfg = api.get_config("toy", "hirt")
     params = api.init_params(cfg, jax.random.PRNGKey(0))
     run = str(tmp_path_factory.mktemp("run"))
     ck = checkpoint.RunCheckpointer(run)
     ck.save(1, {"params": params, "opt_state": {"mu": np.zeros(1, np.float32)}},
             rng=np.zeros(2, np.uint32),
-            config={"model": train_lib.config_to_dict(cfg), "train": {}, "model_api": "toy"},
+            config={"model": train_config.config_to_dict(cfg), "train": {}, "model_api": "toy"},
             norm_stats={"mean": [0.0, 0.0, 0.0], "std": [0.05, 0.05, 0.05]},
             meta={"model_api": "toy", "preset": "toy", "variant": "hirt", "tasks": ["fake"],
                   "env_config": {}, "image_size": 8}, val_loss=1.0)

@@ -24,17 +24,18 @@ from envs_mjx import record as rec
 from hirt_jax import checkpoint as C
 from hirt_jax import data as D
 from hirt_jax import evaluate as E
+from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-API = TL.model_api("toy")
+API = TC.model_api("toy")
 DEMOS = D.synthetic_demos(6, (6, 10), 16, seed=1)
 BASE = dict(steps=8, batch_size=4, val_every=2, log_every=1, warmup_steps=2, val_fraction=0.2,
             val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, keep_last=1)   # = _kill_child.CFG
 
 
 def _cfg(**kw):
-    return TL.make_configs(API, "toy", "hirt", **{**BASE, **kw})
+    return TC.make_configs(API, "toy", "hirt", **{**BASE, **kw})
 
 
 def _train(run, **kw):
@@ -146,10 +147,10 @@ def test_checkpoint_names_no_module_to_import(tmp_path):
     with pytest.raises(E.EvalError, match="unknown model API"):
         E.load_agent(str(run))
     assert "this" not in sys.modules
-    with pytest.raises(TL.TrainError, match="registered: hirt_jax.models, .*toy"):
-        TL.model_api("os")
-    with pytest.raises(TL.TrainError):
-        TL.model_api(["toy"])
+    with pytest.raises(TC.TrainError, match="registered: hirt_jax.models, .*toy"):
+        TC.model_api("os")
+    with pytest.raises(TC.TrainError):
+        TC.model_api(["toy"])
 
 
 def test_metrics_truncated_to_the_restored_step(tmp_path):
@@ -201,17 +202,17 @@ def test_non_finite_update_is_never_saved(tmp_path, monkeypatch):
     ["image_size=-16"], ["latent_dim=0"], ["hidden=-1"]])
 def test_config_refuses_nonsense(sets):
     key = sets[0].split("=")[0]
-    with pytest.raises(TL.TrainError, match=key) as e:
-        TL.make_configs(API, "toy", "hirt", sets, steps=4, batch_size=4)
+    with pytest.raises(TC.TrainError, match=key) as e:
+        TC.make_configs(API, "toy", "hirt", sets, steps=4, batch_size=4)
     _one_line(str(e.value))
 
 
 def test_model_and_env_configs_refuse_nonsense():
-    api = TL.model_api("hirt_jax.models")
+    api = TC.model_api("hirt_jax.models")
     for s in ("latent_dim=0", "vit.layer_norm_eps=NaN", "lm.rope_theta=-1", "policy.mlp_dim=0",
               "lora.alpha=Infinity", "max_text_len=-4"):
-        with pytest.raises(TL.TrainError, match=s.split("=")[0]):
-            TL.make_configs(api, "tiny", "hirt", [s])
+        with pytest.raises(TC.TrainError, match=s.split("=")[0]):
+            TC.make_configs(api, "tiny", "hirt", [s])
     from envs_mjx.env import EnvConfig
     for kw in ({"solver_iterations": 0}, {"ls_iterations": -1}, {"ctrl_dt": float("nan")},
                {"max_delta": float("inf")}, {"episode_length": 2.5}):

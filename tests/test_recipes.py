@@ -5,7 +5,7 @@ import runpy
 import pytest
 
 from hirt_jax import recipes as RC
-from hirt_jax import train_lib as TL
+from hirt_jax import train_config as TC
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -13,7 +13,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.mark.parametrize("name", sorted(RC.RECIPES))
 def test_every_recipe_builds_valid_configs(name):
     r = RC.get_recipe(name)
-    mcfg, tcfg = r.configs(TL.model_api(r.model_api))
+    mcfg, tcfg = r.configs(TC.model_api(r.model_api))
     assert (tcfg.steps, tcfg.batch_size) == (r.steps, r.batch_size)
     assert mcfg.preset == r.preset and mcfg.variant == r.variant
     assert r.data_dir == os.path.join("demos", name)

@@ -8,9 +8,10 @@ import pytest
 
 from hirt_jax import data as D
 from hirt_jax import rollout as R
+from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
-API = TL.model_api("hirt_jax.models.state_policy")
+API = TC.model_api("hirt_jax.models.state_policy")
 # Two tasks whose flattened states put the policy's keys at different offsets.
 LAYOUTS = {"reach/red": [["distractor_pos", 6], ["ee_pos", 3], ["finger_width", 1], ["target_pos", 3]],
            "press/blue": [["ee_pos", 3], ["finger_width", 1], ["press", 3], ["target_pos", 3]]}
@@ -61,7 +62,7 @@ def test_rollout_state_view_matches_the_recorded_features():
 
 def test_state_policy_learns_the_reach_mapping(tmp_path):
     demos = reach_demos()
-    mcfg, tcfg = TL.make_configs(API, "mlp", "state", steps=300, batch_size=32, lr_policy=3e-3,
+    mcfg, tcfg = TC.make_configs(API, "mlp", "state", steps=300, batch_size=32, lr_policy=3e-3,
                                  warmup_steps=20, val_fraction=0.25, val_every=300, log_every=50,
                                  weight_decay=0.0)
     res = TL.train(str(tmp_path / "run"), API, mcfg, tcfg, demos, progress=False)
@@ -74,6 +75,6 @@ def test_state_policy_learns_the_reach_mapping(tmp_path):
 
 
 def test_state_policy_refuses_image_augmentation(tmp_path):
-    mcfg, tcfg = TL.make_configs(API, "mlp", "state", steps=1, aug_shift=4)
-    with pytest.raises(TL.TrainError, match="augmentation"):
+    mcfg, tcfg = TC.make_configs(API, "mlp", "state", steps=1, aug_shift=4)
+    with pytest.raises(TC.TrainError, match="augmentation"):
         TL.build(API, mcfg, tcfg, reach_demos(2, 3))

@@ -30,9 +30,10 @@ def test_every_instruction_survives_tokenization_whole(preset):
 
 def test_too_long_instruction_is_refused_by_training():
     from hirt_jax import data as D
+    from hirt_jax import train_config as TC
     from hirt_jax import train_lib as TL
 
-    api = TL.model_api("toy")
-    mcfg, _ = TL.make_configs(api, "toy", "hirt", ["max_text_len=12"], steps=1)
-    with pytest.raises(TL.TrainError, match=r"needs \d+ tokens .*max_text_len"):
+    api = TC.model_api("toy")
+    mcfg, _ = TC.make_configs(api, "toy", "hirt", ["max_text_len=12"], steps=1)
+    with pytest.raises(TC.TrainError, match=r"needs \d+ tokens .*max_text_len"):
         TL.tokenize_episodes(api, mcfg, D.synthetic_demos())

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from hirt_jax import data as D
+from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-API = TL.model_api("toy")
+API = TC.model_api("toy")
 FEW = D.synthetic_demos(2, 4, 16, seed=2)          # 8 windows
 OVERFIT = dict(steps=150, batch_size=8, lr_policy=1e-2, lr_vlm=3e-3, warmup_steps=10,
                val_fraction=0.0, val_every=150, log_every=50, clip_norm=10.0, weight_decay=0.0)
@@ -27,7 +28,7 @@ def _leaves(t):
 
 @pytest.fixture(scope="module")
 def overfit(tmp_path_factory):
-    mcfg, tcfg = TL.make_configs(API, "toy", "hirt", **OVERFIT)
+    mcfg, tcfg = TC.make_configs(API, "toy", "hirt", **OVERFIT)
     d = tmp_path_factory.mktemp("overfit")
     res = TL.train(str(d / "full"), API, mcfg, tcfg, FEW, progress=False)
     short = TL.train(str(d / "short"), API, mcfg, tcfg, FEW, progress=False, stop_after=5)
@@ -53,7 +54,7 @@ def test_frozen_base_weights_and_both_lrs(overfit):
 def test_host_loader_equals_device_path(overfit):
     mcfg, tcfg, _, short, d = overfit
     assert short["setup"].on_device
-    host = TL.train(str(d / "host"), API, mcfg, TL.TrainConfig(**{**tcfg.__dict__, "data_on_device": "host"}),
+    host = TL.train(str(d / "host"), API, mcfg, TC.TrainConfig(**{**tcfg.__dict__, "data_on_device": "host"}),
                     FEW, progress=False, stop_after=5)
     assert not host["setup"].on_device
     for a, b in zip(_leaves(host["state"]), _leaves(short["state"])):
@@ -61,7 +62,7 @@ def test_host_loader_equals_device_path(overfit):
 
 
 def test_bf16_compute_and_grad_accumulation(tmp_path):
-    mcfg, tcfg = TL.make_configs(API, "toy", "hirt", ["compute_dtype=bfloat16", "grad_accum=2"],
+    mcfg, tcfg = TC.make_configs(API, "toy", "hirt", ["compute_dtype=bfloat16", "grad_accum=2"],
                                  steps=4, batch_size=4, val_fraction=0.0, val_every=4, log_every=1)
     res = TL.train(str(tmp_path / "a"), API, mcfg, tcfg, FEW, progress=False, stop_after=1)
     init = TL.init_state(res["setup"])["params"]
@@ -74,7 +75,7 @@ def test_bf16_compute_and_grad_accumulation(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_last_good(tmp_path):
-    mcfg, tcfg = TL.make_configs(API, "toy", "hirt", steps=40, batch_size=4, lr_policy=1e30,
+    mcfg, tcfg = TC.make_configs(API, "toy", "hirt", steps=40, batch_size=4, lr_policy=1e30,
                                  lr_vlm=1e30, warmup_steps=0, clip_norm=0.0, val_fraction=0.0,
                                  val_every=1, log_every=1)
     with pytest.raises(TL.NonFiniteLoss, match="non-finite .* last good checkpoint: step"):
@@ -91,10 +92,10 @@ def test_four_devices_equal_one_device(overfit, tmp_path):
         from envs_mjx import runtime
         runtime.setup()
         import jax, numpy as np
-        from hirt_jax import data as D, train_lib as TL
+        from hirt_jax import data as D, train_config as TC, train_lib as TL
         assert jax.device_count() == 4
-        api = TL.model_api("toy")
-        mcfg, tcfg = TL.make_configs(api, "toy", "hirt", **json.loads(sys.argv[1]))
+        api = TC.model_api("toy")
+        mcfg, tcfg = TC.make_configs(api, "toy", "hirt", **json.loads(sys.argv[1]))
         res = TL.train(sys.argv[2], api, mcfg, tcfg, D.synthetic_demos(2, 4, 16, seed=2),
                        progress=False, stop_after=5)
         leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(res["state"])]

@@ -291,29 +291,32 @@ def _variant_defaults(cfg: HiRTConfig) -> HiRTConfig:
     return cfg
 
 
-def _coerce(name: str, cur: Any, val: Any) -> Any:
+def coerce(name: str, cur: Any, val: Any, what: str = "override") -> Any:
+    """`val` as a value of the config field `name` whose current value is `cur`: an int for
+    a float field becomes a float, a list for a tuple field a tuple, a dict for a section
+    updates it; any other mismatch raises ValueError ("{what} NAME: want int, got ...")."""
     if dataclasses.is_dataclass(cur):
         if isinstance(val, type(cur)):
             return val
         if not isinstance(val, dict):
-            raise ValueError(f"override {name}: want a dict or {type(cur).__name__}, got {type(val).__name__}")
+            raise ValueError(f"{what} {name}: want a dict or {type(cur).__name__}, got {type(val).__name__}")
         return _replace(cur, val, prefix=name + ".")
     if isinstance(cur, bool):
         if not isinstance(val, bool):
-            raise ValueError(f"override {name}: want bool, got {val!r}")
+            raise ValueError(f"{what} {name}: want bool, got {val!r}")
         return val
     if isinstance(cur, int):
         if isinstance(val, bool) or not isinstance(val, int):
-            raise ValueError(f"override {name}: want int, got {val!r}")
+            raise ValueError(f"{what} {name}: want int, got {val!r}")
         return val
     if isinstance(cur, float):
         if isinstance(val, bool) or not isinstance(val, (int, float)):
-            raise ValueError(f"override {name}: want float, got {val!r}")
+            raise ValueError(f"{what} {name}: want float, got {val!r}")
         return float(val)
     if isinstance(cur, tuple):
         return tuple(tuple(v) if isinstance(v, list) else v for v in val)
     if isinstance(cur, str) and not isinstance(val, str):
-        raise ValueError(f"override {name}: want str, got {val!r}")
+        raise ValueError(f"{what} {name}: want str, got {val!r}")
     return val
 
 
@@ -323,7 +326,7 @@ def _replace(obj, updates: dict, prefix: str = ""):
     for k, v in updates.items():
         if k not in names:
             raise ValueError(f"unknown config field {prefix}{k!r}; valid: {names}")
-        new[k] = _coerce(prefix + k, getattr(obj, k), v)
+        new[k] = coerce(prefix + k, getattr(obj, k), v)
     return dataclasses.replace(obj, **new)
 
 
@@ -339,17 +342,23 @@ def parse_value(s: str) -> Any:
         return s
 
 
+def split_sets(sets) -> list[tuple[str, str]]:
+    """Command-line overrides ["lr_policy = 1e-3", ...] -> [("lr_policy", "1e-3"), ...]
+    (stripped, in order). Raises ValueError on a string without "="."""
+    out = []
+    for item in sets or ():
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: want key=value, e.g. compute_dtype=bfloat16")
+        k, v = (x.strip() for x in item.split("=", 1))
+        out.append((k, v))
+    return out
+
+
 def parse_sets(sets) -> dict:
     """["compute_dtype=bfloat16", "policy.context_len=3"] -> `get_config` keyword overrides
     ({"compute_dtype": "bfloat16", "policy__context_len": 3}); values by `parse_value`.
     Raises ValueError on a string without "="."""
-    out = {}
-    for item in sets or ():
-        if "=" not in item:
-            raise ValueError(f"model override {item!r}: want key=value, e.g. compute_dtype=bfloat16")
-        k, v = (x.strip() for x in item.split("=", 1))
-        out[k.replace(".", "__")] = parse_value(v)
-    return out
+    return {k.replace(".", "__"): parse_value(v) for k, v in split_sets(sets)}
 
 
 def get_config(preset: str = "tiny", variant: str = "hirt", **overrides) -> HiRTConfig:

@@ -143,18 +143,18 @@ def ensure_demos(path: str, default: bool, recipe: RC.Recipe, tasks: list[str], 
             pass
         log(f"{path}: recording incomplete; resuming it", flush=True)
     try:
-        from envs_mjx import record
+        from envs_mjx import dataset, recording
         from envs_mjx.env import EnvConfig
     except ImportError as e:
-        _fail(f"demos {path!r} are missing and envs_mjx.record is unavailable ({e})")
+        _fail(f"demos {path!r} are missing and envs_mjx.recording is unavailable ({e})")
     log(f"recording the {recipe.name} recipe's demos into {path} ({', '.join(tasks)}; {episodes} "
         f"episodes each, {recipe.image_size} px) ...", flush=True)
     t0 = time.perf_counter()
     cfg = EnvConfig(image_size=recipe.image_size)
     try:
-        record.record(tasks, episodes, "seen", path, batch=min(recipe.record_batch, episodes), cfg=cfg,
+        recording.record(tasks, episodes, "seen", path, batch=min(recipe.record_batch, episodes), cfg=cfg,
                       progress=progress, log=log, action_noise=recipe.action_noise)
-    except (ValueError, record.ds.DatasetError) as e:
+    except (ValueError, dataset.DatasetError) as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
     log(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
 

@@ -21,17 +21,14 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")   # workers shar
 
 from envs_mjx import runtime
 runtime.setup()   # before jax: XLA flags, third-party noise filters
+from _models import add_model_args, random_weights
 from hirt_jax import speed
 
 
 def main(argv=None):
     from envs_mjx.tasks import FAMILIES
     p = argparse.ArgumentParser()
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--variant", default="hirt")
-    p.add_argument("--ckpt", default=None)
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="model config overrides of the random-weight preset, e.g. compute_dtype=bfloat16")
+    add_model_args(p)
     p.add_argument("--tasks", nargs="+", default=None,
                    help="default: every family (random weights) or the checkpoint's tasks")
     p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
@@ -48,9 +45,7 @@ def main(argv=None):
     runtime.enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
-    from hirt_jax.models import parse_sets
-    random_weights = None if a.ckpt else dict(preset=a.preset, variant=a.variant,
-                                              overrides=parse_sets(a.set))
+    rw = random_weights(a)
     tasks = a.tasks or (None if a.ckpt else sorted(FAMILIES))
 
     def log(msg):
@@ -59,7 +54,7 @@ def main(argv=None):
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
                       compile_workers=a.compile_workers, processes=a.processes,
-                      random_weights=random_weights, log=log)
+                      random_weights=rw, log=log)
     if not recs:
         raise SystemExit("eval sweep: no records")
     total = time.perf_counter() - t0

@@ -15,26 +15,20 @@ import time
 
 from envs_mjx import runtime
 runtime.setup()   # before jax: XLA flags, third-party noise filters
+from _models import add_model_args, agent
 from hirt_jax import speed
 
 
 def main(argv=None):
     p = argparse.ArgumentParser()
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--variant", default="hirt")
-    p.add_argument("--ckpt", default=None)
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="model config overrides of the random-weight preset, e.g. compute_dtype=bfloat16")
+    add_model_args(p)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--n", type=int, default=speed.MIN_CALLS)
     p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    from hirt_jax.evaluate import load_agent, random_agent
-    from hirt_jax.models import parse_sets
-    ag = load_agent(a.ckpt) if a.ckpt else random_agent(a.preset, a.variant,
-                                                          overrides=parse_sets(a.set))
+    ag = agent(a)
     r = speed.measure_modules(ag.vlm_fn, ag.policy, (a.image_size, a.image_size), ag.context,
                               ag.max_text_len, n=a.n, views=len(ag.views))
     r.update(preset=a.preset, variant=a.variant, ckpt=a.ckpt, model_overrides=a.set,

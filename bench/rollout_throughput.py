@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _models import add_model_args, agent
 from hirt_jax import rollout as R
 from hirt_jax import speed
 
@@ -27,9 +28,7 @@ from hirt_jax import speed
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--task", default="reach")
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--variant", default="hirt")
-    p.add_argument("--ckpt", default=None, help="use a trained checkpoint instead of random weights")
+    add_model_args(p)
     p.add_argument("--batch", type=int, nargs="+", default=[1, 8])
     p.add_argument("--interval", type=int, default=4)
     p.add_argument("--steps", type=int, default=20, help="control steps per episode")
@@ -38,8 +37,7 @@ def main(argv=None):
     a = p.parse_args(argv)
 
     from envs_mjx.env import EnvConfig, make_env
-    from hirt_jax.evaluate import load_agent, random_agent
-    ag = load_agent(a.ckpt) if a.ckpt else random_agent(a.preset, a.variant)
+    ag = agent(a)
     vlm, policy, context, L, views = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len, ag.views
     env = make_env(a.task, "seen", EnvConfig(image_size=a.image_size, episode_length=a.steps))
     sch = R.Schedule.ideal(a.steps, a.interval)

@@ -17,42 +17,23 @@ import time
 from envs_mjx import runtime
 runtime.setup()   # before jax: XLA flags, third-party noise filters
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import dataset, seeds
 from envs_mjx._paths import file_problem
 from envs_mjx.env import EnvConfig, make_env
-from envs_mjx.tasks import FAMILIES, SPLITS
-
-
-def resolve_tasks(spec: str) -> list[str]:
-    """'all' or a comma list of task strings -> list of task strings (validated)."""
-    from envs_mjx.tasks import parse_task
-    tasks = sorted(FAMILIES) if spec.strip() == "all" else [t.strip() for t in spec.split(",") if t.strip()]
-    if not tasks:
-        raise ValueError(f"--tasks {spec!r} names no task; use 'all' or e.g. 'button,pick_place/red/green'")
-    for t in tasks:
-        parse_task(t)
-    return tasks
-
-
-def expert_rollout(env, key: jax.Array):
-    """One expert episode (vmap over keys) -> (success bool [], length int32 [])."""
-    def body(carry, _):
-        s, es = carry
-        a, es = env.expert(s.obs["state"], es)
-        return (env.step(s, a), es), None
-
-    s0 = env.reset(key)
-    (s, _), _ = jax.lax.scan(body, (s0, env.expert_init()), None, length=env.episode_length)
-    return s.success, s.step_count
+from envs_mjx.tasks import SPLITS, resolve_tasks
 
 
 def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int,
                cfg: EnvConfig | None = None) -> dict:
     env = make_env(task, split, cfg or EnvConfig(render=False))
-    run = jax.jit(jax.vmap(lambda k: expert_rollout(env, k)))
+
+    def outcome(key):                     # one expert episode -> (success bool [], length int32 [])
+        s, _ = env.expert_episode(key)
+        return s.success, s.step_count
+
+    run = jax.jit(jax.vmap(outcome))
     succ, length = [], []
     t0 = time.time()
     for start in range(0, episodes, batch):
@@ -74,7 +55,7 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", default="all", help="'all' or comma list, e.g. button,pick_place/red/green")
     p.add_argument("--split", default="seen", choices=SPLITS)
     p.add_argument("--batch", type=int, default=50, help="envs per jitted batch")
-    p.add_argument("--seed-base", type=int, default=dataset.DEMO_SEED_BASE)
+    p.add_argument("--seed-base", type=int, default=seeds.DEMO_SEED_BASE)
     p.add_argument("--json", default=None, help="write results here")
     p.add_argument("--min-success", type=float, default=0.0, help="exit 1 if any task is below")
     a = p.parse_args(argv)

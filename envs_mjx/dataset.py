@@ -1,4 +1,5 @@
-"""Loader and validator of the recorded-demo container (written by `envs_mjx.record`).
+"""The recorded-demo container: loader, validator and shard writer (`envs_mjx.recording`
+records into it).
 
 Container (see docs/ARCHITECTURE.md, "Demo container"): a directory with `meta.json` and
 shards `shard-XXXXX.h5`. Each shard holds whole successful episodes, steps concatenated:
@@ -21,10 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from envs_mjx.seeds import DEMO_SEED_BASE, RANGES as _RANGES
-
 FORMAT_VERSION = 1
-EVAL_SEED_BASE = _RANGES["reporting"]
 META_NAME = "meta.json"
 SHARD_FMT = "shard-{:05d}.h5"
 
@@ -193,7 +191,7 @@ def load(path: str, images: bool = True, expected_hash: str | None = None) -> De
 
     images=False skips the frame arrays (front/wrist come back with 0 rows) for fast
     statistics. expected_hash: the config hash the caller's env produces
-    (`envs_mjx.record.env_hash`); a mismatch means the demos came from another env.
+    (`envs_mjx.recording.env_hash`); a mismatch means the demos came from another env.
     """
     meta = read_meta(path)
     known = {meta["config_hash"], *meta.get("task_hashes", {}).values()}
@@ -225,3 +223,52 @@ def episode_keys(seeds) -> "jax.Array":
     import jax
     import jax.numpy as jnp
     return jax.vmap(jax.random.PRNGKey)(jnp.asarray(np.asarray(seeds, np.int64) % (2 ** 31), jnp.uint32))
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def write_atomic_json(path: str, obj: dict) -> None:
+    """Write `obj` as JSON to `path` through a temporary file and a rename (meta.json)."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_shard(path: str, eps: list[dict], config_hash: str, image_size: int, state_dim: int) -> None:
+    """Atomically write the episodes `eps` (dicts of per-step arrays + per-episode fields)
+    as one shard: a temporary file, then a rename."""
+    import h5py
+
+    H = image_size
+    lengths = np.array([e["length"] for e in eps], np.int64)
+    n = int(lengths.sum())
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if eps else np.zeros(0, np.int64)
+
+    def cat(k, tail, dt):
+        return np.concatenate([e[k] for e in eps]).astype(dt) if eps else np.zeros((0, *tail), dt)
+
+    tmp = f"{path}.tmp-{os.getpid()}"
+    strs = h5py.string_dtype("utf-8")
+    kw = dict(track_times=False)
+    with h5py.File(tmp, "w", libver=("earliest", "v110"), track_order=False) as f:
+        f.attrs["config_hash"] = config_hash
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["n_episodes"] = len(eps)
+        f.attrs["n_steps"] = n
+        for k in ("front", "wrist"):
+            arr = cat(k, (H, H, 3), np.uint8)
+            f.create_dataset(k, data=arr, chunks=(max(1, min(64, n)), H, H, 3) if n else None, **kw)
+        f.create_dataset("action", data=cat("action", (4,), np.float32), **kw)
+        f.create_dataset("state", data=cat("state", (state_dim,), np.float32), **kw)
+        f.create_dataset("ep_offset", data=offsets, **kw)
+        f.create_dataset("ep_length", data=lengths, **kw)
+        f.create_dataset("ep_seed", data=np.array([e["seed"] for e in eps], np.int64), **kw)
+        f.create_dataset("ep_success", data=np.array([e["success"] for e in eps], bool), **kw)
+        f.create_dataset("ep_task", data=np.array([e["task"] for e in eps], dtype=object), dtype=strs, **kw)
+        f.create_dataset("ep_instruction", data=np.array([e["instruction"] for e in eps], dtype=object),
+                         dtype=strs, **kw)
+    os.replace(tmp, path)

@@ -294,23 +294,34 @@ class Env:
     def expert_init(self) -> Any:
         return self.family.expert_init()
 
-    def rollout(self, key: jax.Array, policy: Callable | None = None, n_steps: int | None = None):
-        """One whole episode with the scripted expert (or `policy(obs, t) -> action`) in one
-        lax.scan. Returns (final State, per-step (obs, action, reward, done)). vmap over keys."""
+    def expert_episode(self, key: jax.Array, keep: Callable | None = None, n_steps: int | None = None,
+                       action_noise: float = 0.0):
+        """One whole episode of the scripted expert from `reset(key)`, in one lax.scan (vmap
+        over keys). Returns (final State, what `keep` kept of each step, stacked): `keep(s,
+        a, s2)` gets the state before the step, the expert's action and the state after it
+        (None: nothing is kept). n_steps: default `episode_length`.
+
+        action_noise > 0 (metres): DART-style noise injection (Laskey et al., 2017). The env
+        executes the expert's Δxyz plus Gaussian noise of this std per axis (gripper
+        untouched), but `a` stays the expert's clean action for the state it saw. The reactive
+        expert then corrects the drift, so the episode covers states slightly off the
+        expert's own path: the states a learned policy reaches after small errors."""
         n = int(n_steps or self.episode_length)
-        s0 = self.reset(key)
+        k_noise = jax.random.fold_in(key, 1)      # reset keeps `key`: noise 0 = the same episode
 
         def body(carry, t):
             s, es = carry
-            if policy is None:
-                a, es = self.expert(s.obs["state"], es)
-            else:
-                a = policy(s.obs, t)
-            s2 = self.step(s, a)
-            return (s2, es), (s.obs, a, s2.reward, s2.done)
+            a, es = self.expert(s.obs["state"], es)
+            a = jnp.asarray(a, jnp.float32)
+            executed = a
+            if action_noise > 0:
+                eps = jax.random.normal(jax.random.fold_in(k_noise, t), (3,), jnp.float32)
+                executed = a.at[:3].add(action_noise * eps)
+            s2 = self.step(s, executed)
+            return (s2, es), (None if keep is None else keep(s, a, s2))
 
-        (s, _), traj = jax.lax.scan(body, (s0, self.expert_init()), jnp.arange(n))
-        return s, traj
+        (s, _), kept = jax.lax.scan(body, (self.reset(key), self.expert_init()), jnp.arange(n))
+        return s, kept
 
 
 def make_env(task: str, split: str = "seen", cfg: EnvConfig | None = None) -> Env:

@@ -448,8 +448,6 @@ def import_lerobot(src: str, out: str, front: str = FRONT, wrist: str = WRIST, s
     """Read the LeRobot v3.0 dataset `src` into a demo container in `out` (new or empty).
     Returns the container's meta dict. An export of ours comes back as the same shards and
     meta.json; other datasets get a container of their own (see the module doc)."""
-    from envs_mjx.record import _write_atomic_json, write_shard
-
     pa, pq = _pa()
     info = check_lerobot(src)
     if os.path.exists(out) and os.listdir(out):
@@ -532,9 +530,9 @@ def import_lerobot(src: str, out: str, front: str = FRONT, wrist: str = WRIST, s
             raise ExportError(f"episode of shard {ep['shard']!r}, which meta/hirt_jax.json does not list")
         by_shard[ep["shard"]].append(ep)
     for name in names:
-        write_shard(os.path.join(out, name), by_shard[name], meta["config_hash"], H, S)
+        ds.write_shard(os.path.join(out, name), by_shard[name], meta["config_hash"], H, S)
     meta.update(shards=names, n_steps=N, n_episodes=len(episodes), complete=True)
-    _write_atomic_json(os.path.join(out, ds.META_NAME), meta)
+    ds.write_atomic_json(os.path.join(out, ds.META_NAME), meta)
     ds.load(out, images=False)          # validates what was written
     if log is not None:
         log(f"{len(episodes)} episodes, {N} steps in {len(names)} shards -> {out}")

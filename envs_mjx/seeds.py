@@ -18,6 +18,7 @@ DEMO_SEED_END = 1_000_000
 EVAL_SEED_STRIDE = 100_000
 EVAL_SEEDS = 10                      # evaluation seeds per range: 10 x 100_000 episodes
 RANGES = {"reporting": 1_000_000, "selection": 2_000_000}
+EVAL_SEED_BASE = RANGES["reporting"]   # the lowest evaluation seed (meta.json "eval_seed_base")
 PURPOSES = tuple(RANGES)
 
 

@@ -35,11 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
+from envs_mjx.tasks import SPLITS
 from hirt_jax import rollout as R
 from hirt_jax import speed
 from hirt_jax.text import TextTooLong, tokenize as _tokenize
-
-SPLITS = ("seen", "unseen-scene", "unseen-combo")
 
 
 class EvalError(ValueError):

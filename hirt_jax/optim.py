@@ -62,16 +62,3 @@ def make_optimizer(params: Any, trainable: Any, *, lr_policy: float, lr_vlm: flo
     if k > 1:
         tx = optax.MultiSteps(tx, every_k_schedule=k)
     return tx
-
-
-def count_params(params: Any, trainable: Any) -> dict:
-    """{'total': n, 'trainable': n, 'vlm_trainable': n, 'policy_trainable': n}."""
-    labels = param_labels(params, trainable)
-    sizes = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda p: int(p.size), params))
-    labs = jax.tree_util.tree_leaves(labels)
-    out = {"total": sum(sizes), "trainable": 0, "vlm_trainable": 0, "policy_trainable": 0}
-    for s, l in zip(sizes, labs):
-        if l != "frozen":
-            out["trainable"] += s
-            out[f"{l}_trainable"] += s
-    return out

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import dataset as ds
-from envs_mjx.record import _write_atomic_json, write_shard
+from envs_mjx import seeds
 
 H, S = 8, 5
 
@@ -30,9 +30,9 @@ def _make(tmp_path, shards=((2, 3), (1, 4))):
     names = []
     for j, (n, L) in enumerate(shards):
         names.append(ds.SHARD_FMT.format(j))
-        write_shard(os.path.join(out, names[-1]), _eps(n, L, 10 * j), meta["config_hash"], H, S)
+        ds.write_shard(os.path.join(out, names[-1]), _eps(n, L, 10 * j), meta["config_hash"], H, S)
     meta.update(shards=names, n_steps=sum(n * L for n, L in shards), complete=True)
-    _write_atomic_json(os.path.join(out, ds.META_NAME), meta)
+    ds.write_atomic_json(os.path.join(out, ds.META_NAME), meta)
     return out, meta
 
 
@@ -91,6 +91,6 @@ def test_mismatches(tmp_path):
 
 
 def test_seed_ranges_disjoint():
-    assert ds.EVAL_SEED_BASE == 1_000_000 and ds.DEMO_SEED_BASE == 0
-    k = np.asarray(ds.episode_keys([0, 1, ds.EVAL_SEED_BASE]))
+    assert seeds.EVAL_SEED_BASE == 1_000_000 and seeds.DEMO_SEED_BASE == 0
+    k = np.asarray(ds.episode_keys([0, 1, seeds.EVAL_SEED_BASE]))
     assert len({tuple(x) for x in k}) == 3

@@ -14,7 +14,6 @@ pq = pytest.importorskip("pyarrow.parquet")
 
 from envs_mjx import dataset as ds  # noqa: E402
 from envs_mjx import export as X  # noqa: E402
-from envs_mjx.record import _write_atomic_json, write_shard  # noqa: E402
 
 H, S = 8, 5
 LAYOUT = [["ee_pos", 3], ["grip", 1], ["t", 1]]
@@ -48,9 +47,9 @@ def container(tmp_path):
     shards = {"shard-00000.h5": _eps(2, 3, 0, "button/red"), "shard-00001.h5": [],
               "shard-01000.h5": _eps(3, 4, 100, "reach/blue")}
     for name, eps in shards.items():
-        write_shard(os.path.join(out, name), eps, meta["config_hash"], H, S)
+        ds.write_shard(os.path.join(out, name), eps, meta["config_hash"], H, S)
     meta.update(shards=list(shards), n_steps=18, n_episodes=5, complete=True)
-    _write_atomic_json(os.path.join(out, ds.META_NAME), meta)
+    ds.write_atomic_json(os.path.join(out, ds.META_NAME), meta)
     return out
 
 

@@ -21,6 +21,7 @@ import pytest
 import _kill_child
 from envs_mjx import dataset as ds
 from envs_mjx import record as rec
+from envs_mjx import recording
 from hirt_jax import checkpoint as C
 from hirt_jax import data as D
 from hirt_jax import evaluate as E
@@ -235,7 +236,7 @@ def _dataset(path, H=16, S=3):
     meta = {"format_version": ds.FORMAT_VERSION, "image_size": H, "state_dim": S}
     meta["hash_fields"] = sorted(meta)
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
-    rec.write_shard(os.path.join(path, "shard-00000.h5"), _eps(2, 3, H, S), meta["config_hash"], H, S)
+    ds.write_shard(os.path.join(path, "shard-00000.h5"), _eps(2, 3, H, S), meta["config_hash"], H, S)
     meta.update(shards=["shard-00000.h5"], n_steps=6, complete=True)
     with open(os.path.join(path, ds.META_NAME), "w") as f:
         json.dump(meta, f)
@@ -279,13 +280,13 @@ def test_record_resume_refuses_foreign_or_damaged_shards(tmp_path):
     out = tmp_path / "rec"
     os.makedirs(out)
     shard = out / "shard-00000.h5"
-    rec.write_shard(str(shard), _eps(1, 2, 16, 3), "feedfeedfeedfeed", 16, 3)
+    ds.write_shard(str(shard), _eps(1, 2, 16, 3), "feedfeedfeedfeed", 16, 3)
     for expect in ("different recordings", "unreadable HDF5 shard"):
         if expect == "unreadable HDF5 shard":
             shard.write_bytes(shard.read_bytes()[:2000])
         before = _snapshot(out)
         with pytest.raises(ds.DatasetError) as e:
-            rec.record(["reach/red"], 1, "seen", str(out), batch=1, cfg=EnvConfig(image_size=16),
+            recording.record(["reach/red"], 1, "seen", str(out), batch=1, cfg=EnvConfig(image_size=16),
                        progress=False)
         msg = _one_line(str(e.value))
         assert expect in msg and "delete shard-00000.h5 to re-record it" in msg, msg
@@ -368,7 +369,7 @@ def _container(path, demos):
             "env_config": {"image_size": int(demos.wrist.shape[1])}}
     meta["hash_fields"] = sorted(meta)
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
-    rec.write_shard(os.path.join(path, "shard-00000.h5"), eps, meta["config_hash"],
+    ds.write_shard(os.path.join(path, "shard-00000.h5"), eps, meta["config_hash"],
                     meta["image_size"], meta["state_dim"])
     meta.update(shards=["shard-00000.h5"], n_steps=int(len(demos.action)), complete=True)
     with open(os.path.join(path, ds.META_NAME), "w") as f:

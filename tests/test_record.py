@@ -5,7 +5,8 @@ import numpy as np
 
 from envs_mjx import dataset as ds
 from envs_mjx.env import EnvConfig
-from envs_mjx.record import record
+from envs_mjx.recording import record
+from envs_mjx.seeds import EVAL_SEED_BASE
 
 
 def _files(d):
@@ -21,7 +22,7 @@ def test_record_load_deterministic_resume(tmp_path):
     assert d.front.shape[1:] == (16, 16, 3) and d.front.dtype == np.uint8
     assert d.state.shape == (d.n_steps, meta["state_dim"]) and d.action.shape == (d.n_steps, 4)
     assert set(d.ep_task) == {"dynamic_reach"} and d.ep_success.all()
-    assert all(s < ds.EVAL_SEED_BASE for s in d.ep_seed)
+    assert all(s < EVAL_SEED_BASE for s in d.ep_seed)
     assert all(isinstance(s, str) and s for s in d.ep_instruction)
     assert not [f for f in os.listdir(a) if ".tmp" in f]
     before = _files(a)

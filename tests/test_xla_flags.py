@@ -20,7 +20,7 @@ ENTRY_POINTS = sorted(
     + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "hirt_jax", "cli", "*.py"))
        if not p.endswith("__init__.py")]
     + [f"envs_mjx/{m}.py" for m in ("record", "check_experts", "demo", "export")]
-    + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "*.py"))])
+    + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "[!_]*.py"))])
 # Modules whose import may touch XLA (or import what does) before the set-up.
 _AFTER_SETUP = ("jax", "flax", "optax", "orbax", "mujoco", "hirt_jax", "envs_mjx")
 

@@ -14,7 +14,17 @@ for _m in pkgutil.iter_modules(__path__):
         importlib.import_module(f"{__name__}.{_m.name}")
 
 __all__ = ["COLOUR_NAMES", "FAMILIES", "SPLITS", "TaskArgs", "TaskFamily", "parse_task", "register",
-           "describe"]
+           "describe", "resolve_tasks"]
+
+
+def resolve_tasks(spec: str) -> list[str]:
+    """'all' or a comma list of task strings -> list of task strings (validated)."""
+    tasks = sorted(FAMILIES) if spec.strip() == "all" else [t.strip() for t in spec.split(",") if t.strip()]
+    if not tasks:
+        raise ValueError(f"--tasks {spec!r} names no task; use 'all' or e.g. 'button,pick_place/red/green'")
+    for t in tasks:
+        parse_task(t)
+    return tasks
 
 
 def describe() -> str:

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_mjx.tasks.base import COLOUR_NAMES, TaskArgs
+from envs_mjx.tasks.base import COLOUR_NAMES, SPLITS, TaskArgs
 
 N_COLOURS = len(COLOUR_NAMES)
 NEUTRAL_RGBA = "0.5 0.5 0.5 1"
@@ -34,7 +34,7 @@ def _pair_table(split: str, fixed: tuple[int, int]) -> np.ndarray:
             continue
         pairs.append((a, b))
     both_fixed = fixed[0] >= 0 and fixed[1] >= 0
-    if not both_fixed and split in ("seen", "unseen-scene", "unseen-combo"):
+    if not both_fixed and split in SPLITS:
         want = split == "unseen-combo"
         pairs = [p for p in pairs if held_out(*p) == want] or pairs
     return np.asarray(pairs, np.int32)

@@ -1,13 +1,10 @@
 """Named recipes: valid configs for their own model, and train.py fills left-out flags from them."""
 import os
-import runpy
 
 import pytest
 
 from hirt_jax import recipes as RC
 from hirt_jax import train_config as TC
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.mark.parametrize("name", sorted(RC.RECIPES))
@@ -26,7 +23,7 @@ def test_unknown_recipe_is_refused():
 
 
 def test_train_cli_takes_the_recipes_values_and_flags_win():
-    parse = runpy.run_path(os.path.join(ROOT, "train.py"))["parse_args"]
+    from hirt_jax.cli.train import parse_args as parse
     a = parse([])
     r = RC.get_recipe("cpu")
     assert (a.recipe, a.steps, a.batch_size, a.preset, a.variant) == ("cpu", r.steps, r.batch_size, "tiny", "hirt")

@@ -147,8 +147,8 @@ def write_container(path, demos):
 
 @pytest.fixture(scope="module")
 def cli():
-    import runpy
-    return runpy.run_path(os.path.join(ROOT, "train.py"))["main"]
+    from hirt_jax.cli import train
+    return train.run          # train.py's main, returning the summary it prints
 
 
 def _err(cli, argv):

@@ -4,6 +4,7 @@ its size."""
 import ast
 import glob
 import os
+import tomllib
 
 import conftest
 import jax
@@ -13,14 +14,15 @@ import pytest
 from envs_mjx.runtime import CPU_FLAG, configure_xla_flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Every program a user runs: the top-level scripts, `python -m` modules, the benchmarks.
+with open(os.path.join(ROOT, "pyproject.toml"), "rb") as _f:
+    _SCRIPTS = tomllib.load(_f)["project"]["scripts"].values()
+# Every program a user runs: the top-level scripts, `python -m` modules, the modules of the
+# installed commands, the benchmarks.
 ENTRY_POINTS = sorted(
-    ["train.py", "eval.py", "hirt_jax/eval_worker.py", "hirt_jax/weights/__main__.py",
-     "hirt_jax/models/summary.py", "envs_mjx/tasks/__main__.py"]
-    + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "hirt_jax", "cli", "*.py"))
-       if not p.endswith("__init__.py")]
-    + [f"envs_mjx/{m}.py" for m in ("record", "check_experts", "demo", "export")]
-    + [os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "[!_]*.py"))])
+    {"train.py", "eval.py", "hirt_jax/eval_worker.py", "hirt_jax/weights/__main__.py",
+     "hirt_jax/models/summary.py", "envs_mjx/tasks/__main__.py"}
+    | {t.partition(":")[0].replace(".", "/") + ".py" for t in _SCRIPTS}
+    | {os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "[!_]*.py"))})
 # Modules whose import may touch XLA (or import what does) before the set-up.
 _AFTER_SETUP = ("jax", "flax", "optax", "orbax", "mujoco", "hirt_jax", "envs_mjx")
 

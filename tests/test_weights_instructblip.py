@@ -388,7 +388,7 @@ def test_hub_style_7b_config_reproduces_the_instructblip_7b_preset(tmp_path):
 
 
 def test_cli_converts_to_orbax(reference, tmp_path, capsys):
-    from hirt_jax.weights.instructblip import main
+    from hirt_jax.weights.__main__ import main
 
     _, ckpt = reference
     main([str(ckpt), str(tmp_path / "out"), "--dtype", "float32"])

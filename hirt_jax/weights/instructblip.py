@@ -548,27 +548,3 @@ def load_vlm_weights(path: str | os.PathLike, dtype: str = "float32") -> tuple[d
     raise WeightConversionError(
         f"{p}: neither a Hugging Face InstructBLIP checkpoint (config.json + *.safetensors) nor an "
         f"Orbax checkpoint written by hirt_jax.weights.convert_instructblip (with {_META_FILE})")
-
-
-def main(argv=None) -> None:
-    """``python -m hirt_jax.weights HF_DIR OUT_DIR [--dtype bfloat16]``."""
-    import argparse
-
-    p = argparse.ArgumentParser(description="Convert a HF InstructBLIP-Vicuna checkpoint to an "
-                                            "Orbax checkpoint of the hirt_jax VLM")
-    p.add_argument("hf_dir")
-    p.add_argument("out_dir")
-    p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
-    a = p.parse_args(argv)
-    from envs_mjx._paths import dir_problem
-    if problem := dir_problem(a.out_dir):
-        raise SystemExit(f"error: OUT_DIR {a.out_dir}: {problem}")
-    try:
-        overrides, params = convert_instructblip(a.hf_dir, dtype=a.dtype, save_to=a.out_dir)
-    except WeightConversionError as e:
-        raise SystemExit(f"error: {e}")
-    import jax
-
-    n = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
-    print(json.dumps({"out": str(Path(a.out_dir).absolute()), "params": n, "dtype": a.dtype,
-                      "overrides": overrides}))

@@ -57,7 +57,8 @@ def main(argv=None) -> int:
     env = make_env(a.task, a.split, cfg)
     keys = jax.random.split(jax.random.PRNGKey(a.seed), a.batch)
     t0 = time.time()
-    final, obs = jax.jit(jax.vmap(lambda k: env.expert_episode(k, lambda s, _a, _s2: s.obs, n_steps=a.steps)))(keys)
+    episode = jax.vmap(lambda k: env.expert_episode(k, lambda s, _a, _s2: s.obs, n_steps=a.steps))
+    final, obs = jax.jit(episode)(keys)
     jax.block_until_ready(final)
     print(f"compiled + ran {a.batch} x {a.steps} steps in {time.time() - t0:.1f} s")
     cams = env.cfg.cameras

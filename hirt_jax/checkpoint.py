@@ -210,8 +210,9 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 def check_compatible(saved_config: dict, config: dict, saved_meta: dict, demos) -> None:
     """Raise CheckpointError unless a run with `config` may resume from `saved_config`."""
     diffs = _diff(saved_config.get("model"), config.get("model"), "model.")
-    st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in train_config.RESUME_MAY_CHANGE}
-    ct = {k: v for k, v in (config.get("train") or {}).items() if k not in train_config.RESUME_MAY_CHANGE}
+    may_change = train_config.RESUME_MAY_CHANGE
+    st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in may_change}
+    ct = {k: v for k, v in (config.get("train") or {}).items() if k not in may_change}
     diffs += _diff(st, ct, "train.")
     if saved_config.get("model_api") != config.get("model_api"):
         diffs.append("model_api")

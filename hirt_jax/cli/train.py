@@ -153,7 +153,7 @@ def ensure_demos(path: str, default: bool, recipe: RC.Recipe, tasks: list[str], 
     cfg = EnvConfig(image_size=recipe.image_size)
     try:
         recording.record(tasks, episodes, "seen", path, batch=min(recipe.record_batch, episodes), cfg=cfg,
-                      progress=progress, log=log, action_noise=recipe.action_noise)
+                         progress=progress, log=log, action_noise=recipe.action_noise)
     except (ValueError, dataset.DatasetError) as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
     log(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)

@@ -12,8 +12,6 @@ one JSON line.
 """
 from __future__ import annotations
 
-import hirt_jax  # noqa: F401  (XLA flag before jax)
-
 import argparse
 import json
 import os
@@ -21,17 +19,16 @@ import time
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")   # workers share the device
 
+from envs_mjx import runtime
+runtime.setup()   # before jax: XLA flags, third-party noise filters
+from _models import add_model_args, random_weights
 from hirt_jax import speed
 
 
 def main(argv=None):
     from envs_mjx.tasks import FAMILIES
     p = argparse.ArgumentParser()
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--variant", default="hirt")
-    p.add_argument("--ckpt", default=None)
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="model config overrides of the random-weight preset, e.g. compute_dtype=bfloat16")
+    add_model_args(p)
     p.add_argument("--tasks", nargs="+", default=None,
                    help="default: every family (random weights) or the checkpoint's tasks")
     p.add_argument("--intervals", type=int, nargs="+", default=[1, 2, 4, 6, 8])
@@ -45,13 +42,10 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
 
-    from envs_mjx._cache import enable_compilation_cache
-    enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
+    runtime.enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off for a cold timing
     from hirt_jax import evaluate as E
     t0 = time.perf_counter()
-    from hirt_jax.models import parse_sets
-    random_weights = None if a.ckpt else dict(preset=a.preset, variant=a.variant,
-                                              overrides=parse_sets(a.set))
+    rw = random_weights(a)
     tasks = a.tasks or (None if a.ckpt else sorted(FAMILIES))
 
     def log(msg):
@@ -60,7 +54,7 @@ def main(argv=None):
     recs = E.evaluate(a.ckpt, tasks=tasks, intervals=a.intervals, episodes=a.episodes,
                       batch_size=a.batch_size, split=a.split, speed_calls=a.speed_calls,
                       compile_workers=a.compile_workers, processes=a.processes,
-                      random_weights=random_weights, log=log)
+                      random_weights=rw, log=log)
     if not recs:
         raise SystemExit("eval sweep: no records")
     total = time.perf_counter() - t0

@@ -1,7 +1,7 @@
-"""Training library: config, loss, data-parallel jitted step, the training loop.
+"""Training library: loss, data-parallel jitted step, the training loop.
 
-    api = model_api("hirt_jax.models")            # or "toy" (tiny stand-in, tests/benches)
-    mcfg, tcfg = make_configs(api, "tiny", "hirt", steps=..., sets=["lr_policy=1e-3"])
+    api = train_config.model_api("hirt_jax.models")
+    mcfg, tcfg = train_config.make_configs(api, "tiny", "hirt", ["lr_policy=1e-3"], steps=...)
     result = train(run_dir, api, mcfg, tcfg, demos, resume=False)
 
 Loss (paper, "Training Objective"): mean over the batch of ||â_pos − a_pos||² (on Δxyz
@@ -19,13 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 import json
 import math
-import numbers
 import os
 import time
-import types
 from typing import Any
 
 import jax
@@ -36,231 +33,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from hirt_jax import data as D
 from hirt_jax import optim
-from hirt_jax.models.config import parse_value
-
-
-class TrainError(RuntimeError):
-    """A configuration / input problem (message is one line)."""
+from hirt_jax.train_config import TrainConfig, TrainError, config_to_dict
 
 
 class NonFiniteLoss(TrainError):
     """Training hit a non-finite loss or update; the last good checkpoint is kept."""
-
-
-def check_int(name: str, v, lo: int, hi: int | None = None) -> None:
-    """TrainError unless v is an integer (not a bool) in [lo, hi]."""
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo or (hi is not None and v > hi):
-        want = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
-        raise TrainError(f"{name}={v!r}: want {want}")
-
-
-def check_float(name: str, v, lo: float, hi: float = math.inf, *, hi_open: bool = False) -> None:
-    """TrainError unless v is a finite real number (not a bool) in [lo, hi] ([lo, hi) if hi_open)."""
-    ok = (not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v) and v >= lo
-          and (v < hi if hi_open else v <= hi))
-    if not ok:
-        rng = f">= {lo}" if hi == math.inf else f"in [{lo}, {hi}{')' if hi_open else ']'}"
-        raise TrainError(f"{name}={v!r}: want a finite number {rng}")
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 2000               # train (micro-)steps
-    batch_size: int = 32            # global batch, divisible by the device count
-    lr_policy: float = 3e-4
-    lr_vlm: float = 1e-4            # LoRA / heads of the VLM
-    warmup_steps: int = 100
-    end_lr_frac: float = 0.1
-    weight_decay: float = 1e-4
-    clip_norm: float = 1.0
-    grad_accum: int = 1             # optax.MultiSteps(k) when > 1
-    seed: int = 0
-    val_fraction: float = 0.1       # held-out episodes
-    val_batches: int = 2            # fixed validation windows = val_batches * batch_size
-    val_every: int = 250            # validation + checkpoint every M steps (and at the end)
-    log_every: int = 25
-    keep_last: int = 3              # checkpoints kept besides the best-by-val
-    aug_shift: int = 0              # random shift in pixels (0 = off)
-    aug_jitter: float = 0.0         # colour jitter strength (0 = off)
-    # Weight of the auxiliary target loss: MSE of the policy's aux head (policy.aux_target)
-    # against the demos' privileged target position, normalised per axis (0 = off).
-    aux_target_weight: float = 0.0
-    data_on_device: str = "auto"    # auto | device | host
-    device_data_max_frac: float = 0.5   # 'auto' keeps data on device if it uses < this share
-    prefetch: int = 2               # host loader queue depth
-    image_size: int = 0             # expected demo image size (0 = take the data's)
-    vlm_weights: str = ""           # pretrained VLM (HF InstructBLIP dir or converted Orbax dir), merged at init
-    # bf16 compute: the model config's `compute_dtype` (params stay f32 master weights; the
-    # loss casts a bf16 copy, so the gradient flows back to the f32 leaves).
-
-    def __post_init__(self):
-        self.validate()
-
-    def validate(self) -> "TrainConfig":
-        """Every field in its range (raises TrainError naming the field and the range)."""
-        for name in ("steps", "batch_size", "grad_accum", "val_batches", "val_every", "log_every",
-                     "keep_last", "prefetch"):
-            check_int(name, getattr(self, name), 1)
-        for name in ("warmup_steps", "aug_shift", "image_size"):
-            check_int(name, getattr(self, name), 0)
-        check_int("seed", self.seed, 0, 2 ** 31 - 1)
-        for name in ("lr_policy", "lr_vlm", "weight_decay", "clip_norm", "aux_target_weight"):  # 0 = off
-            check_float(name, getattr(self, name), 0.0)
-        for name in ("end_lr_frac", "aug_jitter", "device_data_max_frac"):
-            check_float(name, getattr(self, name), 0.0, 1.0)
-        check_float("val_fraction", self.val_fraction, 0.0, 1.0, hi_open=True)
-        if self.data_on_device not in ("auto", "device", "host"):
-            raise TrainError(f"data_on_device={self.data_on_device!r}; choose auto, device or host")
-        if not isinstance(self.vlm_weights, str):
-            raise TrainError(f"vlm_weights={self.vlm_weights!r}: want a path string")
-        return self
-
-
-# Train fields that may change between a run and its --resume.
-RESUME_MAY_CHANGE = ("steps", "log_every", "data_on_device", "prefetch", "device_data_max_frac",
-                     "val_every", "keep_last")
-
-
-# ----------------------------------------------------------------------------- model API
-
-
-@dataclasses.dataclass(frozen=True)
-class ToyConfig:
-    """Config of the toy model: the fields the pipeline reads from a HiRTConfig."""
-    preset: str = "toy"
-    variant: str = "hirt"
-    context_len: int = 3
-    async_sampling: bool = True
-    latent_dim: int = 16
-    hidden: int = 64
-    max_text_len: int = 32
-    compute_dtype: str = "float32"
-    policy_inputs = ("wrist",)
-
-    def __post_init__(self):
-        for name in ("context_len", "latent_dim", "hidden", "max_text_len"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}={v!r}: want an integer >= 1")
-        if self.compute_dtype not in ("float32", "bfloat16", "float16"):
-            raise ValueError(f"compute_dtype={self.compute_dtype!r}; choose float32, bfloat16 or float16")
-
-
-def _toy_init(cfg: ToyConfig, key):
-    k = jax.random.split(key, 6)
-    n = lambda kk, s, sc=0.3: sc * jax.random.normal(kk, s, jnp.float32)  # noqa: E731
-    feat = 4 * 4 * 3
-    return {"vlm": {"base": {"tok": n(k[0], (259, 8))},
-                    "head": {"w": n(k[1], (feat + 8, cfg.latent_dim)), "b": jnp.zeros(cfg.latent_dim)}},
-            "policy": {"w1": n(k[2], (2 * feat + cfg.latent_dim, cfg.hidden)), "b1": jnp.zeros(cfg.hidden),
-                       "w2": n(k[3], (cfg.hidden, 4), 0.1), "b2": jnp.zeros(4)}}
-
-
-def _pool(img):  # uint8 [..., H, W, 3] -> f32 [..., 48]
-    x = img.astype(jnp.float32) / 255.0
-    H, W = x.shape[-3], x.shape[-2]
-    x = x.reshape(*x.shape[:-3], 4, H // 4, 4, W // 4, 3).mean((-4, -2))
-    return x.reshape(*x.shape[:-3], 48)
-
-
-def _toy_vlm_latent(cfg, params, image, tokens):
-    p = params["vlm"]
-    emb = jnp.take(p["base"]["tok"], tokens, axis=0)
-    m = (tokens != 0)[..., None].astype(emb.dtype)
-    txt = (emb * m).sum(1) / jnp.maximum(m.sum(1), 1)
-    h = jnp.concatenate([_pool(image).astype(emb.dtype), txt], -1)
-    return jnp.tanh(h @ p["head"]["w"] + p["head"]["b"])
-
-
-def _toy_policy_action(cfg, params, frames, frame_mask, latent):
-    p = params["policy"]
-    f = _pool(frames).astype(p["w1"].dtype)                       # [B, T, 48]
-    m = frame_mask[..., None].astype(f.dtype)
-    mean = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
-    h = jax.nn.gelu(jnp.concatenate([f[:, -1], mean, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])
-    out = h @ p["w2"] + p["b2"]
-    return out[:, :3], out[:, 3]
-
-
-def _toy_trainable(cfg, params):
-    t = jax.tree_util.tree_map(lambda _: True, params)
-    t["vlm"]["base"] = jax.tree_util.tree_map(lambda _: False, params["vlm"]["base"])
-    return t
-
-
-def _toy_get_config(preset="toy", variant="hirt", **overrides):
-    cfg = ToyConfig(variant=variant, async_sampling=variant != "hirt-as",
-                    context_len=1 if variant in ("hirt-ic", "vanilla-vla") else 3)
-    names = [f.name for f in dataclasses.fields(ToyConfig)]
-    bad = [k for k in overrides if k not in names]
-    if bad:
-        raise ValueError(f"unknown config field {bad[0]!r}; valid: {names}")
-    return dataclasses.replace(cfg, **overrides)
-
-
-# Registered Models APIs: a name from the command line or a checkpoint must be one of these;
-# no module is ever imported from a free string (a checkpoint is data, not code).
-MODEL_APIS = ("hirt_jax.models", "hirt_jax.models.state_policy", "toy")
-
-
-def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
-    """The Models API of docs/ARCHITECTURE.md as a namespace: name, get_config(preset,
-    variant, **overrides), config_from_dict(d), init_params, vlm_latent, policy_action,
-    trainable_mask, tokenize. "toy" is a tiny pure-jnp stand-in with the same contract.
-    A name outside MODEL_APIS raises TrainError."""
-    if not isinstance(name, str) or name not in MODEL_APIS:
-        raise TrainError(f"unknown model API {name!r}; registered: {', '.join(MODEL_APIS)}")
-    from hirt_jax.text import tokenize
-    if name == "toy":
-        return types.SimpleNamespace(
-            name="toy", get_config=_toy_get_config, config_from_dict=lambda d: ToyConfig(**d),
-            init_params=_toy_init, vlm_latent=_toy_vlm_latent, policy_action=_toy_policy_action,
-            trainable_mask=_toy_trainable, tokenize=tokenize)
-    m = importlib.import_module(name)
-
-    def from_dict(d):
-        d = dict(d)
-        return m.get_config(d.pop("preset"), d.pop("variant"), **d)
-
-    return types.SimpleNamespace(
-        name=name, get_config=m.get_config, config_from_dict=from_dict, init_params=m.init_params,
-        vlm_latent=m.vlm_latent, policy_action=m.policy_action, trainable_mask=m.trainable_mask,
-        tokenize=tokenize, policy_action_aux=getattr(m, "policy_action_aux", None))
-
-
-def config_to_dict(cfg) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_kwargs):
-    """Build (model cfg, TrainConfig). `sets`: "key=value" strings; a key naming a
-    TrainConfig field sets it, otherwise it goes to the model config ("latent_dim=32",
-    "policy.context_len=3" or "policy__context_len=3"). Values are parsed as JSON when
-    possible ("1e-3", "true", "[1, 2]"), else taken as strings. Raises TrainError."""
-    tnames = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    tupd, mupd = dict(train_kwargs), {}
-    for s in sets:
-        if "=" not in s:
-            raise TrainError(f"--set {s!r}: want key=value")
-        k, v = s.split("=", 1)
-        k, val = k.strip(), parse_value(v.strip())
-        if k in tnames:
-            cur = getattr(TrainConfig(), k)
-            if isinstance(cur, float) and isinstance(val, int) and not isinstance(val, bool):
-                val = float(val)
-            if isinstance(cur, str) and not isinstance(val, str):
-                val = str(v.strip())
-            if type(val) is not type(cur):
-                raise TrainError(f"--set {k}: want {type(cur).__name__}, got {v.strip()!r}")
-            tupd[k] = val
-        else:
-            mupd[k.replace(".", "__")] = val
-    try:
-        mcfg = api.get_config(preset, variant, **mupd)
-    except (ValueError, TypeError) as e:
-        raise TrainError(str(e).splitlines()[0]) from None
-    tcfg = dataclasses.replace(TrainConfig(), **tupd).validate()
-    return mcfg, tcfg
 
 
 # ----------------------------------------------------------------------------- loss / step
@@ -291,10 +68,6 @@ def truncate_metrics(path: str, step: int) -> None:
     with open(tmp, "w") as f:
         f.writelines(keep)
     os.replace(tmp, path)
-
-
-def compute_dtype(mcfg, tcfg) -> str:
-    return getattr(mcfg, "compute_dtype", "float32") or "float32"
 
 
 def cast_floating(tree, dtype):
@@ -408,7 +181,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
                               warmup_steps=tcfg.warmup_steps, total_steps=tcfg.steps,
                               weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm,
                               end_lr_frac=tcfg.end_lr_frac, grad_accum=tcfg.grad_accum)
-    dtype = compute_dtype(mcfg, tcfg)
+    dtype = mcfg.compute_dtype
     key = jax.random.PRNGKey(tcfg.seed)
 
     def step_fn(state, data, step, stats):
@@ -636,7 +409,7 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
     loader = None if setup.on_device or step >= end else host_loader(setup, step)
     bar = None
     if progress:   # a tqdm bar on a terminal, plain periodic lines otherwise
-        from hirt_jax.console import progress_bar
+        from envs_mjx.console import progress_bar
         bar = progress_bar(total=tcfg.steps, initial=step, desc="train", unit="step", log=log)
     history, val_loss, pending = [], None, []
     last_t, last_s = time.perf_counter(), step

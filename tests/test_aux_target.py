@@ -8,9 +8,10 @@ import pytest
 
 from hirt_jax import data as D
 from hirt_jax import models as M
+from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
-API = TL.model_api()
+API = TC.model_api()
 SMALL = ["policy.context_len=2", "policy.stages=[[1,3,2,8,1],[2,3,2,16,1]]", "policy.head_channels=0",
          "vit.image_size=16", "vit.depth=1", "lm.depth=1", "qformer.num_layers=1"]
 
@@ -52,9 +53,9 @@ def test_aux_head_only_with_the_flag_and_never_changes_the_action():
 
 def test_aux_weight_without_the_head_is_refused_before_compiling():
     demos, _ = _demos_with_targets()
-    mcfg, tcfg = TL.make_configs(API, "tiny", "hirt", [*SMALL, "aux_target_weight=1.0"], steps=2,
+    mcfg, tcfg = TC.make_configs(API, "tiny", "hirt", [*SMALL, "aux_target_weight=1.0"], steps=2,
                                  batch_size=4)
-    with pytest.raises(TL.TrainError, match="policy.aux_target=true"):
+    with pytest.raises(TC.TrainError, match="policy.aux_target=true"):
         TL.build(API, mcfg, tcfg, demos)
 
 

@@ -21,20 +21,22 @@ import pytest
 import _kill_child
 from envs_mjx import dataset as ds
 from envs_mjx import record as rec
+from envs_mjx import recording
 from hirt_jax import checkpoint as C
 from hirt_jax import data as D
 from hirt_jax import evaluate as E
+from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-API = TL.model_api("toy")
+API = TC.model_api("toy")
 DEMOS = D.synthetic_demos(6, (6, 10), 16, seed=1)
 BASE = dict(steps=8, batch_size=4, val_every=2, log_every=1, warmup_steps=2, val_fraction=0.2,
             val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, keep_last=1)   # = _kill_child.CFG
 
 
 def _cfg(**kw):
-    return TL.make_configs(API, "toy", "hirt", **{**BASE, **kw})
+    return TC.make_configs(API, "toy", "hirt", **{**BASE, **kw})
 
 
 def _train(run, **kw):
@@ -146,10 +148,10 @@ def test_checkpoint_names_no_module_to_import(tmp_path):
     with pytest.raises(E.EvalError, match="unknown model API"):
         E.load_agent(str(run))
     assert "this" not in sys.modules
-    with pytest.raises(TL.TrainError, match="registered: hirt_jax.models, .*toy"):
-        TL.model_api("os")
-    with pytest.raises(TL.TrainError):
-        TL.model_api(["toy"])
+    with pytest.raises(TC.TrainError, match="registered: hirt_jax.models, .*toy"):
+        TC.model_api("os")
+    with pytest.raises(TC.TrainError):
+        TC.model_api(["toy"])
 
 
 def test_metrics_truncated_to_the_restored_step(tmp_path):
@@ -201,17 +203,17 @@ def test_non_finite_update_is_never_saved(tmp_path, monkeypatch):
     ["image_size=-16"], ["latent_dim=0"], ["hidden=-1"]])
 def test_config_refuses_nonsense(sets):
     key = sets[0].split("=")[0]
-    with pytest.raises(TL.TrainError, match=key) as e:
-        TL.make_configs(API, "toy", "hirt", sets, steps=4, batch_size=4)
+    with pytest.raises(TC.TrainError, match=key) as e:
+        TC.make_configs(API, "toy", "hirt", sets, steps=4, batch_size=4)
     _one_line(str(e.value))
 
 
 def test_model_and_env_configs_refuse_nonsense():
-    api = TL.model_api("hirt_jax.models")
+    api = TC.model_api("hirt_jax.models")
     for s in ("latent_dim=0", "vit.layer_norm_eps=NaN", "lm.rope_theta=-1", "policy.mlp_dim=0",
               "lora.alpha=Infinity", "max_text_len=-4"):
-        with pytest.raises(TL.TrainError, match=s.split("=")[0]):
-            TL.make_configs(api, "tiny", "hirt", [s])
+        with pytest.raises(TC.TrainError, match=s.split("=")[0]):
+            TC.make_configs(api, "tiny", "hirt", [s])
     from envs_mjx.env import EnvConfig
     for kw in ({"solver_iterations": 0}, {"ls_iterations": -1}, {"ctrl_dt": float("nan")},
                {"max_delta": float("inf")}, {"episode_length": 2.5}):
@@ -234,7 +236,7 @@ def _dataset(path, H=16, S=3):
     meta = {"format_version": ds.FORMAT_VERSION, "image_size": H, "state_dim": S}
     meta["hash_fields"] = sorted(meta)
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
-    rec.write_shard(os.path.join(path, "shard-00000.h5"), _eps(2, 3, H, S), meta["config_hash"], H, S)
+    ds.write_shard(os.path.join(path, "shard-00000.h5"), _eps(2, 3, H, S), meta["config_hash"], H, S)
     meta.update(shards=["shard-00000.h5"], n_steps=6, complete=True)
     with open(os.path.join(path, ds.META_NAME), "w") as f:
         json.dump(meta, f)
@@ -278,13 +280,13 @@ def test_record_resume_refuses_foreign_or_damaged_shards(tmp_path):
     out = tmp_path / "rec"
     os.makedirs(out)
     shard = out / "shard-00000.h5"
-    rec.write_shard(str(shard), _eps(1, 2, 16, 3), "feedfeedfeedfeed", 16, 3)
+    ds.write_shard(str(shard), _eps(1, 2, 16, 3), "feedfeedfeedfeed", 16, 3)
     for expect in ("different recordings", "unreadable HDF5 shard"):
         if expect == "unreadable HDF5 shard":
             shard.write_bytes(shard.read_bytes()[:2000])
         before = _snapshot(out)
         with pytest.raises(ds.DatasetError) as e:
-            rec.record(["reach/red"], 1, "seen", str(out), batch=1, cfg=EnvConfig(image_size=16),
+            recording.record(["reach/red"], 1, "seen", str(out), batch=1, cfg=EnvConfig(image_size=16),
                        progress=False)
         msg = _one_line(str(e.value))
         assert expect in msg and "delete shard-00000.h5 to re-record it" in msg, msg
@@ -367,7 +369,7 @@ def _container(path, demos):
             "env_config": {"image_size": int(demos.wrist.shape[1])}}
     meta["hash_fields"] = sorted(meta)
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
-    rec.write_shard(os.path.join(path, "shard-00000.h5"), eps, meta["config_hash"],
+    ds.write_shard(os.path.join(path, "shard-00000.h5"), eps, meta["config_hash"],
                     meta["image_size"], meta["state_dim"])
     meta.update(shards=["shard-00000.h5"], n_steps=int(len(demos.action)), complete=True)
     with open(os.path.join(path, ds.META_NAME), "w") as f:

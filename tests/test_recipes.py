@@ -1,19 +1,16 @@
 """Named recipes: valid configs for their own model, and train.py fills left-out flags from them."""
 import os
-import runpy
 
 import pytest
 
 from hirt_jax import recipes as RC
-from hirt_jax import train_lib as TL
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from hirt_jax import train_config as TC
 
 
 @pytest.mark.parametrize("name", sorted(RC.RECIPES))
 def test_every_recipe_builds_valid_configs(name):
     r = RC.get_recipe(name)
-    mcfg, tcfg = r.configs(TL.model_api(r.model_api))
+    mcfg, tcfg = r.configs(TC.model_api(r.model_api))
     assert (tcfg.steps, tcfg.batch_size) == (r.steps, r.batch_size)
     assert mcfg.preset == r.preset and mcfg.variant == r.variant
     assert r.data_dir == os.path.join("demos", name)
@@ -26,7 +23,7 @@ def test_unknown_recipe_is_refused():
 
 
 def test_train_cli_takes_the_recipes_values_and_flags_win():
-    parse = runpy.run_path(os.path.join(ROOT, "train.py"))["parse_args"]
+    from hirt_jax.cli.train import parse_args as parse
     a = parse([])
     r = RC.get_recipe("cpu")
     assert (a.recipe, a.steps, a.batch_size, a.preset, a.variant) == ("cpu", r.steps, r.batch_size, "tiny", "hirt")

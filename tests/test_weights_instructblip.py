@@ -5,8 +5,6 @@ No download: a tiny random InstructBlipForConditionalGeneration is built from a 
 and saved with ``save_pretrained``. torch / transformers are test-only (the ``parity`` extra);
 tests that need them skip cleanly when absent.
 """
-import hirt_jax  # noqa: F401  (sets XLA flags before jax)
-
 import json
 import shutil
 from pathlib import Path
@@ -390,7 +388,7 @@ def test_hub_style_7b_config_reproduces_the_instructblip_7b_preset(tmp_path):
 
 
 def test_cli_converts_to_orbax(reference, tmp_path, capsys):
-    from hirt_jax.weights.instructblip import main
+    from hirt_jax.weights.__main__ import main
 
     _, ckpt = reference
     main([str(ckpt), str(tmp_path / "out"), "--dtype", "float32"])

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_mjx.tasks.base import COLOUR_NAMES, TaskArgs
+from envs_mjx.tasks.base import COLOUR_NAMES, SPLITS, TaskArgs
 
 N_COLOURS = len(COLOUR_NAMES)
 NEUTRAL_RGBA = "0.5 0.5 0.5 1"
@@ -34,7 +34,7 @@ def _pair_table(split: str, fixed: tuple[int, int]) -> np.ndarray:
             continue
         pairs.append((a, b))
     both_fixed = fixed[0] >= 0 and fixed[1] >= 0
-    if not both_fixed and split in ("seen", "unseen-scene", "unseen-combo"):
+    if not both_fixed and split in SPLITS:
         want = split == "unseen-combo"
         pairs = [p for p in pairs if held_out(*p) == want] or pairs
     return np.asarray(pairs, np.int32)
@@ -175,9 +175,10 @@ def block_pos(fam, data, name: str) -> jax.Array:
 
 # Pick-and-place phase machine (expert state = (phase, timer) int32). Phases:
 APPROACH, DESCEND, CLOSE, CARRY, LOWER, RELEASE = range(6)
+_NO_LEAD = np.zeros(3, np.float32)   # a host constant: importing a task starts no jax backend
 
 
-def pick_place_expert(ee, width, block, goal, es, lead=jnp.zeros(3), carry_h=0.10, place_z=None):
+def pick_place_expert(ee, width, block, goal, es, lead=_NO_LEAD, carry_h=0.10, place_z=None):
     """Scripted grasp of `block` [3] and transport to above `goal` [3] (then lower to
     place_z and release; place_z=None: just hold it at goal). Returns (action [4], es)."""
     phase, timer = es

@@ -9,6 +9,7 @@ compiles run in parallel. Run with HIRT_JAX_CACHE_DIR unset or off: nothing is c
 
 Prints one JSON line and a table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,8 @@ import json
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 
@@ -34,6 +36,7 @@ def main(argv=None):
 
     from envs_mjx.env import EnvConfig, make_env
     from hirt_jax.evaluate import random_agent
+
     ag = random_agent(a.preset, a.variant)
     env = make_env(a.task, "seen", EnvConfig())
     sch = R.Schedule.ideal(int(env.episode_length), 1)
@@ -45,12 +48,18 @@ def main(argv=None):
     t1 = time.perf_counter()
     lowered.compile()
     t2 = time.perf_counter()
-    row = {"preset": a.preset, "task": a.task, "batch": a.batch, "steps": int(env.episode_length),
-           "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1, **speed.hardware_info()}
+    row = {
+        "preset": a.preset,
+        "task": a.task,
+        "batch": a.batch,
+        "steps": int(env.episode_length),
+        "trace_lower_s": t1 - t0,
+        "xla_compile_s": t2 - t1,
+        **speed.hardware_info(),
+    }
     print(json.dumps(row))
     print(f"{'preset':>8s} {'task':>10s} {'batch':>6s} {'trace+lower s':>14s} {'XLA compile s':>14s}")
-    print(f"{a.preset:>8s} {a.task:>10s} {a.batch:6d} {row['trace_lower_s']:14.1f} "
-          f"{row['xla_compile_s']:14.1f}")
+    print(f"{a.preset:>8s} {a.task:>10s} {a.batch:6d} {row['trace_lower_s']:14.1f} {row['xla_compile_s']:14.1f}")
 
 
 if __name__ == "__main__":

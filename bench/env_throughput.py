@@ -5,6 +5,7 @@
 Runs `steps` control steps (each 10 MJX substeps) of `batch` envs in one jitted lax.scan
 with random actions; reports env-steps/s = batch * steps / wall time (after compile).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,9 +14,9 @@ import sys
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
-import jax.numpy as jnp
 
 from envs_mjx.env import EnvConfig, make_env
 
@@ -30,6 +31,7 @@ def measure(task: str, batch: int, steps: int, render: bool, size: int, reps: in
         def body(s, a):
             s = jax.vmap(env.step)(s, a)
             return s, s.obs["front"][:, 0, 0, 0].sum() if render else s.reward.sum()
+
         s, tr = jax.lax.scan(body, s, acts)
         return s.data.qpos.sum() + tr.sum()
 
@@ -42,10 +44,18 @@ def measure(task: str, batch: int, steps: int, render: bool, size: int, reps: in
         t0 = time.perf_counter()
         fn(jax.random.PRNGKey(r + 1)).block_until_ready()
         best = min(best, time.perf_counter() - t0)
-    return {"task": task, "batch": batch, "steps": steps, "render": render, "image_size": size,
-            "compile_plus_first_run_s": round(compile_s, 2), "run_s": round(best, 4),
-            "env_steps_per_s": round(batch * steps / best, 2),
-            "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend()}
+    return {
+        "task": task,
+        "batch": batch,
+        "steps": steps,
+        "render": render,
+        "image_size": size,
+        "compile_plus_first_run_s": round(compile_s, 2),
+        "run_s": round(best, 4),
+        "env_steps_per_s": round(batch * steps / best, 2),
+        "device": str(jax.devices()[0].device_kind),
+        "backend": jax.default_backend(),
+    }
 
 
 def main(argv=None) -> int:
@@ -65,8 +75,10 @@ def main(argv=None) -> int:
     print(json.dumps(rows, indent=1))
     print(f"{'mode':16s} {'batch':>5s} {'steps/s':>10s} {'compile s':>10s}")
     for r in rows:
-        print(f"{'physics+render' if r['render'] else 'physics':16s} {r['batch']:5d} "
-              f"{r['env_steps_per_s']:10.1f} {r['compile_plus_first_run_s']:10.1f}")
+        print(
+            f"{'physics+render' if r['render'] else 'physics':16s} {r['batch']:5d} "
+            f"{r['env_steps_per_s']:10.1f} {r['compile_plus_first_run_s']:10.1f}"
+        )
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -8,12 +8,14 @@ The states are a deterministic function of --seed (random joint angles and objec
 positions through mujoco.mj_forward on the host, float64 -> float32), so both backends
 render exactly the same inputs; only the renderer runs on the device.
 """
+
 import argparse
 import json
 import sys
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
 import numpy as np
 
@@ -27,14 +29,15 @@ def render_states(n: int, size: int, seed: int, shadows: bool, cull_tile: int = 
 
     env = make_env("reach", "seen", EnvConfig(image_size=size, render=False))
     m = env.mj_model
-    renderer = make_renderer(m, camera_names=("front", "wrist"), height=size, width=size, shadows=shadows,
-                             cull_tile=cull_tile)
+    renderer = make_renderer(
+        m, camera_names=("front", "wrist"), height=size, width=size, shadows=shadows, cull_tile=cull_tile
+    )
     rng = np.random.default_rng(seed)
     lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
     datas = []
     for _ in range(n):
         d = mujoco.MjData(m)
-        q = rng.uniform(-1, 1, m.nq) * 0.5
+        rng.uniform(-1, 1, m.nq)  # unused draw: keeps the benchmark's joint configurations
         limited = m.jnt_limited.astype(bool)
         for j in range(m.njnt):
             adr = m.jnt_qposadr[j]
@@ -62,8 +65,11 @@ def main(argv=None):
         if x.shape != y.shape:
             sys.exit(f"render_parity: shapes differ {x.shape} vs {y.shape}; render both with the same --n/--size")
         same = np.all(x == y, axis=-1)
-        out = {"pixels": int(same.size), "identical_fraction": float(same.mean()),
-               "max_abs_diff": int(np.abs(x.astype(int) - y.astype(int)).max())}
+        out = {
+            "pixels": int(same.size),
+            "identical_fraction": float(same.mean()),
+            "max_abs_diff": int(np.abs(x.astype(int) - y.astype(int)).max()),
+        }
         print(json.dumps(out))
         return out
     if not a.save:

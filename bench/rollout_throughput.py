@@ -8,6 +8,7 @@ Compile time is reported separately; the timed number is the median of --reps ep
 
 Prints a table and one JSON line.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,7 +16,8 @@ import json
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,7 @@ def main(argv=None):
     a = p.parse_args(argv)
 
     from envs_mjx.env import EnvConfig, make_env
+
     ag = agent(a)
     vlm, policy, context, L, views = ag.vlm_fn, ag.policy, ag.context, ag.max_text_len, ag.views
     env = make_env(a.task, "seen", EnvConfig(image_size=a.image_size, episode_length=a.steps))
@@ -56,19 +59,42 @@ def main(argv=None):
             jax.block_until_ready(run(keys, tokens))
             ts.append(time.perf_counter() - t0)
         t = float(np.median(ts))
-        rows.append({"batch": b, "episode_s": t, "env_steps_per_s": b * a.steps / t,
-                     "ms_per_step": 1e3 * t / a.steps, "first_call_s": compile_s})
-        print(json.dumps({"row": rows[-1]}), flush=True)   # partial result if later rows time out
+        rows.append(
+            {
+                "batch": b,
+                "episode_s": t,
+                "env_steps_per_s": b * a.steps / t,
+                "ms_per_step": 1e3 * t / a.steps,
+                "first_call_s": compile_s,
+            }
+        )
+        print(json.dumps({"row": rows[-1]}), flush=True)  # partial result if later rows time out
     hw = speed.hardware_info()
-    print(f"rollout throughput: task {a.task}, {a.preset}/{a.variant}{' ' + a.ckpt if a.ckpt else ''}, "
-          f"k={a.interval}, {a.steps} steps, {a.image_size}px, {hw['n_devices']} x {hw['device_kind']} / {hw['cpu']}")
+    print(
+        f"rollout throughput: task {a.task}, {a.preset}/{a.variant}{' ' + a.ckpt if a.ckpt else ''}, "
+        f"k={a.interval}, {a.steps} steps, {a.image_size}px, {hw['n_devices']} x {hw['device_kind']} / {hw['cpu']}"
+    )
     print(f"{'batch':>6s} {'env steps/s':>12s} {'ms/step':>9s} {'episode s':>10s} {'1st call s':>11s}")
     for r in rows:
-        print(f"{r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['ms_per_step']:9.1f} "
-              f"{r['episode_s']:10.2f} {r['first_call_s']:11.1f}")
-    print(json.dumps({"bench": "rollout_throughput", "task": a.task, "preset": a.preset,
-                      "variant": a.variant, "interval": a.interval, "steps": a.steps,
-                      "image_size": a.image_size, "rows": rows, **hw}))
+        print(
+            f"{r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['ms_per_step']:9.1f} "
+            f"{r['episode_s']:10.2f} {r['first_call_s']:11.1f}"
+        )
+    print(
+        json.dumps(
+            {
+                "bench": "rollout_throughput",
+                "task": a.task,
+                "preset": a.preset,
+                "variant": a.variant,
+                "interval": a.interval,
+                "steps": a.steps,
+                "image_size": a.image_size,
+                "rows": rows,
+                **hw,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ Prints one JSON object and a table.
   python bench/train_throughput.py                       # tiny HiRT, batch 16, 64 px
   python bench/train_throughput.py --model toy --steps 50
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,10 +19,10 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from envs_mjx import runtime  # noqa: E402
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 from hirt_jax import data as D  # noqa: E402
 from hirt_jax import train_config as TC  # noqa: E402
@@ -39,25 +40,47 @@ def _time(fn, n: int, warmup: int = 2) -> float:
     return time.perf_counter() - t0
 
 
-def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_size: int,
-          episodes: int, length: int, sets=(), paths=("device", "host")) -> dict:
+def bench(
+    model: str,
+    preset: str,
+    variant: str,
+    batch: int,
+    steps: int,
+    image_size: int,
+    episodes: int,
+    length: int,
+    sets=(),
+    paths=("device", "host"),
+) -> dict:
     api = TC.model_api(model)
     demos = D.synthetic_demos(episodes, length, image_size)
-    res = {"model": model if model == "toy" else f"{preset}/{variant}", "batch_size": batch,
-           "image_size": image_size, "steps_timed": steps, "n_steps_data": int(len(demos.action)),
-           "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
-           "platform": jax.devices()[0].platform}
+    res = {
+        "model": model if model == "toy" else f"{preset}/{variant}",
+        "batch_size": batch,
+        "image_size": image_size,
+        "steps_timed": steps,
+        "n_steps_data": int(len(demos.action)),
+        "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+        "platform": jax.devices()[0].platform,
+    }
     res["sets"] = list(sets)
     for path in paths:
-        mcfg, tcfg = TC.make_configs(api, preset, variant, list(sets), steps=10_000, batch_size=batch,
-                                     val_fraction=0.0, data_on_device=path)
+        mcfg, tcfg = TC.make_configs(
+            api, preset, variant, list(sets), steps=10_000, batch_size=batch, val_fraction=0.0, data_on_device=path
+        )
         s = TL.build(api, mcfg, tcfg, demos)
-        res["data_mb"] = round(s.data_bytes / 2 ** 20, 1)
+        res["data_mb"] = round(s.data_bytes / 2**20, 1)
         T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
         # data path alone
         if path == "device":
-            gather = jax.jit(lambda d, st: D.gather(d, D.sample_indices(
-                D.step_key(s.key, st, 0), d["targets"], d["ep_start"], d["step_ep"], batch, T, asyn)))
+            gather = jax.jit(
+                lambda d, st: D.gather(
+                    d,
+                    D.sample_indices(
+                        D.step_key(s.key, st, 0), d["targets"], d["ep_start"], d["step_ep"], batch, T, asyn
+                    ),
+                )
+            )
             dt = _time(lambda i: gather(s.arrays_dev, jnp.int32(i)), steps)
         else:
             loader = TL.host_loader(s, 0)
@@ -69,10 +92,12 @@ def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_s
         # full train step
         state = TL.init_state(s)
         if path == "device":
+
             def one(i):
                 nonlocal state
                 state, m = s.step_fn(state, s.arrays_dev, jnp.int32(i))
                 return m["loss"]
+
             dt = _time(one, steps)
         else:
             loader = TL.host_loader(s, 0)
@@ -82,6 +107,7 @@ def bench(model: str, preset: str, variant: str, batch: int, steps: int, image_s
                 _, b = next(loader)
                 state, m = s.step_fn(state, b, jnp.int32(i))
                 return m["loss"]
+
             try:
                 dt = _time(one, steps)
             finally:
@@ -101,17 +127,26 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--length", type=int, default=50)
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override as in train.py (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override as in train.py (repeatable)",
+    )
     p.add_argument("--paths", nargs="+", choices=("device", "host"), default=["device", "host"])
     a = p.parse_args(argv)
-    r = bench(a.model, a.preset, a.variant, a.batch_size, a.steps, a.image_size, a.episodes, a.length,
-              a.sets, tuple(a.paths))
+    r = bench(
+        a.model, a.preset, a.variant, a.batch_size, a.steps, a.image_size, a.episodes, a.length, a.sets, tuple(a.paths)
+    )
     print(json.dumps(r))
     print(f"\n{'path':8} {'data only (samples/s)':>22} {'train step (samples/s)':>23} {'step ms':>9}")
     for path in a.paths:
-        print(f"{path:8} {r[path + '_data_samples_per_s']:>22.1f} {r[path + '_train_samples_per_s']:>23.1f} "
-              f"{r[path + '_train_step_ms']:>9.2f}")
+        print(
+            f"{path:8} {r[path + '_data_samples_per_s']:>22.1f} {r[path + '_train_samples_per_s']:>23.1f} "
+            f"{r[path + '_train_step_ms']:>9.2f}"
+        )
     print(f"({r['model']}, batch {r['batch_size']}, {r['image_size']} px, {r['devices']})")
 
 

@@ -1,5 +1,6 @@
 """Checks of output paths shared by the CLIs, so that a bad --out / --json is refused before
 any work starts (nothing is created or changed by a check)."""
+
 from __future__ import annotations
 
 import os

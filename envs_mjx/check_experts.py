@@ -6,6 +6,7 @@ Episode i of a task uses seed `--seed-base + i` (key = `dataset.episode_key(seed
 same keys `envs_mjx.record` uses, so a seed that succeeds here is recorded there. Writes
 {task: {"success_rate", "mean_length", "episodes", "seconds"}} to --json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,7 +16,8 @@ import sys
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
 import numpy as np
 
@@ -25,11 +27,10 @@ from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.tasks import SPLITS, resolve_tasks
 
 
-def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int,
-               cfg: EnvConfig | None = None) -> dict:
+def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int, cfg: EnvConfig | None = None) -> dict:
     env = make_env(task, split, cfg or EnvConfig(render=False))
 
-    def outcome(key):                     # one expert episode -> (success bool [], length int32 [])
+    def outcome(key):  # one expert episode -> (success bool [], length int32 [])
         s, _ = env.expert_episode(key)
         return s.success, s.step_count
 
@@ -44,9 +45,13 @@ def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int,
         succ.append(s[:n])
         length.append(ln[:n])
     succ, length = np.concatenate(succ), np.concatenate(length)
-    return {"success_rate": float(succ.mean()), "mean_length": float(length.mean()),
-            "episodes": int(episodes), "seconds": round(time.time() - t0, 2),
-            "failed_seeds": [int(x) for x in (np.arange(episodes) + seed_base)[~succ][:20]]}
+    return {
+        "success_rate": float(succ.mean()),
+        "mean_length": float(length.mean()),
+        "episodes": int(episodes),
+        "seconds": round(time.time() - t0, 2),
+        "failed_seeds": [int(x) for x in (np.arange(episodes) + seed_base)[~succ][:20]],
+    }
 
 
 def main(argv=None) -> int:
@@ -77,13 +82,17 @@ def main(argv=None) -> int:
     for t in tasks:
         r = check_task(t, a.split, a.episodes, min(a.batch, a.episodes), a.seed_base)
         results[t] = r
-        print(f"{t:24s} {a.split:13s} success {r['success_rate']:6.1%}  mean length {r['mean_length']:6.1f}"
-              f"  ({r['seconds']:.0f} s)", flush=True)
+        print(
+            f"{t:24s} {a.split:13s} success {r['success_rate']:6.1%}  mean length {r['mean_length']:6.1f}"
+            f"  ({r['seconds']:.0f} s)",
+            flush=True,
+        )
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:
-            json.dump({"split": a.split, "episodes": a.episodes, "seed_base": a.seed_base, "tasks": results},
-                      f, indent=2)
+            json.dump(
+                {"split": a.split, "episodes": a.episodes, "seed_base": a.seed_base, "tasks": results}, f, indent=2
+            )
     bad = [t for t, r in results.items() if r["success_rate"] < a.min_success]
     if bad:
         print(f"below --min-success {a.min_success}: {', '.join(bad)}", file=sys.stderr)

@@ -3,13 +3,14 @@ a terminal. (The third-party noise filters that `-v` turns off are process set-u
 `envs_mjx.runtime`.)
 
 Verbosity of the CLIs (train.py, eval.py, `python -m envs_mjx.record`): by default phase
-lines, progress, warnings and results; `-q/--quiet` keeps warnings, errors and the results (tables, summaries) and drops progress
-and phase lines; `-v/--verbose` adds the third-party output that `runtime.install_filters`
-hides and lets absl (Orbax) log at INFO.
+lines, progress, warnings and results; `-q/--quiet` keeps warnings, errors and the results
+(tables, summaries) and drops progress and phase lines; `-v/--verbose` adds the third-party
+output that `runtime.install_filters` hides and lets absl (Orbax) log at INFO.
 
 Progress (`progress_bar`): a tqdm bar when stderr is a terminal; otherwise (a log file, CI,
 a pipe) one plain line every `every_s` seconds and one at the end, on stdout.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,11 +27,19 @@ from envs_mjx.runtime import VERBOSE_ENV
 def add_verbosity_args(parser) -> None:
     """-q/--quiet and -v/--verbose (mutually exclusive) on an argparse parser."""
     g = parser.add_mutually_exclusive_group()
-    g.add_argument("-q", "--quiet", action="store_true",
-                   help="print only warnings, errors and the results (no progress or phase lines)")
-    g.add_argument("-v", "--verbose", action="store_true",
-                   help="also show third-party notices that are hidden by default (absl/Orbax INFO, "
-                        "MJX's optional-Warp import lines)")
+    g.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="print only warnings, errors and the results (no progress or phase lines)",
+    )
+    g.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also show third-party notices that are hidden by default (absl/Orbax INFO, "
+        "MJX's optional-Warp import lines)",
+    )
 
 
 def apply_verbosity(args) -> Callable[..., None]:
@@ -40,6 +49,7 @@ def apply_verbosity(args) -> Callable[..., None]:
         os.environ[VERBOSE_ENV] = "1"
         try:
             from absl import logging as absl_logging
+
             absl_logging.set_verbosity(absl_logging.INFO)
         except ImportError:  # pragma: no cover
             pass
@@ -64,8 +74,9 @@ def is_terminal(stream=None) -> bool:
 class _PlainProgress:
     """tqdm's update / set_postfix / write / close, as plain periodic lines."""
 
-    def __init__(self, total: int, initial: int, desc: str, unit: str, every_s: float,
-                 log: Callable[[str], None] | None):
+    def __init__(
+        self, total: int, initial: int, desc: str, unit: str, every_s: float, log: Callable[[str], None] | None
+    ):
         self.total, self.n, self.desc, self.unit = total, initial, desc, unit
         self.every_s, self.log = every_s, log
         self._n0, self._t0 = initial, time.perf_counter()
@@ -102,7 +113,7 @@ class _PlainProgress:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            if self.n != self._shown:       # the final count, unless just shown
+            if self.n != self._shown:  # the final count, unless just shown
                 self.write(self._line())
 
 
@@ -133,8 +144,16 @@ class _Bar:
         self._bar.close()
 
 
-def progress_bar(total: int, desc: str, unit: str = "it", initial: int = 0, enabled: bool = True,
-                 every_s: float = 30.0, log: Callable[[str], None] | None = print, stream=None):
+def progress_bar(
+    total: int,
+    desc: str,
+    unit: str = "it",
+    initial: int = 0,
+    enabled: bool = True,
+    every_s: float = 30.0,
+    log: Callable[[str], None] | None = print,
+    stream=None,
+):
     """A progress reporter with tqdm's update / set_postfix / write / close.
 
     enabled and stderr (or `stream`) is a terminal: a tqdm bar. enabled otherwise: a plain line
@@ -146,6 +165,8 @@ def progress_bar(total: int, desc: str, unit: str = "it", initial: int = 0, enab
         return _Silent(total, initial, desc, unit, every_s, log)
     if is_terminal(stream):
         from tqdm import tqdm
-        return _Bar(tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True,
-                         leave=True, file=stream))
+
+        return _Bar(
+            tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True, leave=True, file=stream)
+        )
     return _PlainProgress(total, initial, desc, unit, every_s, log)

@@ -13,6 +13,7 @@ pull toward the home posture; the joint targets are clamped inside the joint lim
 held by the position servos (gravity-compensated) over the substeps. One DLS step per
 control step converges because the target moves at most `max_delta` per step.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,14 +32,14 @@ R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], np.float
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
-    max_delta: float = 0.02                               # m per axis per control step
-    workspace_lo: tuple[float, float, float] = (0.25, -0.35, 0.015)   # EE target box (m)
+    max_delta: float = 0.02  # m per axis per control step
+    workspace_lo: tuple[float, float, float] = (0.25, -0.35, 0.015)  # EE target box (m)
     workspace_hi: tuple[float, float, float] = (0.75, 0.35, 0.45)
-    damping: float = 0.05                                 # DLS lambda
-    rot_weight: float = 0.5                               # m per rad in the 6-D error
+    damping: float = 0.05  # DLS lambda
+    rot_weight: float = 0.5  # m per rad in the 6-D error
     nullspace_gain: float = 0.1
-    max_dq: float = 0.3                                   # rad per control step (joint target step)
-    limit_margin: float = 0.02                            # rad kept away from joint limits
+    max_dq: float = 0.3  # rad per control step (joint target step)
+    limit_margin: float = 0.02  # rad kept away from joint limits
 
     def __post_init__(self):
         if not 0 < self.max_delta <= 0.1:
@@ -65,19 +66,18 @@ def _rot_error(r: jax.Array, r_des: jax.Array) -> jax.Array:
     return 0.5 * jnp.sum(jnp.cross(r.T, r_des.T), axis=0)
 
 
-def ik_step(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, idx: panda.RobotIndex,
-            cfg: ControllerConfig) -> jax.Array:
+def ik_step(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, idx: panda.RobotIndex, cfg: ControllerConfig) -> jax.Array:
     """One DLS IK step from the current arm qpos toward `ee_target` [3] -> joint targets [7].
 
     `d` must have current kinematics and com_pos (cdof), e.g. after mjx.forward.
     """
     q = d.qpos[idx.arm_qpos]
     pos, rot = ee_pose(d, idx)
-    jacp, jacr = mjx.jac(m, d, pos, idx.ee_body)                  # [nv, 3] each
+    jacp, jacr = mjx.jac(m, d, pos, idx.ee_body)  # [nv, 3] each
     jac = jnp.concatenate([jacp[idx.arm_dof].T, cfg.rot_weight * jacr[idx.arm_dof].T])  # [6, 7]
     err = jnp.concatenate([ee_target - pos, cfg.rot_weight * _rot_error(rot, jnp.asarray(R_DOWN))])
-    jjt = jac @ jac.T + cfg.damping ** 2 * jnp.eye(6)
-    jpinv = jac.T @ jnp.linalg.solve(jjt, jnp.eye(6))             # [7, 6]
+    jjt = jac @ jac.T + cfg.damping**2 * jnp.eye(6)
+    jpinv = jac.T @ jnp.linalg.solve(jjt, jnp.eye(6))  # [7, 6]
     dq = jpinv @ err
     null = jnp.eye(7) - jpinv @ jac
     dq = dq + null @ (cfg.nullspace_gain * (jnp.asarray(panda.HOME_QPOS[:7]) - q))
@@ -88,8 +88,9 @@ def ik_step(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, idx: panda.RobotInd
     return jnp.clip(q + dq, lo, hi)
 
 
-def compute_ctrl(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, grip: jax.Array,
-                 idx: panda.RobotIndex, cfg: ControllerConfig) -> jax.Array:
+def compute_ctrl(
+    m: mjx.Model, d: mjx.Data, ee_target: jax.Array, grip: jax.Array, idx: panda.RobotIndex, cfg: ControllerConfig
+) -> jax.Array:
     """Actuator controls [nu]: arm joint targets from IK + gripper opening (grip > 0.5 closes)."""
     q_des = ik_step(m, d, ee_target, idx, cfg)
     finger = jnp.where(grip > 0.5, 0.0, panda.FINGER_OPEN)
@@ -97,14 +98,16 @@ def compute_ctrl(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, grip: jax.Arra
     return ctrl.at[:7].set(q_des).at[7].set(finger)
 
 
-def solve_ik(m: mjx.Model, d: mjx.Data, ee_target: jax.Array, idx: panda.RobotIndex,
-             cfg: ControllerConfig, iters: int = 30) -> mjx.Data:
+def solve_ik(
+    m: mjx.Model, d: mjx.Data, ee_target: jax.Array, idx: panda.RobotIndex, cfg: ControllerConfig, iters: int = 30
+) -> mjx.Data:
     """Kinematics-only IK (no dynamics): set the arm qpos so the EE sits at `ee_target`.
 
     Used at reset to place the gripper; returns data with qpos updated and kinematics current.
     The loop runs iters + 1 kinematics passes and skips the last IK update, so the (costly to
     compile) kinematics appears once in the program instead of twice.
     """
+
     def body(i, d):
         d = mjx.com_pos(m, mjx.kinematics(m, d))
         q = ik_step(m, d, ee_target, idx, cfg)

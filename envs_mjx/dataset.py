@@ -12,6 +12,7 @@ Seeds: demo episode i (0-based attempt index) of a task uses seed `seed_base + i
 demo range of `envs_mjx.seeds` (record.py refuses anything else); evaluation episodes come
 from the disjoint reporting and selection ranges.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,6 +44,7 @@ class Demos:
     (ep_offset indexes the step arrays); ep_success: bool [E]; ep_task, ep_instruction:
     str [E] (numpy object arrays); meta: the parsed meta.json.
     """
+
     front: np.ndarray
     wrist: np.ndarray
     action: np.ndarray
@@ -67,8 +69,12 @@ class Demos:
         """Step arrays of episode i (views) plus its per-episode fields."""
         s = slice(int(self.ep_offset[i]), int(self.ep_offset[i] + self.ep_length[i]))
         out = {k: getattr(self, k)[s] for k in STEP_FIELDS if getattr(self, k).shape[0]}
-        out.update(task=str(self.ep_task[i]), instruction=str(self.ep_instruction[i]),
-                   seed=int(self.ep_seed[i]), success=bool(self.ep_success[i]))
+        out.update(
+            task=str(self.ep_task[i]),
+            instruction=str(self.ep_instruction[i]),
+            seed=int(self.ep_seed[i]),
+            success=bool(self.ep_success[i]),
+        )
         return out
 
 
@@ -81,12 +87,16 @@ def config_hash(payload: Any) -> str:
 def read_meta(path: str) -> dict:
     mpath = os.path.join(path, META_NAME)
     if os.path.exists(path) and not os.path.isdir(path):
-        raise DatasetError(f"dataset {path!r} is a file, not a dataset directory (give the directory "
-                           f"that holds {META_NAME} and the shards)")
+        raise DatasetError(
+            f"dataset {path!r} is a file, not a dataset directory (give the directory "
+            f"that holds {META_NAME} and the shards)"
+        )
     if not os.path.isdir(path):
         raise DatasetError(f"dataset {path!r} not found (record one with `python -m envs_mjx.record --out {path}`)")
     if not os.path.isfile(mpath):
-        raise DatasetError(f"dataset {path!r} has no {META_NAME} (incomplete recording? rerun envs_mjx.record to resume)")
+        raise DatasetError(
+            f"dataset {path!r} has no {META_NAME} (incomplete recording? rerun envs_mjx.record to resume)"
+        )
     try:
         with open(mpath) as f:
             meta = json.load(f)
@@ -96,15 +106,19 @@ def read_meta(path: str) -> dict:
         raise DatasetError(f"{mpath}: meta.json is not a JSON object (not written by envs_mjx.record?)")
     ver = meta.get("format_version")
     if ver != FORMAT_VERSION:
-        raise DatasetError(f"{mpath}: format_version {ver!r}, this loader reads {FORMAT_VERSION} (re-record the dataset)")
+        raise DatasetError(
+            f"{mpath}: format_version {ver!r}, this loader reads {FORMAT_VERSION} (re-record the dataset)"
+        )
     for k in ("config_hash", "shards", "image_size", "state_dim"):
         if k not in meta:
             raise DatasetError(f"{mpath}: meta.json lacks {k!r} (not written by envs_mjx.record?)")
     shards = meta["shards"]
     bad = [n for n in shards if not is_shard_name(n)] if isinstance(shards, list) else [shards]
     if bad:
-        raise DatasetError(f"{mpath}: shard entry {bad[0]!r} is not a file name inside the dataset "
-                           "directory (meta.json edited by hand?)")
+        raise DatasetError(
+            f"{mpath}: shard entry {bad[0]!r} is not a file name inside the dataset "
+            "directory (meta.json edited by hand?)"
+        )
     payload = {k: meta.get(k) for k in meta.get("hash_fields", [])}
     if meta.get("hash_fields") and config_hash(payload) != meta["config_hash"]:
         raise DatasetError(f"{mpath}: config_hash does not match its own env config (meta.json edited by hand?)")
@@ -113,16 +127,22 @@ def read_meta(path: str) -> dict:
 
 def is_shard_name(name) -> bool:
     """A plain file name: shards live directly in the dataset directory, never elsewhere."""
-    return (isinstance(name, str) and name not in ("", ".", "..") and os.path.basename(name) == name
-            and not any(c in name for c in "\\\0"))
+    return (
+        isinstance(name, str)
+        and name not in ("", ".", "..")
+        and os.path.basename(name) == name
+        and not any(c in name for c in "\\\0")
+    )
 
 
 def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
     import h5py
 
     if os.path.isdir(fpath):
-        raise DatasetError(f"shard {fpath!r} listed in meta.json is a directory, not an HDF5 file "
-                           "(remove it and rerun envs_mjx.record to resume)")
+        raise DatasetError(
+            f"shard {fpath!r} listed in meta.json is a directory, not an HDF5 file "
+            "(remove it and rerun envs_mjx.record to resume)"
+        )
     if not os.path.isfile(fpath):
         raise DatasetError(f"shard {fpath!r} listed in meta.json is missing (rerun envs_mjx.record to resume)")
     H = meta["image_size"]
@@ -130,13 +150,16 @@ def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
     try:
         with h5py.File(fpath, "r") as f:
             if f.attrs.get("config_hash") != meta["config_hash"]:
-                raise DatasetError(f"{fpath}: config_hash {f.attrs.get('config_hash')!r} != meta.json "
-                                   f"{meta['config_hash']!r} (shards from different recordings mixed)")
+                raise DatasetError(
+                    f"{fpath}: config_hash {f.attrs.get('config_hash')!r} != meta.json "
+                    f"{meta['config_hash']!r} (shards from different recordings mixed)"
+                )
             ver = f.attrs.get("format_version")
             ver = ver.item() if isinstance(ver, np.generic) else ver
             if not isinstance(ver, int) or ver != FORMAT_VERSION:
-                raise DatasetError(f"{fpath}: shard format_version {ver!r}, this loader reads "
-                                   f"{FORMAT_VERSION} (re-record the dataset)")
+                raise DatasetError(
+                    f"{fpath}: shard format_version {ver!r}, this loader reads {FORMAT_VERSION} (re-record the dataset)"
+                )
             missing = [k for k in STEP_FIELDS + EPISODE_FIELDS if k not in f]
             if missing:
                 raise DatasetError(f"{fpath}: missing dataset(s) {', '.join(missing)} (truncated shard?)")
@@ -158,16 +181,24 @@ def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
     except DatasetError:
         raise
     except (OSError, KeyError, ValueError) as e:
-        raise DatasetError(f"{fpath}: unreadable HDF5 shard ({e.__class__.__name__}: {str(e).splitlines()[0]})") from None
+        raise DatasetError(
+            f"{fpath}: unreadable HDF5 shard ({e.__class__.__name__}: {str(e).splitlines()[0]})"
+        ) from None
 
-    expect = {"front": ((H, H, 3), np.uint8), "wrist": ((H, H, 3), np.uint8),
-              "action": ((4,), np.float32), "state": ((S,), np.float32)}
+    expect = {
+        "front": ((H, H, 3), np.uint8),
+        "wrist": ((H, H, 3), np.uint8),
+        "action": ((4,), np.float32),
+        "state": ((S,), np.float32),
+    }
     n = out["action_shape"][0]
     for k, (tail, dt) in expect.items():
         shp, got_dt = out[k + "_shape"], out[k + "_dtype"]
         if tuple(shp[1:]) != tail or got_dt != dt or shp[0] != n:
-            raise DatasetError(f"{fpath}: {k} has shape {tuple(shp)} {got_dt}, expected [{n}, "
-                               f"{', '.join(map(str, tail))}] {np.dtype(dt)}")
+            raise DatasetError(
+                f"{fpath}: {k} has shape {tuple(shp)} {got_dt}, expected [{n}, "
+                f"{', '.join(map(str, tail))}] {np.dtype(dt)}"
+            )
     E = out["ep_length"].shape[0]
     for k in EPISODE_FIELDS:
         if out[k].shape != (E,):
@@ -181,8 +212,9 @@ def _read_shard(fpath: str, meta: dict, images: bool) -> dict:
 def check_shard(fpath: str, config_hash: str, image_size: int, state_dim: int) -> tuple[int, int]:
     """(episodes, steps) of one shard, checked as `load` checks it (config hash, format
     version, fields, shapes; images are not read). Raises DatasetError."""
-    sh = _read_shard(fpath, {"config_hash": config_hash, "image_size": image_size,
-                             "state_dim": state_dim}, images=False)
+    sh = _read_shard(
+        fpath, {"config_hash": config_hash, "image_size": image_size, "state_dim": state_dim}, images=False
+    )
     return int(sh["ep_length"].shape[0]), int(sh["action_shape"][0])
 
 
@@ -196,10 +228,14 @@ def load(path: str, images: bool = True, expected_hash: str | None = None) -> De
     meta = read_meta(path)
     known = {meta["config_hash"], *meta.get("task_hashes", {}).values()}
     if expected_hash is not None and expected_hash not in known:
-        raise DatasetError(f"dataset {path!r} was recorded with env config hash {meta['config_hash']}, "
-                           f"current env has {expected_hash} (re-record or use matching EnvConfig)")
+        raise DatasetError(
+            f"dataset {path!r} was recorded with env config hash {meta['config_hash']}, "
+            f"current env has {expected_hash} (re-record or use matching EnvConfig)"
+        )
     if not meta.get("complete", True):
-        raise DatasetError(f"dataset {path!r} is an unfinished recording (rerun the same envs_mjx.record command to resume)")
+        raise DatasetError(
+            f"dataset {path!r} is an unfinished recording (rerun the same envs_mjx.record command to resume)"
+        )
     if not meta["shards"]:
         raise DatasetError(f"dataset {path!r} has no shards (recording never finished a shard)")
     parts = [_read_shard(os.path.join(path, s), meta, images) for s in meta["shards"]]
@@ -218,11 +254,12 @@ def load(path: str, images: bool = True, expected_hash: str | None = None) -> De
     return Demos(meta=meta, **cat)
 
 
-def episode_keys(seeds) -> "jax.Array":
-    """PRNG keys [len(seeds), 2] for episode seeds (recording and evaluation both use this)."""
+def episode_keys(seeds):
+    """jax.Array of PRNG keys, uint32 [len(seeds), 2], for episode seeds (recording and evaluation both use this)."""
     import jax
     import jax.numpy as jnp
-    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(np.asarray(seeds, np.int64) % (2 ** 31), jnp.uint32))
+
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(np.asarray(seeds, np.int64) % (2**31), jnp.uint32))
 
 
 # ----------------------------------------------------------------------------- writing
@@ -269,6 +306,7 @@ def write_shard(path: str, eps: list[dict], config_hash: str, image_size: int, s
         f.create_dataset("ep_seed", data=np.array([e["seed"] for e in eps], np.int64), **kw)
         f.create_dataset("ep_success", data=np.array([e["success"] for e in eps], bool), **kw)
         f.create_dataset("ep_task", data=np.array([e["task"] for e in eps], dtype=object), dtype=strs, **kw)
-        f.create_dataset("ep_instruction", data=np.array([e["instruction"] for e in eps], dtype=object),
-                         dtype=strs, **kw)
+        f.create_dataset(
+            "ep_instruction", data=np.array([e["instruction"] for e in eps], dtype=object), dtype=strs, **kw
+        )
     os.replace(tmp, path)

@@ -5,6 +5,7 @@
 Writes DIR/episode.gif (rows = envs, columns = cameras, upscaled) and DIR/grid.png (first
 and last frame of every env, both cameras), and prints the instructions and successes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,7 +14,8 @@ import sys
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
 import numpy as np
 
@@ -62,10 +64,10 @@ def main(argv=None) -> int:
     jax.block_until_ready(final)
     print(f"compiled + ran {a.batch} x {a.steps} steps in {time.time() - t0:.1f} s")
     cams = env.cfg.cameras
-    imgs = np.stack([np.asarray(obs[c]) for c in cams], axis=2)        # [B, T, C, H, W, 3]
+    imgs = np.stack([np.asarray(obs[c]) for c in cams], axis=2)  # [B, T, C, H, W, 3]
     frames = [_tile(imgs[:, t], a.scale) for t in range(imgs.shape[1])]
     imageio.mimsave(out / "episode.gif", frames, duration=env.cfg.ctrl_dt * 1000 * 2, loop=0)
-    first_last = np.concatenate([imgs[:, 0], imgs[:, -1]], axis=1)     # [B, 2C, H, W, 3]
+    first_last = np.concatenate([imgs[:, 0], imgs[:, -1]], axis=1)  # [B, 2C, H, W, 3]
     imageio.imwrite(out / "grid.png", _tile(first_last, a.scale))
     info = jax.tree_util.tree_map(np.asarray, final.info)
     for i in range(a.batch):

@@ -16,6 +16,7 @@ steps return it unchanged), so `success`/`done` are sticky and whole episodes ru
 "nan" bool (physics went non-finite; the step was rolled back and the episode ended),
 "nan_action" bool (the last action had a NaN; it was replaced by zeros).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -37,12 +38,15 @@ from envs_mjx.tasks.base import COLOURS
 # Scene colours (table, floor, backdrop) per split. `unseen-scene` draws from palettes that
 # never appear in `seen`; none is close to an instruction colour.
 SEEN_SCENE = np.array([[0.62, 0.48, 0.34, 1], [0.30, 0.32, 0.36, 1], [0.78, 0.80, 0.84, 1]], np.float32)
-UNSEEN_SCENES = np.array([
-    [[0.36, 0.40, 0.46, 1], [0.55, 0.50, 0.42, 1], [0.92, 0.90, 0.80, 1]],   # slate table, sand floor
-    [[0.85, 0.85, 0.82, 1], [0.20, 0.22, 0.18, 1], [0.55, 0.62, 0.68, 1]],   # white table, dark floor
-    [[0.42, 0.30, 0.24, 1], [0.62, 0.64, 0.60, 1], [0.40, 0.36, 0.44, 1]],   # dark wood, grey-violet wall
-    [[0.50, 0.56, 0.48, 1], [0.40, 0.28, 0.22, 1], [0.95, 0.95, 0.95, 1]],   # sage table, brown floor
-], np.float32)
+UNSEEN_SCENES = np.array(
+    [
+        [[0.36, 0.40, 0.46, 1], [0.55, 0.50, 0.42, 1], [0.92, 0.90, 0.80, 1]],  # slate table, sand floor
+        [[0.85, 0.85, 0.82, 1], [0.20, 0.22, 0.18, 1], [0.55, 0.62, 0.68, 1]],  # white table, dark floor
+        [[0.42, 0.30, 0.24, 1], [0.62, 0.64, 0.60, 1], [0.40, 0.36, 0.44, 1]],  # dark wood, grey-violet wall
+        [[0.50, 0.56, 0.48, 1], [0.40, 0.28, 0.22, 1], [0.95, 0.95, 0.95, 1]],  # sage table, brown floor
+    ],
+    np.float32,
+)
 
 # EE start box at reset (m), unless the family's sample() returns "ee_start" [3].
 EE_START_LO = (0.36, -0.15, 0.20)
@@ -51,13 +55,13 @@ EE_START_HI = (0.56, 0.15, 0.32)
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    image_size: int = 64                          # H = W of every camera
-    ctrl_dt: float = 0.05                         # s per control step
-    n_substeps: int = 10                          # physics steps per control step (timestep = ctrl_dt / n_substeps)
-    max_delta: float = 0.02                       # m per axis per control step
-    render: bool = True                           # False: images are zeros (physics-only runs)
+    image_size: int = 64  # H = W of every camera
+    ctrl_dt: float = 0.05  # s per control step
+    n_substeps: int = 10  # physics steps per control step (timestep = ctrl_dt / n_substeps)
+    max_delta: float = 0.02  # m per axis per control step
+    render: bool = True  # False: images are zeros (physics-only runs)
     cameras: tuple[str, ...] = ("front", "wrist")
-    episode_length: int = 0                       # 0: the task family's default
+    episode_length: int = 0  # 0: the task family's default
     shadows: bool = False
     solver_iterations: int = 4
     ls_iterations: int = 6
@@ -68,8 +72,10 @@ class EnvConfig:
         if not (isinstance(self.n_substeps, int) and self.n_substeps >= 1):
             raise ValueError(f"EnvConfig.n_substeps={self.n_substeps!r} must be an int >= 1")
         if not 0.001 <= self.ctrl_dt / self.n_substeps <= 0.02:
-            raise ValueError(f"EnvConfig: physics timestep ctrl_dt/n_substeps = {self.ctrl_dt / self.n_substeps:.4g} s "
-                             "must be in [0.001, 0.02] s (default 0.05 s / 10)")
+            raise ValueError(
+                f"EnvConfig: physics timestep ctrl_dt/n_substeps = {self.ctrl_dt / self.n_substeps:.4g} s "
+                "must be in [0.001, 0.02] s (default 0.05 s / 10)"
+            )
         if not 0 < self.max_delta <= 0.1:
             raise ValueError(f"EnvConfig.max_delta={self.max_delta} must be in (0, 0.1] m")
         if isinstance(self.cameras, str) or not self.cameras:
@@ -85,10 +91,10 @@ class EnvConfig:
 @struct.dataclass
 class State:
     data: mjx.Data
-    obs: dict            # {camera: uint8 [H, W, 3], ..., "state": {name: float32 [...]}}
-    reward: jax.Array    # float32 []
-    success: jax.Array   # bool []
-    done: jax.Array      # bool []
+    obs: dict  # {camera: uint8 [H, W, 3], ..., "state": {name: float32 [...]}}
+    reward: jax.Array  # float32 []
+    success: jax.Array  # bool []
+    done: jax.Array  # bool []
     step_count: jax.Array  # int32 []
     info: dict
 
@@ -96,6 +102,7 @@ class State:
 def _zero_renderer(n_cams: int, size: int):
     def render(data, geom_rgba=None):
         return (jnp.zeros((n_cams, size, size, 3), jnp.uint8), jnp.zeros((n_cams, size, size), jnp.float32))
+
     return render
 
 
@@ -132,8 +139,10 @@ class Env:
         self.renderer = None
         if cfg.render:
             from envs_mjx import render as _render
-            self.renderer = _render.make_renderer(m, camera_names=cfg.cameras, height=cfg.image_size,
-                                                  width=cfg.image_size, shadows=cfg.shadows)
+
+            self.renderer = _render.make_renderer(
+                m, camera_names=cfg.cameras, height=cfg.image_size, width=cfg.image_size, shadows=cfg.shadows
+            )
             self.render_fn = self.renderer.render
 
         self._base_rgba = np.array(m.geom_rgba, np.float32)
@@ -170,8 +179,10 @@ class Env:
         rgba = rgba.at[self._scene_gids].set(scene)
         n = colour_ids.shape[0]
         if n != len(self._colour_gids):
-            raise ValueError(f"task {self.args.family!r}: sample() gives {n} colour_ids but "
-                             f"{len(self._colour_gids)} coloured geoms (set TaskFamily.coloured_geoms)")
+            raise ValueError(
+                f"task {self.args.family!r}: sample() gives {n} colour_ids but "
+                f"{len(self._colour_gids)} coloured geoms (set TaskFamily.coloured_geoms)"
+            )
         table = jnp.asarray(self._colour_table)
         for i, gids in enumerate(self._colour_gids):
             rgba = rgba.at[gids].set(table[colour_ids[i]])
@@ -187,10 +198,12 @@ class Env:
         rgb, _ = self.render_fn(d, info["geom_rgba"])
         obs = {cam: rgb[i] for i, cam in enumerate(self.cfg.cameras)}
         r = self.idx
-        st = {"ee_pos": d.site_xpos[r.ee_site].astype(jnp.float32),
-              "ee_target": info["ee_target"].astype(jnp.float32),
-              "finger_width": jnp.sum(d.qpos[r.finger_qpos], keepdims=True).astype(jnp.float32),
-              "qpos_arm": d.qpos[r.arm_qpos].astype(jnp.float32)}
+        st = {
+            "ee_pos": d.site_xpos[r.ee_site].astype(jnp.float32),
+            "ee_target": info["ee_target"].astype(jnp.float32),
+            "finger_width": jnp.sum(d.qpos[r.finger_qpos], keepdims=True).astype(jnp.float32),
+            "qpos_arm": d.qpos[r.arm_qpos].astype(jnp.float32),
+        }
         st.update(self.family.privileged_state(d, info["task"]))
         obs["state"] = st
         return obs
@@ -206,7 +219,7 @@ class Env:
         return self._sample_task_jit(key)
 
     def _sample_task(self, key: jax.Array) -> dict:
-        k_task = jax.random.split(key, 3)[0]      # the first of `_reset`'s three keys
+        k_task = jax.random.split(key, 3)[0]  # the first of `_reset`'s three keys
         return self.family.sample(k_task, self.args, self.split, self.mj_model)
 
     def _reset(self, key: jax.Array) -> State:
@@ -216,8 +229,10 @@ class Env:
             raise ValueError(f"task {self.args.family!r}: sample() must return 'qpos_objects' and 'colour_ids'")
         qobj = jnp.asarray(tinfo["qpos_objects"], jnp.float32).reshape(-1)
         if qobj.shape[0] != self._n_obj_qpos:
-            raise ValueError(f"task {self.args.family!r}: qpos_objects has {qobj.shape[0]} values, the scene "
-                             f"has {self._n_obj_qpos} task qpos")
+            raise ValueError(
+                f"task {self.args.family!r}: qpos_objects has {qobj.shape[0]} values, the scene "
+                f"has {self._n_obj_qpos} task qpos"
+            )
         d = mjx.make_data(self.mx)
         qpos = jnp.concatenate([jnp.asarray(panda.HOME_QPOS), qobj]).astype(d.qpos.dtype)
         d = d.replace(qpos=qpos)
@@ -231,21 +246,33 @@ class Env:
         # solve_ik left kinematics + com_pos current for this qpos (ctrl does not change them):
         # only the cameras/lights are missing (no second kinematics pass in the program).
         d = mjx.camlight(self.mx, d.replace(ctrl=ctrl))
-        info = {"task": tinfo,
-                "geom_rgba": self._geom_rgba(k_scene, jnp.asarray(tinfo["colour_ids"])),
-                "ee_target": d.site_xpos[self.idx.ee_site].astype(jnp.float32),
-                "grip": jnp.zeros((), jnp.float32),
-                "nan": jnp.zeros((), bool), "nan_action": jnp.zeros((), bool)}
+        info = {
+            "task": tinfo,
+            "geom_rgba": self._geom_rgba(k_scene, jnp.asarray(tinfo["colour_ids"])),
+            "ee_target": d.site_xpos[self.idx.ee_site].astype(jnp.float32),
+            "grip": jnp.zeros((), jnp.float32),
+            "nan": jnp.zeros((), bool),
+            "nan_action": jnp.zeros((), bool),
+        }
         success = jnp.asarray(self.family.success(d, tinfo), bool)
-        return State(data=d, obs=self._observe(d, info), reward=jnp.zeros((), jnp.float32),
-                     success=success, done=success, step_count=jnp.zeros((), jnp.int32), info=info)
+        return State(
+            data=d,
+            obs=self._observe(d, info),
+            reward=jnp.zeros((), jnp.float32),
+            success=success,
+            done=success,
+            step_count=jnp.zeros((), jnp.int32),
+            info=info,
+        )
 
     def step(self, state: State, action: jax.Array) -> State:
         """state (one env), action float32 [4] = (dx, dy, dz, grip) -> State."""
         action = jnp.asarray(action)
         if action.shape != (4,):
-            raise ValueError(f"action must have shape (4,) = (dx, dy, dz, grip) per env, got {action.shape} "
-                             "(batch envs with jax.vmap(env.step))")
+            raise ValueError(
+                f"action must have shape (4,) = (dx, dy, dz, grip) per env, got {action.shape} "
+                "(batch envs with jax.vmap(env.step))"
+            )
         if not jnp.issubdtype(action.dtype, jnp.floating):
             raise TypeError(f"action must be floating point, got {action.dtype}")
         return self._step_jit(state, action.astype(jnp.float32))
@@ -272,8 +299,15 @@ class Env:
         reward = jnp.asarray(self.family.reward(d, tinfo, success), jnp.float32)
         step_count = state.step_count + 1
         done = success | nan | (step_count >= self.episode_length)
-        new = State(data=d, obs=self._observe(d, info), reward=reward, success=success, done=done,
-                    step_count=step_count, info=info)
+        new = State(
+            data=d,
+            obs=self._observe(d, info),
+            reward=reward,
+            success=success,
+            done=done,
+            step_count=step_count,
+            info=info,
+        )
         return jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
 
     # -- host-side / expert --------------------------------------------------------------------
@@ -294,8 +328,9 @@ class Env:
     def expert_init(self) -> Any:
         return self.family.expert_init()
 
-    def expert_episode(self, key: jax.Array, keep: Callable | None = None, n_steps: int | None = None,
-                       action_noise: float = 0.0):
+    def expert_episode(
+        self, key: jax.Array, keep: Callable | None = None, n_steps: int | None = None, action_noise: float = 0.0
+    ):
         """One whole episode of the scripted expert from `reset(key)`, in one lax.scan (vmap
         over keys). Returns (final State, what `keep` kept of each step, stacked): `keep(s,
         a, s2)` gets the state before the step, the expert's action and the state after it
@@ -307,7 +342,7 @@ class Env:
         expert then corrects the drift, so the episode covers states slightly off the
         expert's own path: the states a learned policy reaches after small errors."""
         n = int(n_steps or self.episode_length)
-        k_noise = jax.random.fold_in(key, 1)      # reset keeps `key`: noise 0 = the same episode
+        k_noise = jax.random.fold_in(key, 1)  # reset keeps `key`: noise 0 = the same episode
 
         def body(carry, t):
             s, es = carry

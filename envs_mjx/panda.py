@@ -8,6 +8,7 @@ Geom collision bits (keep MJX's static contact list short):
   table plane                contype=0 conaffinity=1
   task objects               contype=1 conaffinity=1   (or 0/0 for visual markers)
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,11 +23,11 @@ ASSETS = pathlib.Path(__file__).parent / "assets"
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
 N_ARM = 7
-N_ROBOT_QPOS = 9          # 7 arm + 2 fingers; task joints follow in qpos order
+N_ROBOT_QPOS = 9  # 7 arm + 2 fingers; task joints follow in qpos order
 EE_SITE = "ee"
 # Home posture (Menagerie keyframe "home"): gripper pointing down at ~(0.31, 0, 0.49).
 HOME_QPOS = np.array([0.0, 0.0, 0.0, -1.57079, 0.0, 1.57079, -0.7853, 0.04, 0.04], np.float32)
-FINGER_OPEN = 0.04        # per-finger opening (m)
+FINGER_OPEN = 0.04  # per-finger opening (m)
 TABLE_Z = 0.0
 
 # Scene geoms whose colour the split changes (see env.py).
@@ -34,7 +35,7 @@ SCENE_GEOMS = ("table", "floor", "backdrop")
 
 FRONT_CAM_POS = (1.05, 0.45, 0.72)
 FRONT_CAM_LOOKAT = (0.45, 0.0, 0.15)
-FRONT_CAM_FOVY = 58.0   # the renderer needs one fovy for all cameras (= wrist fovy in panda.xml)
+FRONT_CAM_FOVY = 58.0  # the renderer needs one fovy for all cameras (= wrist fovy in panda.xml)
 
 
 def _lookat_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
@@ -65,10 +66,14 @@ def build_scene_xml(task_fragment: str = "", extra_xml: str = "") -> str:
     wb = panda.find("worldbody")
     for i, el in enumerate(table.find("worldbody")):
         wb.insert(i, el)
-    cam = ET.Element("camera", name="front", mode="fixed",
-                     pos=" ".join(map(str, FRONT_CAM_POS)),
-                     xyaxes=_lookat_xyaxes(FRONT_CAM_POS, FRONT_CAM_LOOKAT),
-                     fovy=str(FRONT_CAM_FOVY))
+    cam = ET.Element(
+        "camera",
+        name="front",
+        mode="fixed",
+        pos=" ".join(map(str, FRONT_CAM_POS)),
+        xyaxes=_lookat_xyaxes(FRONT_CAM_POS, FRONT_CAM_LOOKAT),
+        fovy=str(FRONT_CAM_FOVY),
+    )
     wb.insert(0, cam)
     for el in _parse_fragment(task_fragment):
         wb.append(el)
@@ -97,11 +102,12 @@ def load_model(task_fragment: str = "", extra_xml: str = "") -> mujoco.MjModel:
 @dataclasses.dataclass(frozen=True)
 class RobotIndex:
     """Static indices into an mj_model for the robot (numpy / python ints)."""
-    arm_qpos: np.ndarray        # [7] qpos addresses of the arm joints
-    arm_dof: np.ndarray         # [7] dof addresses
-    finger_qpos: np.ndarray     # [2]
-    jnt_lo: np.ndarray          # [7] arm joint lower limits
-    jnt_hi: np.ndarray          # [7]
+
+    arm_qpos: np.ndarray  # [7] qpos addresses of the arm joints
+    arm_dof: np.ndarray  # [7] dof addresses
+    finger_qpos: np.ndarray  # [2]
+    jnt_lo: np.ndarray  # [7] arm joint lower limits
+    jnt_hi: np.ndarray  # [7]
     ee_site: int
     ee_body: int
     n_act: int
@@ -117,10 +123,15 @@ def robot_index(m: mujoco.MjModel) -> RobotIndex:
         raise ValueError("Panda joints must come first in qpos (task bodies go after the robot)")
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
     return RobotIndex(
-        arm_qpos=np.asarray(qadr), arm_dof=np.asarray(m.jnt_dofadr[jid]),
+        arm_qpos=np.asarray(qadr),
+        arm_dof=np.asarray(m.jnt_dofadr[jid]),
         finger_qpos=np.asarray(m.jnt_qposadr[fid]),
-        jnt_lo=m.jnt_range[jid, 0].astype(np.float32), jnt_hi=m.jnt_range[jid, 1].astype(np.float32),
-        ee_site=int(site), ee_body=int(m.site_bodyid[site]), n_act=int(m.nu))
+        jnt_lo=m.jnt_range[jid, 0].astype(np.float32),
+        jnt_hi=m.jnt_range[jid, 1].astype(np.float32),
+        ee_site=int(site),
+        ee_body=int(m.site_bodyid[site]),
+        n_act=int(m.nu),
+    )
 
 
 def geom_id(m: mujoco.MjModel, name: str) -> int:

@@ -8,6 +8,7 @@ of --batch envs; successful episodes are kept until the task has --episodes-per-
 A killed run leaves only whole shards, and a rerun of the same command skips them; the same
 command gives the same bytes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,7 +16,8 @@ import sys
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 from envs_mjx import dataset as ds
 from envs_mjx import seeds
 from envs_mjx._paths import dir_problem
@@ -35,8 +37,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed-base", type=int, default=seeds.DEMO_SEED_BASE)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--gif", default=None, metavar="DATA_DIR", help="export GIFs of DATA_DIR into --out instead")
-    p.add_argument("--action-noise", type=float, default=0.0,
-                   help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)")
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_verbosity_args(p)
     a = p.parse_args(argv)
@@ -44,7 +50,7 @@ def main(argv=None) -> int:
         print(f"error: --out {a.out}: {problem}", file=sys.stderr)
         return 2
     apply_verbosity(a)
-    runtime.enable_compilation_cache()   # a second recording reuses the compiled expert rollouts
+    runtime.enable_compilation_cache()  # a second recording reuses the compiled expert rollouts
     try:
         if a.gif:
             for path in export_gifs(a.gif, a.out):
@@ -52,14 +58,25 @@ def main(argv=None) -> int:
             return 0
         tasks = resolve_tasks(a.tasks)
         t0 = time.time()
-        meta = record(tasks, a.episodes_per_task, a.split, a.out, a.batch, a.seed_base,
-                      EnvConfig(image_size=a.image_size), progress=not (a.no_progress or a.quiet),
-                      action_noise=a.action_noise, log=None if a.quiet else print)
+        meta = record(
+            tasks,
+            a.episodes_per_task,
+            a.split,
+            a.out,
+            a.batch,
+            a.seed_base,
+            EnvConfig(image_size=a.image_size),
+            progress=not (a.no_progress or a.quiet),
+            action_noise=a.action_noise,
+            log=None if a.quiet else print,
+        )
     except (ValueError, ds.DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"{meta['n_episodes']} episodes, {meta['n_steps']} steps in {len(meta['shards'])} shards "
-          f"-> {a.out} ({time.time() - t0:.0f} s)")
+    print(
+        f"{meta['n_episodes']} episodes, {meta['n_steps']} steps in {len(meta['shards'])} shards "
+        f"-> {a.out} ({time.time() - t0:.0f} s)"
+    )
     return 0
 
 

@@ -16,6 +16,7 @@ Step t of an episode stores the observation before action t: front/wrist frames,
 flattened privileged state (keys sorted; layout in meta["state_layout"], zero-padded to
 meta["state_dim"]) and the expert's action.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -36,7 +37,7 @@ from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.seeds import DEMO_SEED_BASE, EVAL_SEED_BASE, check_demo_seeds
 
 SHARDS_PER_TASK = 1000
-MAX_ATTEMPTS_FACTOR = 4          # give up on a task after this many attempts per wanted episode
+MAX_ATTEMPTS_FACTOR = 4  # give up on a task after this many attempts per wanted episode
 
 
 def state_layout(env) -> list[tuple[str, int]]:
@@ -55,9 +56,15 @@ def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
     """jit(vmap(episode)): keys [B, 2] -> dict of per-step arrays [B, T, ...], length [B],
     success [B], and the task info (for instructions). action_noise > 0 (metres): DART noise
     on the executed Δxyz, the stored labels stay the expert's (`Env.expert_episode`)."""
+
     def keep(s, a, s2):
-        return {"front": s.obs["front"], "wrist": s.obs["wrist"], "action": a,
-                "state": flatten_state(s.obs["state"], state_dim), "done": s2.done}
+        return {
+            "front": s.obs["front"],
+            "wrist": s.obs["wrist"],
+            "action": a,
+            "state": flatten_state(s.obs["state"], state_dim),
+            "done": s2.done,
+        }
 
     def episode(key):
         s, traj = env.expert_episode(key, keep, action_noise=action_noise)
@@ -68,8 +75,11 @@ def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
 
 
 def env_hash_payload(env) -> dict:
-    return {"env_config": dataclasses.asdict(env.cfg), "split": env.split,
-            "mjcf_sha256": hashlib.sha256(env.xml.encode()).hexdigest()}
+    return {
+        "env_config": dataclasses.asdict(env.cfg),
+        "split": env.split,
+        "mjcf_sha256": hashlib.sha256(env.xml.encode()).hexdigest(),
+    }
 
 
 def env_hash(task: str, split: str = "seen", cfg: EnvConfig | None = None) -> str:
@@ -88,14 +98,24 @@ def existing_shards(out: str, config_hash: str, image_size: int, state_dim: int)
             try:
                 found[name] = ds.check_shard(os.path.join(out, name), config_hash, image_size, state_dim)
             except ds.DatasetError as e:
-                raise ds.DatasetError(f"cannot resume into {out!r}: {e}; delete {name} to re-record "
-                                      "it or use a new --out") from None
+                raise ds.DatasetError(
+                    f"cannot resume into {out!r}: {e}; delete {name} to re-record it or use a new --out"
+                ) from None
     return found
 
 
-def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch: int = 16,
-           seed_base: int = DEMO_SEED_BASE, cfg: EnvConfig | None = None, progress: bool = True,
-           action_noise: float = 0.0, log=print) -> dict:
+def record(
+    tasks: list[str],
+    episodes_per_task: int,
+    split: str,
+    out: str,
+    batch: int = 16,
+    seed_base: int = DEMO_SEED_BASE,
+    cfg: EnvConfig | None = None,
+    progress: bool = True,
+    action_noise: float = 0.0,
+    log=print,
+) -> dict:
     """Record (or resume) a dataset; returns the final meta dict. action_noise: std (m) of
     the DART noise added to the executed Δxyz (labels stay clean; see make_batch_fn).
     progress: a bar on a terminal, periodic lines otherwise; log: where the per-task lines
@@ -119,15 +139,25 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
     layouts = {t: state_layout(e) for t, e in envs.items()}
     state_dim = max(sum(s for _, s in lay) for lay in layouts.values())
     task_hashes = {t: ds.config_hash(env_hash_payload(e)) for t, e in envs.items()}
-    meta = {"format_version": ds.FORMAT_VERSION, "tasks": tasks, "split": split,
-            "episodes_per_task": episodes_per_task, "batch": batch, "seed_base": seed_base,
-            "env_config": dataclasses.asdict(cfg), "task_hashes": task_hashes,
-            "state_layout": {t: [list(x) for x in lay] for t, lay in layouts.items()},
-            "state_dim": state_dim, "image_size": cfg.image_size,
-            "episode_length": {t: e.episode_length for t, e in envs.items()},
-            "action": ["dx", "dy", "dz", "grip"], "seed_rule": "episode seed = seed_base + attempt index per task",
-            "demo_seed_base": DEMO_SEED_BASE, "eval_seed_base": EVAL_SEED_BASE}
-    if action_noise > 0:          # absent when 0, so noise-free recordings keep their hash
+    meta = {
+        "format_version": ds.FORMAT_VERSION,
+        "tasks": tasks,
+        "split": split,
+        "episodes_per_task": episodes_per_task,
+        "batch": batch,
+        "seed_base": seed_base,
+        "env_config": dataclasses.asdict(cfg),
+        "task_hashes": task_hashes,
+        "state_layout": {t: [list(x) for x in lay] for t, lay in layouts.items()},
+        "state_dim": state_dim,
+        "image_size": cfg.image_size,
+        "episode_length": {t: e.episode_length for t, e in envs.items()},
+        "action": ["dx", "dy", "dz", "grip"],
+        "seed_rule": "episode seed = seed_base + attempt index per task",
+        "demo_seed_base": DEMO_SEED_BASE,
+        "eval_seed_base": EVAL_SEED_BASE,
+    }
+    if action_noise > 0:  # absent when 0, so noise-free recordings keep their hash
         meta["action_noise"] = float(action_noise)
     meta["hash_fields"] = sorted(k for k in meta if k != "hash_fields")
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
@@ -135,8 +165,10 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
     if os.path.exists(mpath):
         old = ds.read_meta(out)
         if old["config_hash"] != meta["config_hash"]:
-            raise ds.DatasetError(f"{out!r} holds a different recording (config hash {old['config_hash']} != "
-                                  f"{meta['config_hash']}); use a new --out or delete it")
+            raise ds.DatasetError(
+                f"{out!r} holds a different recording (config hash {old['config_hash']} != "
+                f"{meta['config_hash']}); use a new --out or delete it"
+            )
     done = existing_shards(out, meta["config_hash"], cfg.image_size, state_dim)
     shards: list[str] = []
     meta.update(shards=shards, n_steps=0, n_episodes=0, complete=False)
@@ -148,7 +180,7 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
                 break
             name = ds.SHARD_FMT.format(k * SHARDS_PER_TASK + j)
             path = os.path.join(out, name)
-            if name in done:                       # finished by an earlier run
+            if name in done:  # finished by an earlier run
                 n_ep, n_st = done[name]
             else:
                 fn = fn or make_batch_fn(env, state_dim, action_noise)
@@ -158,10 +190,19 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
                 for i in np.flatnonzero(success)[: episodes_per_task - got]:
                     L = int(length[i])
                     info_i = jax.tree_util.tree_map(lambda x: x[i], tinfo)
-                    eps.append({"front": traj["front"][i, :L], "wrist": traj["wrist"][i, :L],
-                                "action": traj["action"][i, :L], "state": traj["state"][i, :L],
-                                "length": L, "seed": int(seeds[i]), "success": True, "task": task,
-                                "instruction": env.instruction(info_i, int(seeds[i]))})
+                    eps.append(
+                        {
+                            "front": traj["front"][i, :L],
+                            "wrist": traj["wrist"][i, :L],
+                            "action": traj["action"][i, :L],
+                            "state": traj["state"][i, :L],
+                            "length": L,
+                            "seed": int(seeds[i]),
+                            "success": True,
+                            "task": task,
+                            "instruction": env.instruction(info_i, int(seeds[i])),
+                        }
+                    )
                 ds.write_shard(path, eps, meta["config_hash"], cfg.image_size, state_dim)
                 n_ep, n_st = len(eps), int(sum(e["length"] for e in eps))
             got += n_ep
@@ -172,8 +213,10 @@ def record(tasks: list[str], episodes_per_task: int, split: str, out: str, batch
             bar.update(n_ep)
         bar.write(f"{task}: {got} episodes ({time.time() - t0:.0f} s)")
         if got < episodes_per_task:
-            print(f"warning: {task}: only {got}/{episodes_per_task} successful episodes in "
-                  f"{max_attempts} attempts", file=sys.stderr)
+            print(
+                f"warning: {task}: only {got}/{episodes_per_task} successful episodes in {max_attempts} attempts",
+                file=sys.stderr,
+            )
     bar.close()
     meta["complete"] = True
     ds.write_atomic_json(mpath, meta)

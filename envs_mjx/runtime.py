@@ -32,6 +32,7 @@ executables only depend on the traced program, the XLA flags and the jax/jaxlib 
 they are reused across processes from ~/.cache/hirt_jax/jax_cache, or $HIRT_JAX_CACHE_DIR.
 Set HIRT_JAX_CACHE_DIR to "" / "0" / "off" to disable it (e.g. for timing runs).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -89,8 +90,11 @@ def configure_xla_flags() -> None:
             from jax._src import xla_bridge
 
             if xla_bridge._backends:  # noqa: SLF001
-                print("hirt_jax: warning: JAX was initialised before XLA_FLAGS was set; "
-                      "call envs_mjx.runtime.setup() before using jax", file=sys.stderr)
+                print(
+                    "hirt_jax: warning: JAX was initialised before XLA_FLAGS was set; "
+                    "call envs_mjx.runtime.setup() before using jax",
+                    file=sys.stderr,
+                )
         except Exception:  # pragma: no cover - private API moved
             pass
 
@@ -110,7 +114,7 @@ class _FilteredLoader(importlib.abc.Loader):
     def __init__(self, loader):
         self._loader = loader
 
-    def __getattr__(self, name):          # get_resource_reader, is_package, ...
+    def __getattr__(self, name):  # get_resource_reader, is_package, ...
         return getattr(self._loader, name)
 
     def create_module(self, spec):
@@ -124,8 +128,7 @@ class _FilteredLoader(importlib.abc.Loader):
             with contextlib.redirect_stdout(buf):
                 self._loader.exec_module(module)
         finally:
-            kept = [ln for ln in buf.getvalue().splitlines(keepends=True)
-                    if not _WARP_NOISE.match(ln.rstrip("\r\n"))]
+            kept = [ln for ln in buf.getvalue().splitlines(keepends=True) if not _WARP_NOISE.match(ln.rstrip("\r\n"))]
             if kept:
                 sys.stdout.write("".join(kept))
 
@@ -161,8 +164,9 @@ def install_filters() -> None:
     _installed = True
     if _WARP_MODULE not in sys.modules:
         sys.meta_path.insert(0, _WarpNoticeFinder())
-    try:   # the absl logger itself (created by absl, so it keeps absl's logger class)
+    try:  # the absl logger itself (created by absl, so it keeps absl's logger class)
         from absl import logging as absl_logging
+
         absl_logging.get_absl_logger().addFilter(_OrbaxReadOnlyFilter())
     except ImportError:  # pragma: no cover - absl comes with orbax and mjx
         pass
@@ -184,8 +188,9 @@ def cache_dir(path: str | os.PathLike | None = None) -> pathlib.Path | None:
     return pathlib.Path(path).expanduser()
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_time_s: float = 0.0,
-                             max_size_bytes: int = CACHE_MAX_BYTES) -> str | None:
+def enable_compilation_cache(
+    path: str | os.PathLike | None = None, min_compile_time_s: float = 0.0, max_size_bytes: int = CACHE_MAX_BYTES
+) -> str | None:
     """Turn on JAX's persistent compilation cache in `path` (default ~/.cache/hirt_jax/jax_cache
     or $HIRT_JAX_CACHE_DIR). Every compile taking >= `min_compile_time_s` is stored. Call it
     once, early (before the first jit compiles; later calls are harmless). Returns the

@@ -9,6 +9,7 @@ Evaluation episode i of evaluation seed s (0 <= s < EVAL_SEEDS) in a range uses
 be a demo episode, and settings chosen on selection seeds are never scored on them.
 An episode's PRNG key is `jax.random.PRNGKey(seed)` (`envs_mjx.dataset.episode_keys`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,9 +17,9 @@ import numpy as np
 DEMO_SEED_BASE = 0
 DEMO_SEED_END = 1_000_000
 EVAL_SEED_STRIDE = 100_000
-EVAL_SEEDS = 10                      # evaluation seeds per range: 10 x 100_000 episodes
+EVAL_SEEDS = 10  # evaluation seeds per range: 10 x 100_000 episodes
 RANGES = {"reporting": 1_000_000, "selection": 2_000_000}
-EVAL_SEED_BASE = RANGES["reporting"]   # the lowest evaluation seed (meta.json "eval_seed_base")
+EVAL_SEED_BASE = RANGES["reporting"]  # the lowest evaluation seed (meta.json "eval_seed_base")
 PURPOSES = tuple(RANGES)
 
 
@@ -32,8 +33,10 @@ def check_demo_seeds(seed_base: int, attempts: int) -> None:
     if isinstance(seed_base, bool) or not isinstance(seed_base, (int, np.integer)) or seed_base < 0:
         raise SeedError(f"demo seed base must be an integer >= 0, got {seed_base!r}")
     if seed_base + attempts > DEMO_SEED_END:
-        raise SeedError(f"demo seeds {seed_base} .. {seed_base + attempts - 1} leave the demo range "
-                        f"[0, {DEMO_SEED_END}); lower --seed-base or record fewer episodes")
+        raise SeedError(
+            f"demo seeds {seed_base} .. {seed_base + attempts - 1} leave the demo range "
+            f"[0, {DEMO_SEED_END}); lower --seed-base or record fewer episodes"
+        )
 
 
 def eval_seeds(episodes: int, seed: int = 0, purpose: str = "reporting") -> np.ndarray:

@@ -20,6 +20,7 @@ Every failure to read a checkpoint is a `CheckpointError` with a one-line messag
 `load_policy(path)` restores a self-describing policy from a run dir, its checkpoints dir or
 one step dir: (cfg, params, norm_stats, meta).
 """
+
 from __future__ import annotations
 
 import functools
@@ -36,7 +37,7 @@ from hirt_jax import train_config
 
 ITEMS = ("params", "opt_state", "train_state", "config", "norm_stats", "meta")
 JSON_ITEMS = ("config", "norm_stats", "meta")
-COMMIT_MARKER = "commit_success.txt"    # written by orbax into a step just before its final rename
+COMMIT_MARKER = "commit_success.txt"  # written by orbax into a step just before its final rename
 TRASH = ".trash"
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"
 
@@ -52,8 +53,9 @@ def _first_line(e: BaseException) -> str:
 
 def is_committed(step_dir: str) -> bool:
     """A finished, undamaged-looking step: its commit marker and every item are present."""
-    return (os.path.isfile(os.path.join(step_dir, COMMIT_MARKER))
-            and all(os.path.isdir(os.path.join(step_dir, k)) for k in ITEMS))
+    return os.path.isfile(os.path.join(step_dir, COMMIT_MARKER)) and all(
+        os.path.isdir(os.path.join(step_dir, k)) for k in ITEMS
+    )
 
 
 def _is_step_name(name: str) -> bool:
@@ -78,20 +80,25 @@ def tidy(directory: str) -> None:
 
 
 def _manager(directory: str, keep_last: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
-    policy = cm.AnyPreservationPolicy([
-        cm.LatestN(n=max(int(keep_last), 1)),
-        cm.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1,
-                 keep_checkpoints_without_metrics=False),
-    ])
+    policy = cm.AnyPreservationPolicy(
+        [
+            cm.LatestN(n=max(int(keep_last), 1)),
+            cm.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1, keep_checkpoints_without_metrics=False),
+        ]
+    )
     # best_fn makes orbax write / read the metrics item; retention is the policy above.
     # read_only: save_interval_steps=0 and create=False, the values Orbax would force (with a
     # warning per manager) anyway.
-    opts = ocp.CheckpointManagerOptions(preservation_policy=None if read_only else policy,
-                                        save_interval_steps=0 if read_only else 1,
-                                        best_fn=lambda m: m["val_loss"], best_mode="min",
-                                        create=not read_only, read_only=read_only,
-                                        enable_async_checkpointing=False,
-                                        todelete_subdir=None if read_only else TRASH)
+    opts = ocp.CheckpointManagerOptions(
+        preservation_policy=None if read_only else policy,
+        save_interval_steps=0 if read_only else 1,
+        best_fn=lambda m: m["val_loss"],
+        best_mode="min",
+        create=not read_only,
+        read_only=read_only,
+        enable_async_checkpointing=False,
+        todelete_subdir=None if read_only else TRASH,
+    )
     return ocp.CheckpointManager(os.path.abspath(directory), item_names=ITEMS, options=opts)
 
 
@@ -125,42 +132,57 @@ class RunCheckpointer:
                 vals.append(m["val_loss"])
         return min(vals) if vals else None
 
-    def save(self, step: int, state: dict, *, rng, config: dict, norm_stats: dict, meta: dict,
-             val_loss: float | None) -> None:
+    def save(
+        self, step: int, state: dict, *, rng, config: dict, norm_stats: dict, meta: dict, val_loss: float | None
+    ) -> None:
         args = ocp.args.Composite(
             params=ocp.args.StandardSave(state["params"]),
             opt_state=ocp.args.StandardSave(state["opt_state"]),
             train_state=ocp.args.StandardSave({"step": np.int64(step), "rng": np.asarray(rng)}),
-            config=ocp.args.JsonSave(config), norm_stats=ocp.args.JsonSave(norm_stats),
-            meta=ocp.args.JsonSave(meta))
+            config=ocp.args.JsonSave(config),
+            norm_stats=ocp.args.JsonSave(norm_stats),
+            meta=ocp.args.JsonSave(meta),
+        )
         metrics = {"val_loss": float(val_loss)} if val_loss is not None else None
         self.mngr.save(step, args=args, metrics=metrics, force=True)
         self.mngr.wait_until_finished()
         shutil.rmtree(os.path.join(self.directory, TRASH), ignore_errors=True)
 
     def restore_json(self, step: int) -> dict:
-        mngr = _manager(self.directory, read_only=True)   # a refused resume changes nothing
+        mngr = _manager(self.directory, read_only=True)  # a refused resume changes nothing
         try:
-            r = _restore(mngr, self.directory, step,
-                         ocp.args.Composite(**{k: ocp.args.JsonRestore() for k in JSON_ITEMS}))
+            r = _restore(
+                mngr, self.directory, step, ocp.args.Composite(**{k: ocp.args.JsonRestore() for k in JSON_ITEMS})
+            )
         finally:
             mngr.close()
         return _check_json(r, os.path.join(self.directory, str(step)))
 
     def restore_train(self, step: int, abstract: dict) -> dict:
         """abstract: {'params', 'opt_state'} of jax.ShapeDtypeStruct (with shardings)."""
-        r = _restore(self.mngr, self.directory, step, ocp.args.Composite(
-            params=ocp.args.StandardRestore(abstract["params"]),
-            opt_state=ocp.args.StandardRestore(abstract["opt_state"]),
-            train_state=ocp.args.StandardRestore()))
+        r = _restore(
+            self.mngr,
+            self.directory,
+            step,
+            ocp.args.Composite(
+                params=ocp.args.StandardRestore(abstract["params"]),
+                opt_state=ocp.args.StandardRestore(abstract["opt_state"]),
+                train_state=ocp.args.StandardRestore(),
+            ),
+        )
         ts = r["train_state"]
         try:
             saved_step = int(ts["step"])
         except (KeyError, TypeError, ValueError) as e:
-            raise CheckpointError(f"{self.directory}/{step}: bad train_state ({_first_line(e)}); "
-                                  "delete this step to resume from an earlier one") from None
-        return {"state": {"params": r["params"], "opt_state": r["opt_state"]},
-                "step": saved_step, "rng": np.asarray(ts["rng"])}
+            raise CheckpointError(
+                f"{self.directory}/{step}: bad train_state ({_first_line(e)}); "
+                "delete this step to resume from an earlier one"
+            ) from None
+        return {
+            "state": {"params": r["params"], "opt_state": r["opt_state"]},
+            "step": saved_step,
+            "rng": np.asarray(ts["rng"]),
+        }
 
     def close(self):
         if self._mngr is not None:
@@ -180,21 +202,27 @@ def _restore(mngr, directory: str, step: int, args):
     try:
         return mngr.restore(step, args=args)
     except Exception as e:  # noqa: BLE001  (orbax / tensorstore raise many types; all mean "unreadable")
-        raise CheckpointError(f"{directory}/{step}: unreadable checkpoint ({_first_line(e)}); "
-                              "delete this step or choose another") from None
+        raise CheckpointError(
+            f"{directory}/{step}: unreadable checkpoint ({_first_line(e)}); delete this step or choose another"
+        ) from None
 
 
 def _check_json(r, where: str) -> dict:
     """The JSON items with the shapes readers rely on, else CheckpointError."""
     js = {k: r[k] for k in JSON_ITEMS}
     cfg, stats = js["config"], js["norm_stats"]
-    ok = (isinstance(cfg, dict) and isinstance(cfg.get("model"), dict)
-          and isinstance(cfg.get("train"), dict) and isinstance(js["meta"], dict)
-          and isinstance(stats, dict)
-          and all(isinstance(stats.get(k), list) and len(stats[k]) == 3 for k in ("mean", "std")))
+    ok = (
+        isinstance(cfg, dict)
+        and isinstance(cfg.get("model"), dict)
+        and isinstance(cfg.get("train"), dict)
+        and isinstance(js["meta"], dict)
+        and isinstance(stats, dict)
+        and all(isinstance(stats.get(k), list) and len(stats[k]) == 3 for k in ("mean", "std"))
+    )
     if not ok:
-        raise CheckpointError(f"{where}: config, norm_stats or meta lacks required fields "
-                              "(not written by hirt_jax.train_lib?)")
+        raise CheckpointError(
+            f"{where}: config, norm_stats or meta lacks required fields (not written by hirt_jax.train_lib?)"
+        )
     return js
 
 
@@ -218,12 +246,13 @@ def check_compatible(saved_config: dict, config: dict, saved_meta: dict, demos) 
         diffs.append("model_api")
     if diffs:
         shown = ", ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else "")
-        raise CheckpointError(f"checkpoint was written by another config (differs in {shown}); "
-                              "resume with the same flags or choose another --out")
+        raise CheckpointError(
+            f"checkpoint was written by another config (differs in {shown}); "
+            "resume with the same flags or choose another --out"
+        )
     size = int(np.shape(demos.wrist)[1])
     if saved_meta.get("image_size") not in (None, size):
-        raise CheckpointError(f"checkpoint was trained on {saved_meta['image_size']}px images, the "
-                              f"data has {size}px")
+        raise CheckpointError(f"checkpoint was trained on {saved_meta['image_size']}px images, the data has {size}px")
 
 
 def _resolve(path: str) -> tuple[str, int | None]:
@@ -234,8 +263,10 @@ def _resolve(path: str) -> tuple[str, int | None]:
     base = os.path.basename(path.rstrip("/"))
     if base.isdigit() and os.path.isdir(path):
         if not is_committed(path):
-            raise CheckpointError(f"{path} is not a complete checkpoint (an interrupted save or "
-                                  "deletion); choose another step or the run dir")
+            raise CheckpointError(
+                f"{path} is not a complete checkpoint (an interrupted save or "
+                "deletion); choose another step or the run dir"
+            )
         return os.path.dirname(path), int(base)
     if os.path.isdir(path):
         return path, None
@@ -244,8 +275,11 @@ def _resolve(path: str) -> tuple[str, int | None]:
 
 def _pick_step(mngr, steps: list[int], which: str) -> int:
     if which == "best":
-        scored = [(m["val_loss"], s) for s in steps
-                  if (m := _metrics(mngr, s)) and isinstance(m.get("val_loss"), (int, float))]
+        scored = [
+            (m["val_loss"], s)
+            for s in steps
+            if (m := _metrics(mngr, s)) and isinstance(m.get("val_loss"), (int, float))
+        ]
         return min(scored)[1] if scored else max(steps)
     return max(steps)
 
@@ -276,8 +310,10 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
     try:
         step = _pick_step(mngr, steps, which) if step is None else step
         where = os.path.join(directory, str(step))
-        js = _check_json(_restore(mngr, directory, step, ocp.args.Composite(
-            **{k: ocp.args.JsonRestore() for k in JSON_ITEMS})), where)
+        js = _check_json(
+            _restore(mngr, directory, step, ocp.args.Composite(**{k: ocp.args.JsonRestore() for k in JSON_ITEMS})),
+            where,
+        )
         config, stats, meta = js["config"], js["norm_stats"], dict(js["meta"])
         if model_api is None:
             try:
@@ -290,8 +326,7 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
         except Exception as e:  # noqa: BLE001  (a hand-edited model config)
             raise CheckpointError(f"{where}: unusable model config ({_first_line(e)})") from None
         dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
-                                          abstract)
+        abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
         r = _restore(mngr, directory, step, ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
         meta.update(step=step, checkpoint=where, train_config=config["train"])
         return cfg, r["params"], stats, meta

@@ -20,6 +20,7 @@ The module reads the demo container of docs/ARCHITECTURE.md through duck typing 
 object with the fields `front, wrist, action, ep_offset, ep_length, ep_task,
 ep_instruction, meta`), so it works on `envs_mjx.dataset.Demos` and on `synthetic_demos`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,20 +45,26 @@ class DataError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class SyntheticDemos:
     """Same fields as `envs_mjx.dataset.Demos` (random content), for tests and benches."""
-    front: np.ndarray            # uint8 [N, H, W, 3]
-    wrist: np.ndarray            # uint8 [N, H, W, 3]
-    action: np.ndarray           # float32 [N, 4]
-    state: np.ndarray            # float32 [N, S]
-    ep_offset: np.ndarray        # int64 [E]
-    ep_length: np.ndarray        # int64 [E]
-    ep_seed: np.ndarray          # int64 [E]
-    ep_task: np.ndarray          # str [E]
-    ep_instruction: np.ndarray   # str [E]
+
+    front: np.ndarray  # uint8 [N, H, W, 3]
+    wrist: np.ndarray  # uint8 [N, H, W, 3]
+    action: np.ndarray  # float32 [N, 4]
+    state: np.ndarray  # float32 [N, S]
+    ep_offset: np.ndarray  # int64 [E]
+    ep_length: np.ndarray  # int64 [E]
+    ep_seed: np.ndarray  # int64 [E]
+    ep_task: np.ndarray  # str [E]
+    ep_instruction: np.ndarray  # str [E]
     meta: dict
 
 
-def synthetic_demos(n_episodes: int = 6, length: int | tuple[int, int] = 12, image_size: int = 16,
-                    seed: int = 0, tasks: tuple[str, ...] = ("reach/red", "press/blue")) -> SyntheticDemos:
+def synthetic_demos(
+    n_episodes: int = 6,
+    length: int | tuple[int, int] = 12,
+    image_size: int = 16,
+    seed: int = 0,
+    tasks: tuple[str, ...] = ("reach/red", "press/blue"),
+) -> SyntheticDemos:
     """Random demos with the container's fields. The action is a simple function of the
     wrist image (mean colour of channel 0 / 1 / 2 and a brightness threshold for grip) so a
     policy can actually learn it."""
@@ -68,6 +75,7 @@ def synthetic_demos(n_episodes: int = 6, length: int | tuple[int, int] = 12, ima
         lengths = rng.integers(length[0], length[1] + 1, n_episodes)
     n = int(lengths.sum())
     hw = (image_size, image_size, 3)
+
     def images():  # a random colour per step plus pixel noise
         base = rng.integers(0, 256, (n, 1, 1, 3))
         return np.clip(base + rng.integers(-40, 41, (n, *hw)), 0, 255).astype(np.uint8)
@@ -78,11 +86,25 @@ def synthetic_demos(n_episodes: int = 6, length: int | tuple[int, int] = 12, ima
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     ep_task = np.array([tasks[i % len(tasks)] for i in range(n_episodes)], dtype=object)
     ep_instr = np.array([f"{t.split('/')[0]} the {t.split('/')[-1]} thing" for t in ep_task], dtype=object)
-    meta = {"format_version": 1, "env_config": {"image_size": image_size}, "tasks": list(tasks),
-            "split": "seen", "synthetic": True}
-    return SyntheticDemos(front, wrist, action, np.zeros((n, 1), np.float32), offsets,
-                          lengths.astype(np.int64), np.arange(n_episodes, dtype=np.int64),
-                          ep_task, ep_instr, meta)
+    meta = {
+        "format_version": 1,
+        "env_config": {"image_size": image_size},
+        "tasks": list(tasks),
+        "split": "seen",
+        "synthetic": True,
+    }
+    return SyntheticDemos(
+        front,
+        wrist,
+        action,
+        np.zeros((n, 1), np.float32),
+        offsets,
+        lengths.astype(np.int64),
+        np.arange(n_episodes, dtype=np.int64),
+        ep_task,
+        ep_instr,
+        meta,
+    )
 
 
 # The privileged features of the "state" policy input, in this order (metres; finger
@@ -113,7 +135,7 @@ def policy_state(demos: Any, keys: tuple[str, ...] = POLICY_STATE_KEYS) -> np.nd
         raise DataError(f"the state keys {keys} differ in size between tasks")
     out = np.zeros((len(state), width.pop()), np.float32)
     for e, (off, ln) in enumerate(zip(np.asarray(demos.ep_offset), np.asarray(demos.ep_length))):
-        out[off:off + ln] = state[off:off + ln][:, cols[str(demos.ep_task[e])]]
+        out[off : off + ln] = state[off : off + ln][:, cols[str(demos.ep_task[e])]]
     return out
 
 
@@ -141,8 +163,9 @@ def validate_demos(demos: Any, image_size: int | None = None, context_len: int |
         raise DataError("demos hold no episodes")
     for name, a in (("front", front), ("wrist", wrist)):
         if a.dtype != np.uint8 or a.ndim != 4 or a.shape[-1] != 3 or a.shape[1] != a.shape[2]:
-            raise DataError(f"demos field {name!r} must be uint8 [N,H,W,3] square images, got "
-                            f"{a.dtype} {tuple(a.shape)}")
+            raise DataError(
+                f"demos field {name!r} must be uint8 [N,H,W,3] square images, got {a.dtype} {tuple(a.shape)}"
+            )
         if a.shape[0] != n:
             raise DataError(f"demos field {name!r} has {a.shape[0]} steps but action has {n}")
     if action.ndim != 2 or action.shape[1] != 4:
@@ -155,9 +178,11 @@ def validate_demos(demos: Any, image_size: int | None = None, context_len: int |
     if np.any(ln <= 0) or np.any(off < 0) or np.any(off + ln > n):
         raise DataError("demos episode table points outside the step arrays (truncated dataset?)")
     if image_size is not None and front.shape[1] != image_size:
-        raise DataError(f"image size {image_size} of the config disagrees with the data's "
-                        f"{front.shape[1]}x{front.shape[2]} (record at that size or --set image_size="
-                        f"{front.shape[1]})")
+        raise DataError(
+            f"image size {image_size} of the config disagrees with the data's "
+            f"{front.shape[1]}x{front.shape[2]} (record at that size or --set image_size="
+            f"{front.shape[1]})"
+        )
 
 
 def split_episodes(n_episodes: int, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -177,12 +202,13 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int = 0) -> tuple
 @dataclasses.dataclass(frozen=True)
 class Tables:
     """Host-side index tables (numpy)."""
-    ep_start: np.ndarray      # int32 [N]  global index of the first step of the step's episode
-    step_ep: np.ndarray       # int32 [N]  episode id of each step
-    train_steps: np.ndarray   # int32 [Ntr] global step ids usable as targets (training episodes)
-    val_steps: np.ndarray     # int32 [Nv]
-    train_eps: np.ndarray     # int [Etr]
-    val_eps: np.ndarray       # int [Ev]
+
+    ep_start: np.ndarray  # int32 [N]  global index of the first step of the step's episode
+    step_ep: np.ndarray  # int32 [N]  episode id of each step
+    train_steps: np.ndarray  # int32 [Ntr] global step ids usable as targets (training episodes)
+    val_steps: np.ndarray  # int32 [Nv]
+    train_eps: np.ndarray  # int [Etr]
+    val_eps: np.ndarray  # int [Ev]
 
 
 def build_tables(demos: Any, val_fraction: float, split_seed: int = 0) -> Tables:
@@ -191,8 +217,8 @@ def build_tables(demos: Any, val_fraction: float, split_seed: int = 0) -> Tables
     ep_start = np.zeros(n, np.int32)
     step_ep = np.full(n, -1, np.int32)
     for e, (o, l) in enumerate(zip(off, ln)):
-        ep_start[o:o + l] = o
-        step_ep[o:o + l] = e
+        ep_start[o : o + l] = o
+        step_ep[o : o + l] = e
     tr, va = split_episodes(len(off), val_fraction, split_seed)
 
     def steps_of(eps):
@@ -229,31 +255,38 @@ def step_key(key: jax.Array, step, purpose: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(key, step), purpose)
 
 
-def window_indices(t_global: jax.Array, ep_start: jax.Array, u: jax.Array, context_len: int,
-                   async_sampling: bool) -> dict:
+def window_indices(
+    t_global: jax.Array, ep_start: jax.Array, u: jax.Array, context_len: int, async_sampling: bool
+) -> dict:
     """Index arithmetic for a batch of targets.
 
     t_global: int32 [B] global step ids; ep_start: int32 [B] their episodes' first step;
     u: float32 [B] uniform in [0, 1) (draws the VLM step). Returns
     frame_idx int32 [B, T], frame_mask bool [B, T], vlm_idx int32 [B] (global ids)."""
     T = context_len
-    rel = jnp.arange(T, dtype=jnp.int32) - (T - 1)              # [T]: -(T-1) .. 0
-    want = t_global[:, None] + rel[None, :]                      # [B, T]
+    rel = jnp.arange(T, dtype=jnp.int32) - (T - 1)  # [T]: -(T-1) .. 0
+    want = t_global[:, None] + rel[None, :]  # [B, T]
     frame_mask = want >= ep_start[:, None]
     frame_idx = jnp.maximum(want, ep_start[:, None])
     if async_sampling:
-        lo = jnp.maximum(t_global - (T - 1), ep_start)           # first valid step of the window
+        lo = jnp.maximum(t_global - (T - 1), ep_start)  # first valid step of the window
         n_valid = t_global - lo + 1
         k = jnp.minimum(jnp.floor(u * n_valid).astype(jnp.int32), n_valid - 1)
         vlm_idx = lo + k
     else:
         vlm_idx = t_global
-    return {"frame_idx": frame_idx.astype(jnp.int32), "frame_mask": frame_mask,
-            "vlm_idx": vlm_idx.astype(jnp.int32)}
+    return {"frame_idx": frame_idx.astype(jnp.int32), "frame_mask": frame_mask, "vlm_idx": vlm_idx.astype(jnp.int32)}
 
 
-def sample_indices(key: jax.Array, target_steps: jax.Array, ep_start: jax.Array, step_ep: jax.Array,
-                   batch_size: int, context_len: int, async_sampling: bool) -> dict:
+def sample_indices(
+    key: jax.Array,
+    target_steps: jax.Array,
+    ep_start: jax.Array,
+    step_ep: jax.Array,
+    batch_size: int,
+    context_len: int,
+    async_sampling: bool,
+) -> dict:
     """Draw `batch_size` windows uniformly over `target_steps` (with replacement).
 
     key: PRNG key for this step (fold_in(run key, step)); target_steps int32 [M];
@@ -278,14 +311,16 @@ def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",))
     (the models' `use_front` layout); ("state",) -> [B,T,F]. Also returns frame_mask [B,T],
     image [B,H,W,3], tokens [B,L], action [B,4], and aux_target [B,3] when arrays hold it
     (`aux_targets`)."""
-    take = (lambda a, i: xp.take(a, i, axis=0))
+    take = lambda a, i: xp.take(a, i, axis=0)
     frames = [take(arrays[v], idx["frame_idx"]) for v in views]
     frames = frames[0] if len(frames) == 1 else xp.concatenate(frames, axis=-1)
-    out = {"frames": frames,
-           "frame_mask": idx["frame_mask"],
-           "image": take(arrays["front"], idx["vlm_idx"]),
-           "tokens": take(arrays["tokens"], idx["ep"]),
-           "action": take(arrays["action"], idx["step_idx"])}
+    out = {
+        "frames": frames,
+        "frame_mask": idx["frame_mask"],
+        "image": take(arrays["front"], idx["vlm_idx"]),
+        "tokens": take(arrays["tokens"], idx["ep"]),
+        "action": take(arrays["action"], idx["step_idx"]),
+    }
     if "aux_target" in arrays:
         out["aux_target"] = take(arrays["aux_target"], idx["step_idx"])
     return out
@@ -326,8 +361,7 @@ def augment(key: jax.Array, batch: dict, shift: int, jitter: float) -> dict:
             sh = (B,) + (1,) * extra + (1, 1, 1)
             mean = x.mean(axis=(-3, -2, -1), keepdims=True)
             x = (x - mean) * c.reshape(sh) + mean + b.reshape(sh)
-            x = x * jnp.tile(g, (1, 1, 1, x.shape[-1] // 3)).reshape(
-                (B,) + (1,) * extra + (1, 1, x.shape[-1]))
+            x = x * jnp.tile(g, (1, 1, 1, x.shape[-1] // 3)).reshape((B,) + (1,) * extra + (1, 1, x.shape[-1]))
             return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)
 
         frames, image = jit_col(frames, 1), jit_col(image, 0)
@@ -343,18 +377,35 @@ class HostLoader:
     the device. Batch `step` is a pure function of (key, step) (same windows as the device
     path). `put` places a numpy batch on the device(s) (e.g. sharded along "data")."""
 
-    def __init__(self, arrays: dict, tables_dev: dict, key: jax.Array, batch_size: int,
-                 context_len: int, async_sampling: bool, start_step: int,
-                 put: Callable[[dict], dict], prefetch: int = 2,
-                 views: tuple[str, ...] = ("wrist",)):
+    def __init__(
+        self,
+        arrays: dict,
+        tables_dev: dict,
+        key: jax.Array,
+        batch_size: int,
+        context_len: int,
+        async_sampling: bool,
+        start_step: int,
+        put: Callable[[dict], dict],
+        prefetch: int = 2,
+        views: tuple[str, ...] = ("wrist",),
+    ):
         self.views = views
-        self.arrays = arrays              # numpy arrays
+        self.arrays = arrays  # numpy arrays
         cpu = jax.devices("cpu")[0]
         self._tables = {k: jax.device_put(v, cpu) for k, v in tables_dev.items()}
         self._key = jax.device_put(key, cpu)
-        self._sample = jax.jit(lambda k, s, tab: sample_indices(
-            step_key(k, s, 0), tab["targets"], tab["ep_start"], tab["step_ep"],
-            batch_size, context_len, async_sampling))
+        self._sample = jax.jit(
+            lambda k, s, tab: sample_indices(
+                step_key(k, s, 0),
+                tab["targets"],
+                tab["ep_start"],
+                tab["step_ep"],
+                batch_size,
+                context_len,
+                async_sampling,
+            )
+        )
         self.put = put
         self.step = start_step
         self._q: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
@@ -365,8 +416,7 @@ class HostLoader:
 
     def host_batch(self, step: int) -> dict:
         idx = jax.device_get(self._sample(self._key, step, self._tables))
-        return gather(self.arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np,
-                      views=self.views)
+        return gather(self.arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=self.views)
 
     def _run(self):
         s = self.step

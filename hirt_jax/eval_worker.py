@@ -8,10 +8,12 @@ source, env factory, settings, speed timings; and the worker's tasks) and run by
 `evaluate.evaluate_spec`; OUT.json gets {"records": [...]}, written atomically. Log lines go
 to stdout; the parent relays them.
 """
+
 from __future__ import annotations
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 
 import json
 import os
@@ -27,8 +29,10 @@ def main(argv=None) -> int:
     with open(spec_path) as f:
         spec = json.load(f)
     from envs_mjx.runtime import enable_compilation_cache
-    enable_compilation_cache()      # the parent passes its cache dir (or "off") in the env
+
+    enable_compilation_cache()  # the parent passes its cache dir (or "off") in the env
     from hirt_jax import evaluate as E
+
     try:
         records = E.evaluate_spec(spec, log=lambda msg: print(msg, flush=True))
     except E.EvalError as e:

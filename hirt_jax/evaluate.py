@@ -23,6 +23,7 @@ Seeds (`envs_mjx.seeds`): episode i of evaluation seed s uses `PRNGKey(base + 10
 "reporting" for the numbers a table reports; neither range ever holds a demo seed. The same
 episodes are used for every interval and every checkpoint (paired comparisons).
 """
+
 from __future__ import annotations
 
 import collections
@@ -69,6 +70,7 @@ class _Background:
                 self._out["value"] = fn(*args, **kw)
             except BaseException as e:  # noqa: BLE001 - re-raised in result()
                 self._out["error"] = e
+
         self._thread = threading.Thread(target=target, daemon=True)
         self._thread.start()
 
@@ -112,12 +114,24 @@ def _count(name: str, v, lo: int, allow_none: bool = False) -> None:
         raise EvalError(f"{name} must be an integer >= {lo}, got {v!r}")
 
 
-def check_args(*, intervals=(1,), episodes: int = 50, split: str = "seen", latency: int = 0,
-               latency_mode: str = "none", seed: int = 0, seed_range: str = "reporting",
-               videos: int = 0, time_scale: float = 1.0,
-               batch_size: int = 64, speed_calls: int = 100, timings_ms: dict | None = None,
-               compile_workers: int | None = None, processes: int | None = None,
-               out_dir: str | None = None) -> tuple[int, ...]:
+def check_args(
+    *,
+    intervals=(1,),
+    episodes: int = 50,
+    split: str = "seen",
+    latency: int = 0,
+    latency_mode: str = "none",
+    seed: int = 0,
+    seed_range: str = "reporting",
+    videos: int = 0,
+    time_scale: float = 1.0,
+    batch_size: int = 64,
+    speed_calls: int = 100,
+    timings_ms: dict | None = None,
+    compile_workers: int | None = None,
+    processes: int | None = None,
+    out_dir: str | None = None,
+) -> tuple[int, ...]:
     """Refuse bad evaluation inputs before any work (EvalError, one line naming the input);
     returns the intervals as `check_intervals` does. `evaluate` and the CLIs call it first."""
     from envs_mjx._paths import dir_problem
@@ -129,8 +143,12 @@ def check_args(*, intervals=(1,), episodes: int = 50, split: str = "seen", laten
         raise EvalError(f"unknown latency mode {latency_mode!r}; choose one of {R.LATENCY_MODES}")
     if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
         raise EvalError(f"latency must be an integer >= 0 control steps, got {latency!r}")
-    if isinstance(time_scale, bool) or not isinstance(time_scale, (int, float)) or \
-            not math.isfinite(time_scale) or time_scale <= 0:
+    if (
+        isinstance(time_scale, bool)
+        or not isinstance(time_scale, (int, float))
+        or not math.isfinite(time_scale)
+        or time_scale <= 0
+    ):
         raise EvalError(f"time scale must be a finite number > 0, got {time_scale!r}")
     episode_seeds(episodes, seed, seed_range)
     _count("batch size", batch_size, 1)
@@ -150,6 +168,7 @@ def episode_seeds(episodes: int, seed: int = 0, seed_range: str = "reporting") -
     """int64 [episodes]: the episode seeds of evaluation seed `seed` in `seed_range`
     ("reporting" or "selection", see `envs_mjx.seeds`)."""
     from envs_mjx import seeds as S
+
     try:
         return S.eval_seeds(episodes, seed, seed_range)
     except S.SeedError as e:
@@ -162,6 +181,7 @@ class EvalSettings:
     `evaluate` argument of that name (units there). Build it with `EvalSettings.checked`.
     In an `EvalJob`, `intervals` are the VLM refresh intervals actually evaluated
     (`effective_intervals`)."""
+
     intervals: tuple[int, ...] = (1,)
     episodes: int = 50
     split: str = "seen"
@@ -179,8 +199,7 @@ class EvalSettings:
     compile_workers: int | None = None
 
     @classmethod
-    def checked(cls, *, processes: int | None = None, with_baseline: bool = False,
-                **kw) -> "EvalSettings":
+    def checked(cls, *, processes: int | None = None, with_baseline: bool = False, **kw) -> "EvalSettings":
         """The settings of `kw` (`check_args` keyword arguments) after `check_args` (EvalError
         for a bad one); `processes` is checked too but is no setting (see `prepare`)."""
         intervals = check_args(processes=processes, **kw)
@@ -189,28 +208,35 @@ class EvalSettings:
     def to_json(self) -> dict:
         """The settings as JSON values (a worker process's spec; `EvalSettings.checked` reads
         them back)."""
-        return dict(intervals=[int(k) for k in self.intervals], episodes=int(self.episodes),
-                    split=self.split, latency=int(self.latency), latency_mode=self.latency_mode,
-                    seed=int(self.seed), seed_range=self.seed_range, videos=int(self.videos),
-                    out_dir=None if self.out_dir is None else os.fspath(self.out_dir),
-                    time_scale=float(self.time_scale),
-                    timings_ms={k: float(v) for k, v in self.timings_ms.items()}
-                    if self.timings_ms else None,
-                    batch_size=int(self.batch_size), speed_calls=int(self.speed_calls),
-                    with_baseline=bool(self.with_baseline),
-                    compile_workers=None if self.compile_workers is None
-                    else int(self.compile_workers))
+        return dict(
+            intervals=[int(k) for k in self.intervals],
+            episodes=int(self.episodes),
+            split=self.split,
+            latency=int(self.latency),
+            latency_mode=self.latency_mode,
+            seed=int(self.seed),
+            seed_range=self.seed_range,
+            videos=int(self.videos),
+            out_dir=None if self.out_dir is None else os.fspath(self.out_dir),
+            time_scale=float(self.time_scale),
+            timings_ms={k: float(v) for k, v in self.timings_ms.items()} if self.timings_ms else None,
+            batch_size=int(self.batch_size),
+            speed_calls=int(self.speed_calls),
+            with_baseline=bool(self.with_baseline),
+            compile_workers=None if self.compile_workers is None else int(self.compile_workers),
+        )
 
 
 def _default_env_factory(env_config: dict | None):
     from envs_mjx import env as E
+
     fields = {f.name for f in dataclasses.fields(E.EnvConfig)}
-    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (env_config or {}).items()
-          if k in fields}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (env_config or {}).items() if k in fields}
     cfg = E.EnvConfig(**kw)
 
     def factory(task: str, split: str):
         from envs_mjx.tasks import parse_task
+
         try:
             parse_task(task)
         except ValueError as e:
@@ -230,9 +256,10 @@ class Agent:
     0/1), a `rollout.Policy`, or `rollout.EXPERT` for the env's scripted expert; context: T
     frames; tokenize(texts, max_text_len) -> int32 [N, max_text_len]; views: the policy's
     per-tick input (cameras, or ("state",))."""
+
     name: str
     vlm_fn: Callable
-    policy: Callable | R.Policy | R.ExpertPolicy   # R.EXPERT: the env's scripted expert
+    policy: Callable | R.Policy | R.ExpertPolicy  # R.EXPERT: the env's scripted expert
     context: int
     max_text_len: int
     tokenize: Callable
@@ -252,6 +279,7 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     """Checkpoint -> Agent whose vlm_fn / policy_fn are Partials bound to its params (policy
     de-normalises: Δxyz = out * std + mean, grip = 1 if logit > 0 else 0)."""
     from hirt_jax import checkpoint, train_config
+
     if not os.path.exists(ckpt_path):
         raise EvalError(f"no checkpoint at {ckpt_path!r}")
     try:
@@ -264,11 +292,19 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     vlm_fn, policy_fn = _bound_model_fns(api.vlm_latent, api.policy_action, cfg, params, mean, std)
 
     name = f"{meta.get('variant', 'hirt')}"
-    return Agent(name=name, vlm_fn=vlm_fn, policy=policy_fn, context=int(cfg.context_len),
-                 max_text_len=int(cfg.max_text_len), tokenize=api.tokenize,
-                 tasks=tuple(meta.get("tasks") or ()), env_config=dict(meta.get("env_config") or {}),
-                 vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
-                 views=_policy_views(cfg), meta={**meta, "ckpt": os.path.abspath(ckpt_path)})
+    return Agent(
+        name=name,
+        vlm_fn=vlm_fn,
+        policy=policy_fn,
+        context=int(cfg.context_len),
+        max_text_len=int(cfg.max_text_len),
+        tokenize=api.tokenize,
+        tasks=tuple(meta.get("tasks") or ()),
+        env_config=dict(meta.get("env_config") or {}),
+        vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
+        views=_policy_views(cfg),
+        meta={**meta, "ckpt": os.path.abspath(ckpt_path)},
+    )
 
 
 def _vlm_apply(vlm_latent, cfg, params, image, tokens):
@@ -295,30 +331,38 @@ def _policy_views(cfg) -> tuple[str, ...]:
     return tuple(cfg.policy_inputs)
 
 
-def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0,
-                 overrides: dict | None = None) -> Agent:
+def random_agent(preset: str = "tiny", variant: str = "hirt", seed: int = 0, overrides: dict | None = None) -> Agent:
     """A preset with random weights as an Agent (for timing: latency and throughput do not
     depend on the weights). Weights from `models.random_params` (host-filled, no init
     program to compile). Actions are the raw normalised outputs. overrides: `get_config`
     keyword overrides (JSON values), e.g. {"compute_dtype": "bfloat16"}."""
     from hirt_jax import models as M
     from hirt_jax.text import tokenize
+
     overrides = dict(overrides or {})
     try:
         cfg = M.get_config(preset, variant=variant, **overrides)
     except (TypeError, ValueError) as e:
         raise EvalError(f"random agent: {e}") from None
     params = M.random_params(cfg, seed)
-    vlm_fn, policy_fn = _bound_model_fns(M.vlm_latent, M.policy_action, cfg, params,
-                                         jnp.zeros(3, jnp.float32), jnp.ones(3, jnp.float32))
+    vlm_fn, policy_fn = _bound_model_fns(
+        M.vlm_latent, M.policy_action, cfg, params, jnp.zeros(3, jnp.float32), jnp.ones(3, jnp.float32)
+    )
 
     extra = "".join(f", {k}={v}" for k, v in overrides.items())
-    return Agent(name=f"{variant} ({preset}{extra}, random init)", vlm_fn=vlm_fn, policy=policy_fn,
-                 context=int(cfg.context_len), max_text_len=int(cfg.max_text_len),
-                 tokenize=tokenize, tasks=(), env_config={},
-                 vlm_every_step=bool(cfg.vlm_every_step), views=_policy_views(cfg),
-                 meta={"ckpt": None, "preset": preset, "variant": variant, "seed": seed,
-                       "overrides": overrides})
+    return Agent(
+        name=f"{variant} ({preset}{extra}, random init)",
+        vlm_fn=vlm_fn,
+        policy=policy_fn,
+        context=int(cfg.context_len),
+        max_text_len=int(cfg.max_text_len),
+        tokenize=tokenize,
+        tasks=(),
+        env_config={},
+        vlm_every_step=bool(cfg.vlm_every_step),
+        views=_policy_views(cfg),
+        meta={"ckpt": None, "preset": preset, "variant": variant, "seed": seed, "overrides": overrides},
+    )
 
 
 def _ignored_text_tokenize(texts, max_len):
@@ -329,9 +373,17 @@ def _ignored_text_tokenize(texts, max_len):
 def expert_agent(tasks, env_config=None) -> Agent:
     """The scripted experts as an Agent (`rollout.EXPERT`: each env's own expert, through the
     same rollout path as a checkpoint; no models, so nothing to time)."""
-    return Agent(name="expert", vlm_fn=R.null_vlm, policy=R.EXPERT, context=1, max_text_len=8,
-                 tokenize=_ignored_text_tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
-                 meta={"ckpt": "expert"})
+    return Agent(
+        name="expert",
+        vlm_fn=R.null_vlm,
+        policy=R.EXPERT,
+        context=1,
+        max_text_len=8,
+        tokenize=_ignored_text_tokenize,
+        tasks=tuple(tasks or ()),
+        env_config=dict(env_config or {}),
+        meta={"ckpt": "expert"},
+    )
 
 
 def zero_policy(frames, mask, latent):
@@ -342,9 +394,17 @@ def zero_policy(frames, mask, latent):
 def zero_agent(tasks, env_config=None) -> Agent:
     """The do-nothing baseline as an Agent: runs through the same rollout path as a
     checkpoint (same envs, seeds and success test), so its rate is the floor a policy must beat."""
-    return Agent(name="do-nothing", vlm_fn=R.null_vlm, policy=zero_policy, context=1, max_text_len=8,
-                 tokenize=_ignored_text_tokenize, tasks=tuple(tasks or ()), env_config=dict(env_config or {}),
-                 meta={"ckpt": "do-nothing"})
+    return Agent(
+        name="do-nothing",
+        vlm_fn=R.null_vlm,
+        policy=zero_policy,
+        context=1,
+        max_text_len=8,
+        tokenize=_ignored_text_tokenize,
+        tasks=tuple(tasks or ()),
+        env_config=dict(env_config or {}),
+        meta={"ckpt": "do-nothing"},
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -353,6 +413,7 @@ class AgentSource:
     path, `which` of its checkpoints), the scripted experts (`expert`, or no checkpoint), the
     do-nothing baseline (`baseline` = "zero", on the checkpoint's tasks and env config) or a
     preset with random weights (`random_weights`: `random_agent` keyword arguments)."""
+
     ckpt: str | None = None
     which: str = "best"
     expert: bool = False
@@ -361,18 +422,18 @@ class AgentSource:
 
     def to_json(self) -> dict:
         """The source as JSON values (a worker process's spec)."""
-        return {**dataclasses.asdict(self),
-                "ckpt": None if self.ckpt is None else os.fspath(self.ckpt)}
+        return {**dataclasses.asdict(self), "ckpt": None if self.ckpt is None else os.fspath(self.ckpt)}
 
 
-def resolve_agent(source: AgentSource, agent: Agent | None = None,
-                  tasks: Sequence[str] | None = None,
-                  log: Callable = print) -> tuple[Agent, tuple[str, ...]]:
+def resolve_agent(
+    source: AgentSource, agent: Agent | None = None, tasks: Sequence[str] | None = None, log: Callable = print
+) -> tuple[Agent, tuple[str, ...]]:
     """The Agent to evaluate (`agent` itself, or built from `source`) and its tasks (the given
     ones, deduplicated in order, else the checkpoint's). EvalError for contradictory or
     missing inputs, an unknown baseline or an unreadable checkpoint."""
-    if (agent is not None) + (source.random_weights is not None) + \
-            (source.ckpt is not None or source.expert or source.baseline is not None) > 1:
+    if (agent is not None) + (source.random_weights is not None) + (
+        source.ckpt is not None or source.expert or source.baseline is not None
+    ) > 1:
         raise EvalError("give one of agent=, random_weights= or a checkpoint / expert / baseline")
     if (agent is not None or source.random_weights is not None) and not tasks:
         raise EvalError(f"{'agent' if agent is not None else 'random_weights'}= needs tasks")
@@ -385,8 +446,7 @@ def resolve_agent(source: AgentSource, agent: Agent | None = None,
     if source.baseline not in (None, "zero"):
         raise EvalError(f"unknown baseline {source.baseline!r}; choose zero")
     if source.baseline == "zero":
-        tasks, env_cfg = _tasks_and_env_config(source.ckpt, source.which, tasks,
-                                               "the do-nothing baseline")
+        tasks, env_cfg = _tasks_and_env_config(source.ckpt, source.which, tasks, "the do-nothing baseline")
         agent = zero_agent(tasks, env_cfg)
     elif agent is None and (source.expert or source.ckpt is None):
         tasks, env_cfg = _tasks_and_env_config(source.ckpt, source.which, tasks, "--expert")
@@ -418,6 +478,7 @@ class EvalJob:
     as evaluated), the envs' control period `ctrl_dt` (s per tick), the `source` a worker
     process rebuilds the agent from, the number of worker `processes` (1: this process) and
     the "module:qualname" of a user env factory the workers import (None: default envs)."""
+
     agent: Agent
     tasks: tuple[str, ...]
     envs: dict
@@ -433,10 +494,16 @@ class EvalJob:
         return self.source.baseline is not None
 
 
-def prepare(settings: EvalSettings, source: AgentSource = AgentSource(),
-            tasks: Sequence[str] | None = None, *, agent: Agent | None = None,
-            env_factory: Callable | None = None, processes: int | None = None,
-            log: Callable = print) -> EvalJob:
+def prepare(
+    settings: EvalSettings,
+    source: AgentSource = AgentSource(),
+    tasks: Sequence[str] | None = None,
+    *,
+    agent: Agent | None = None,
+    env_factory: Callable | None = None,
+    processes: int | None = None,
+    log: Callable = print,
+) -> EvalJob:
     """The first step: resolves the agent and tasks (`resolve_agent`), the worker-process
     count (`_n_processes`: see `evaluate`), the intervals evaluated (`effective_intervals`)
     and builds every env with env_factory(task, split) -> env (default: `envs_mjx.env.make_env`
@@ -446,15 +513,24 @@ def prepare(settings: EvalSettings, source: AgentSource = AgentSource(),
     n_proc = _n_processes(processes, len(tasks), agent is None, env_factory, factory_path)
     if env_factory is None:
         env_factory = _default_env_factory(resolved.env_config)
-    intervals = effective_intervals(resolved, settings.intervals, settings.latency_mode,
-                                    source.baseline is not None, log)
-    return EvalJob(resolved, tasks, build_envs(env_factory, tasks, settings.split),
-                   dataclasses.replace(settings, intervals=intervals),
-                   getattr(env_factory, "ctrl_dt", 0.05), source, n_proc, factory_path)
+    intervals = effective_intervals(
+        resolved, settings.intervals, settings.latency_mode, source.baseline is not None, log
+    )
+    return EvalJob(
+        resolved,
+        tasks,
+        build_envs(env_factory, tasks, settings.split),
+        dataclasses.replace(settings, intervals=intervals),
+        getattr(env_factory, "ctrl_dt", 0.05),
+        source,
+        n_proc,
+        factory_path,
+    )
 
 
-def effective_intervals(agent: Agent, intervals: tuple[int, ...], latency_mode: str,
-                        baseline: bool = False, log: Callable = print) -> tuple[int, ...]:
+def effective_intervals(
+    agent: Agent, intervals: tuple[int, ...], latency_mode: str, baseline: bool = False, log: Callable = print
+) -> tuple[int, ...]:
     """The VLM refresh intervals worth evaluating: (1,) for the do-nothing baseline, for a
     policy whose VLM drives every action (logged), and for the expert in latency mode "none"
     (it ignores the latent; k matters only for latency-aware timing); else `intervals`."""
@@ -494,29 +570,38 @@ def start_speed_probe(job: EvalJob, log: Callable = print) -> _Background | None
         return None
     env = job.envs[job.tasks[0]]
     log(f"[eval] {agent.name}: compiling the speed probe (VLM, policy, agent step at batch 1)")
-    return _Background(speed.compile_modules, agent.vlm_fn, agent.policy, _image_hw(env),
-                       agent.context, agent.max_text_len, views=len(agent.views),
-                       compiler_options=R.rollout_compiler_options(),
-                       frame_spec=R.policy_input_spec(env, agent.views))
+    return _Background(
+        speed.compile_modules,
+        agent.vlm_fn,
+        agent.policy,
+        _image_hw(env),
+        agent.context,
+        agent.max_text_len,
+        views=len(agent.views),
+        compiler_options=R.rollout_compiler_options(),
+        frame_spec=R.policy_input_spec(env, agent.views),
+    )
 
 
-def speed_timings(job: EvalJob, probe: _Background | None = None, measured: dict | None = None,
-                  log: Callable = print) -> dict:
+def speed_timings(
+    job: EvalJob, probe: _Background | None = None, measured: dict | None = None, log: Callable = print
+) -> dict:
     """The timings a job's records report: {'vlm_ms', 'policy_ms', 'step_ms'} (median ms per
     call at batch 1; zeros without a probe), `speed.hardware_info()`, then `measured` (timings
     another process took; nothing is logged then), the probe's timed calls
     (`settings.speed_calls` each) and the given `settings.timings_ms`, later ones winning."""
     agent, st = job.agent, job.settings
-    sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(),
-          **(measured or {})}
+    sp = {"vlm_ms": 0.0, "policy_ms": 0.0, "step_ms": 0.0, **speed.hardware_info(), **(measured or {})}
     if probe is not None:
         log(f"[eval] {agent.name}: timing the modules at batch 1 ({st.speed_calls} calls each)")
         sp = speed.time_modules(probe.result(), n=st.speed_calls)
     if st.timings_ms:
         sp = {**sp, **{k: float(v) for k, v in st.timings_ms.items()}, "timings_given": True}
     if measured is None:
-        log(f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
-            f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})")
+        log(
+            f"[eval] {agent.name}: VLM {sp['vlm_ms']:.2f} ms, policy {sp['policy_ms']:.2f} ms, "
+            f"step {sp['step_ms']:.2f} ms at batch 1 on {sp['device_kind']} ({sp['cpu']})"
+        )
     return sp
 
 
@@ -532,14 +617,19 @@ def _image_hw(env) -> tuple[int, int]:
 def _speed_fields(sp: dict, k: int, zero: bool = False) -> dict:
     """A record's speed-protocol fields for interval k (zeros for the do-nothing baseline)."""
     v, p, s = (0.0, 0.0, 0.0) if zero else (sp["vlm_ms"], sp["policy_ms"], sp["step_ms"])
-    return {"vlm_ms": v, "policy_ms": p, "step_ms": s,
-            "hz_in_turn": speed.effective_hz(p, v, k, "in-turn"),
-            "hz_parallel": speed.effective_hz(p, v, k, "parallel"),
-            "device_kind": sp["device_kind"], "cpu": sp["cpu"]}
+    return {
+        "vlm_ms": v,
+        "policy_ms": p,
+        "step_ms": s,
+        "hz_in_turn": speed.effective_hz(p, v, k, "in-turn"),
+        "hz_parallel": speed.effective_hz(p, v, k, "parallel"),
+        "device_kind": sp["device_kind"],
+        "cpu": sp["cpu"],
+    }
 
 
 # ----------------------------------------------------------------------------- plan
-ProgramKey = tuple[int, int, int]   # (record_frames, schedule length, ring size): one program
+ProgramKey = tuple[int, int, int]  # (record_frames, schedule length, ring size): one program
 
 
 @dataclasses.dataclass(frozen=True)
@@ -547,6 +637,7 @@ class Setting:
     """One evaluated setting of a task: VLM refresh interval k, whether it is the do-nothing
     baseline run through the agent's program (`zero`), its per-tick Schedule, and the
     `variant` / `latency_mode` names its record carries."""
+
     interval: int
     zero: bool
     schedule: R.Schedule
@@ -563,6 +654,7 @@ class TaskPlan:
     """One task of an EvalPlan: its env, the instruction tokens of every episode (int32
     [episodes, L]), its settings (the agent's intervals in order, then the baseline) and the
     distinct rollout programs they run on, in build order."""
+
     task: str
     env: Any
     tokens: np.ndarray
@@ -577,6 +669,7 @@ class EvalPlan:
     call, a multiple of the local device count), `video_episodes` (GIFs of that many first
     episodes per setting, from the first chunk's program; 0: none) under `video_dir`, each
     task's plan, and whether the agent is the do-nothing baseline."""
+
     agent: Agent
     settings: EvalSettings
     seeds: np.ndarray
@@ -591,50 +684,67 @@ class EvalPlan:
         """(episode indices int [batch], real episodes) per chunk: the last chunk is padded
         with repeats of the last episode."""
         e = self.settings.episodes
-        return [(np.minimum(np.arange(c0, c0 + self.batch), e - 1), min(self.batch, e - c0))
-                for c0 in range(0, e, self.batch)]
+        return [
+            (np.minimum(np.arange(c0, c0 + self.batch), e - 1), min(self.batch, e - c0))
+            for c0 in range(0, e, self.batch)
+        ]
 
 
 def video_dir(settings: EvalSettings) -> str | None:
     """out_dir/videos when GIFs are asked for and there is an out_dir, else None."""
-    return os.path.join(settings.out_dir, "videos") if settings.videos and settings.out_dir \
-        else None
+    return os.path.join(settings.out_dir, "videos") if settings.videos and settings.out_dir else None
 
 
-def chunk_layout(episodes: int, batch_size: int, n_devices: int, videos: int,
-                 with_videos: bool) -> tuple[int, int]:
+def chunk_layout(episodes: int, batch_size: int, n_devices: int, videos: int, with_videos: bool) -> tuple[int, int]:
     """(episodes per chunk: min(batch_size, episodes) rounded up to a multiple of n_devices,
     GIF episodes from the first chunk: min(videos, chunk) when with_videos, else 0)."""
     batch = -(-min(batch_size, episodes) // n_devices) * n_devices
     return batch, (min(videos, batch) if with_videos else 0)
 
 
-def setting_schedule(settings: EvalSettings, episode_length: int, interval: int, zero: bool,
-                     timings: dict | None, ctrl_dt: float) -> R.Schedule:
+def setting_schedule(
+    settings: EvalSettings, episode_length: int, interval: int, zero: bool, timings: dict | None, ctrl_dt: float
+) -> R.Schedule:
     """The Schedule of one setting: ideal (latency `settings.latency` control ticks; none for
     the baseline) in latency mode "none" and for the baseline, else latency-aware from the
     batch-1 timings (ms: timings['vlm_ms'], ['policy_ms']) x time_scale, ctrl_dt s per tick."""
     if zero or settings.latency_mode == "none":
         return R.Schedule.ideal(episode_length, interval, 0 if zero else settings.latency)
-    return R.Schedule.latency_aware(episode_length, interval, timings["vlm_ms"] / 1e3,
-                                    timings["policy_ms"] / 1e3, ctrl_dt=ctrl_dt,
-                                    mode=settings.latency_mode, time_scale=settings.time_scale)
+    return R.Schedule.latency_aware(
+        episode_length,
+        interval,
+        timings["vlm_ms"] / 1e3,
+        timings["policy_ms"] / 1e3,
+        ctrl_dt=ctrl_dt,
+        mode=settings.latency_mode,
+        time_scale=settings.time_scale,
+    )
 
 
-def task_settings(settings: EvalSettings, agent_name: str, episode_length: int,
-                  with_baseline: bool, timings: dict | None = None,
-                  ctrl_dt: float = 0.05) -> tuple[Setting, ...]:
+def task_settings(
+    settings: EvalSettings,
+    agent_name: str,
+    episode_length: int,
+    with_baseline: bool,
+    timings: dict | None = None,
+    ctrl_dt: float = 0.05,
+) -> tuple[Setting, ...]:
     """One Setting per interval of `settings`, then (with_baseline) the do-nothing baseline at
     interval 1 on the ideal schedule; episode_length in control ticks."""
     pairs = [(k, False) for k in settings.intervals] + ([(1, True)] if with_baseline else [])
-    return tuple(Setting(k, zero, setting_schedule(settings, episode_length, k, zero, timings,
-                                                   ctrl_dt),
-                         "do-nothing" if zero else agent_name,
-                         "none" if zero else settings.latency_mode) for k, zero in pairs)
+    return tuple(
+        Setting(
+            k,
+            zero,
+            setting_schedule(settings, episode_length, k, zero, timings, ctrl_dt),
+            "do-nothing" if zero else agent_name,
+            "none" if zero else settings.latency_mode,
+        )
+        for k, zero in pairs
+    )
 
 
-def program_keys(settings: Sequence[Setting], video_episodes: int, episodes: int,
-                 batch: int) -> tuple[ProgramKey, ...]:
+def program_keys(settings: Sequence[Setting], video_episodes: int, episodes: int, batch: int) -> tuple[ProgramKey, ...]:
     """The distinct rollout programs of a task's settings, in order: one per (frames recorded,
     schedule length, ring size), shared by the intervals and the baseline. GIFs come from the
     first chunk's program; the plain one serves the other chunks (needed when there are)."""
@@ -668,8 +778,9 @@ def instruction_tokens(agent: Agent, texts: Sequence[str]) -> np.ndarray:
         raise EvalError(f"{agent.name}: {e}") from None
 
 
-def plan_evaluation(job: EvalJob, timings: dict | None = None, log: Callable = print,
-                    instructions: Callable = episode_instructions) -> EvalPlan:
+def plan_evaluation(
+    job: EvalJob, timings: dict | None = None, log: Callable = print, instructions: Callable = episode_instructions
+) -> EvalPlan:
     """The plan step: episode seeds and keys, chunking, and per task the instruction tokens
     (instructions(env, keys, seeds) -> [E] strings), the settings with their schedules and
     the rollout programs they need. timings: batch-1 ms ('vlm_ms', 'policy_ms') for the
@@ -678,18 +789,21 @@ def plan_evaluation(job: EvalJob, timings: dict | None = None, log: Callable = p
     per task on a GPU host); nothing else is compiled."""
     st, agent = job.settings, job.agent
     seeds = episode_seeds(st.episodes, st.seed, st.seed_range)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2 ** 32), jnp.uint32))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2**32), jnp.uint32))
     vids = video_dir(st)
-    batch, n_video = chunk_layout(st.episodes, st.batch_size, len(jax.local_devices()),
-                                  st.videos, vids is not None)
+    batch, n_video = chunk_layout(st.episodes, st.batch_size, len(jax.local_devices()), st.videos, vids is not None)
     with_baseline = st.with_baseline and not job.is_baseline and not agent.is_expert
 
     def plan_task(task: str) -> TaskPlan:
         env = job.envs[task]
-        sets = task_settings(st, agent.name, int(env.episode_length), with_baseline, timings,
-                             job.ctrl_dt)
-        return TaskPlan(task, env, instruction_tokens(agent, instructions(env, keys, seeds)),
-                        sets, program_keys(sets, n_video, st.episodes, batch))
+        sets = task_settings(st, agent.name, int(env.episode_length), with_baseline, timings, job.ctrl_dt)
+        return TaskPlan(
+            task,
+            env,
+            instruction_tokens(agent, instructions(env, keys, seeds)),
+            sets,
+            program_keys(sets, n_video, st.episodes, batch),
+        )
 
     t0 = time.perf_counter()
     with ThreadPoolExecutor(_n_workers(len(job.tasks), st.compile_workers)) as ex:
@@ -699,7 +813,7 @@ def plan_evaluation(job: EvalJob, timings: dict | None = None, log: Callable = p
 
 
 # ----------------------------------------------------------------------------- compile
-MAX_COMPILE_WORKERS = 8   # default bound on concurrent compiles (host memory of big presets)
+MAX_COMPILE_WORKERS = 8  # default bound on concurrent compiles (host memory of big presets)
 
 
 def _n_workers(n_jobs: int, workers: int | None) -> int:
@@ -707,8 +821,9 @@ def _n_workers(n_jobs: int, workers: int | None) -> int:
     return max(1, min(n_jobs, workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
 
 
-def compile_rollouts(plan: EvalPlan, workers: int | None = None,
-                     log: Callable = print) -> tuple[dict[tuple[str, ProgramKey], R.Rollout], float]:
+def compile_rollouts(
+    plan: EvalPlan, workers: int | None = None, log: Callable = print
+) -> tuple[dict[tuple[str, ProgramKey], R.Rollout], float]:
     """The compile step: builds the `Rollout` of every (task, program) of the plan and
     compiles them all ahead of time for the first chunk's shapes (keys uint32 [batch, 2],
     tokens int32 [batch, L]) before any episode runs, `workers` at a time (default: one per
@@ -724,23 +839,25 @@ def compile_rollouts(plan: EvalPlan, workers: int | None = None,
         tokens = jnp.asarray(tp.tokens[first])
         for key in tp.programs:
             sch = next(s.schedule for s in tp.settings if s.program(key[0]) == key)
-            rollouts[(tp.task, key)] = R.make_rollout(tp.env, a.vlm_fn, a.policy, sch, a.context,
-                                                      record_frames=key[0], views=a.views)
+            rollouts[(tp.task, key)] = R.make_rollout(
+                tp.env, a.vlm_fn, a.policy, sch, a.context, record_frames=key[0], views=a.views
+            )
             jobs.append((rollouts[(tp.task, key)], tokens))
     return rollouts, _compile_all(jobs, plan.keys[first], workers, log)
 
 
-def _compile_all(jobs: list[tuple[R.Rollout, jax.Array]], keys, workers: int | None,
-                 log: Callable) -> float:
+def _compile_all(jobs: list[tuple[R.Rollout, jax.Array]], keys, workers: int | None, log: Callable) -> float:
     """`Rollout.precompile(keys, tokens)` of every (rollout, tokens) job, `workers` threads at
     a time (lowering traces in Python, XLA compiles outside the GIL); returns the wall seconds."""
     n = _n_workers(len(jobs), workers)
     options = R.rollout_compiler_options()
-    log(f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time"
-        + (f" ({', '.join(f'{k}={v}' for k, v in options.items())})" if options else ""))
+    log(
+        f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time"
+        + (f" ({', '.join(f'{k}={v}' for k, v in options.items())})" if options else "")
+    )
     t0 = time.perf_counter()
     done = [0]
-    lock = threading.Lock()   # one count and one log call at a time
+    lock = threading.Lock()  # one count and one log call at a time
 
     def compile_one(job):
         job[0].precompile(keys, job[1], options)
@@ -767,6 +884,7 @@ class SettingOutcome:
     (control ticks to success, else ticks counted), the closest approaches to the target and
     to any distractor (float32 [E] m; None for tasks without them), VLM / policy calls per
     episode, the wall seconds of all chunks (GIF writing included) and of the first chunk."""
+
     success: np.ndarray
     steps: np.ndarray
     near_target: np.ndarray | None
@@ -777,8 +895,9 @@ class SettingOutcome:
     first_chunk_s: float
 
 
-def run_setting(plan: EvalPlan, tp: TaskPlan, setting: Setting,
-                rollouts: dict[tuple[str, ProgramKey], R.Rollout]) -> SettingOutcome:
+def run_setting(
+    plan: EvalPlan, tp: TaskPlan, setting: Setting, rollouts: dict[tuple[str, ProgramKey], R.Rollout]
+) -> SettingOutcome:
     """The run step of one setting: its episodes chunk by chunk on the compiled programs
     (`compile_rollouts`), the first chunk's GIFs written under plan.video_dir."""
     nv = plan.video_episodes
@@ -791,8 +910,9 @@ def run_setting(plan: EvalPlan, tp: TaskPlan, setting: Setting,
     for c, (idx, n_real) in enumerate(plan.chunks()):
         fn = run_v if (c == 0 and run_v is not None) else run
         tc = time.perf_counter()
-        res = jax.device_get(fn(plan.keys[idx], jnp.asarray(tp.tokens[idx]), setting.schedule,
-                                zero_action=setting.zero))
+        res = jax.device_get(
+            fn(plan.keys[idx], jnp.asarray(tp.tokens[idx]), setting.schedule, zero_action=setting.zero)
+        )
         if c == 0:
             first_s = time.perf_counter() - tc  # first chunk (compiled beforehand)
         succ.append(np.asarray(res.success)[:n_real])
@@ -803,25 +923,38 @@ def run_setting(plan: EvalPlan, tp: TaskPlan, setting: Setting,
         n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
         if fn is run_v:
             _write_setting_gifs(plan, tp, setting, res, min(nv, n_real))
-    return SettingOutcome(np.concatenate(succ), np.concatenate(steps),
-                          np.concatenate(near_t) if near_t else None,
-                          np.concatenate(near_d) if near_d else None,
-                          n_vlm, n_pol, time.perf_counter() - t0, first_s)
+    return SettingOutcome(
+        np.concatenate(succ),
+        np.concatenate(steps),
+        np.concatenate(near_t) if near_t else None,
+        np.concatenate(near_d) if near_d else None,
+        n_vlm,
+        n_pol,
+        time.perf_counter() - t0,
+        first_s,
+    )
 
 
 def _write_setting_gifs(plan: EvalPlan, tp: TaskPlan, setting: Setting, res, n: int) -> None:
     """GIFs of the first n episodes of a chunk's RolloutResult (host arrays)."""
     sch = setting.schedule
     for i in range(n):
-        name = (f"{setting.variant}_{tp.task.replace('/', '-')}_{plan.settings.split}_"
-                f"k{setting.interval}_d{sch.vlm_delay}_{setting.latency_mode}_ep{i}.gif")
-        _write_gif(os.path.join(plan.video_dir, name), np.asarray(res.front[:, i]),
-                   np.asarray(res.wrist[:, i]), int(res.steps[i]))
+        name = (
+            f"{setting.variant}_{tp.task.replace('/', '-')}_{plan.settings.split}_"
+            f"k{setting.interval}_d{sch.vlm_delay}_{setting.latency_mode}_ep{i}.gif"
+        )
+        _write_gif(
+            os.path.join(plan.video_dir, name),
+            np.asarray(res.front[:, i]),
+            np.asarray(res.wrist[:, i]),
+            int(res.steps[i]),
+        )
 
 
 def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: int, fps: int = 10):
     """front (and wrist) uint8 [N+1, H, W, 3] -> a GIF of frames o_0 .. o_steps (side by side)."""
     import imageio.v2 as imageio
+
     frames = front[: steps + 1]
     if wrist is not None:
         frames = np.concatenate([frames, wrist[: steps + 1]], axis=2)
@@ -831,50 +964,73 @@ def _write_gif(path: str, front: np.ndarray, wrist: np.ndarray | None, steps: in
     imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
 
 
-def setting_record(plan: EvalPlan, tp: TaskPlan, setting: Setting, out: SettingOutcome,
-                   timings: dict, compile_s: float) -> dict:
+def setting_record(
+    plan: EvalPlan, tp: TaskPlan, setting: Setting, out: SettingOutcome, timings: dict, compile_s: float
+) -> dict:
     """The records step of one setting: its JSON-ready record (see the module doc) from the
     outcome, the speed timings (`speed_timings`) and the compile seconds of all tasks."""
     st, agent, zero = plan.settings, plan.agent, setting.zero
     s, e, n_steps = int(out.success.sum()), st.episodes, int(tp.env.episode_length)
     lo, hi = wilson_interval(s, e)
-    return {"variant": setting.variant, "ckpt": "do-nothing" if zero else agent.meta.get("ckpt"),
-            "ckpt_step": None if zero else agent.meta.get("step"), "task": tp.task,
-            "split": st.split, "interval": int(setting.interval),
-            "latency": int(setting.schedule.vlm_delay), "latency_mode": setting.latency_mode,
-            "time_scale": float(st.time_scale), "episodes": int(e), "successes": s,
-            "rate": s / e, "ci_low": lo, "ci_high": hi,
-            "mean_steps": float(out.steps[out.success].mean()) if s else None,
-            "mean_steps_all": float(out.steps.mean()), "episode_length": n_steps,
-            "vlm_calls_per_episode": out.vlm_calls, "policy_calls_per_episode": out.policy_calls,
-            **_speed_fields(timings, setting.interval, zero or plan.baseline),
-            "seed": int(st.seed), "seed_range": st.seed_range, "seed_first": int(plan.seeds[0]),
-            "wall_s": out.wall_s, "first_chunk_s": out.first_chunk_s,
-            "compile_s_all_tasks": compile_s, "env_steps_per_s": e * n_steps / out.wall_s,
-            "failures": None if out.near_target is None
-            else failure_counts(out.success, out.near_target, out.near_distractor)}
+    return {
+        "variant": setting.variant,
+        "ckpt": "do-nothing" if zero else agent.meta.get("ckpt"),
+        "ckpt_step": None if zero else agent.meta.get("step"),
+        "task": tp.task,
+        "split": st.split,
+        "interval": int(setting.interval),
+        "latency": int(setting.schedule.vlm_delay),
+        "latency_mode": setting.latency_mode,
+        "time_scale": float(st.time_scale),
+        "episodes": int(e),
+        "successes": s,
+        "rate": s / e,
+        "ci_low": lo,
+        "ci_high": hi,
+        "mean_steps": float(out.steps[out.success].mean()) if s else None,
+        "mean_steps_all": float(out.steps.mean()),
+        "episode_length": n_steps,
+        "vlm_calls_per_episode": out.vlm_calls,
+        "policy_calls_per_episode": out.policy_calls,
+        **_speed_fields(timings, setting.interval, zero or plan.baseline),
+        "seed": int(st.seed),
+        "seed_range": st.seed_range,
+        "seed_first": int(plan.seeds[0]),
+        "wall_s": out.wall_s,
+        "first_chunk_s": out.first_chunk_s,
+        "compile_s_all_tasks": compile_s,
+        "env_steps_per_s": e * n_steps / out.wall_s,
+        "failures": None
+        if out.near_target is None
+        else failure_counts(out.success, out.near_target, out.near_distractor),
+    }
 
 
-def run_plan(plan: EvalPlan, rollouts: dict[tuple[str, ProgramKey], R.Rollout], timings: dict,
-             compile_s: float = 0.0, log: Callable = print) -> list[dict]:
+def run_plan(
+    plan: EvalPlan,
+    rollouts: dict[tuple[str, ProgramKey], R.Rollout],
+    timings: dict,
+    compile_s: float = 0.0,
+    log: Callable = print,
+) -> list[dict]:
     """The run and records steps: every setting of every task in plan order (`run_setting`),
     one record each (`setting_record`), a log line each."""
     records = []
     for tp in plan.tasks:
         for setting in tp.settings:
-            rec = setting_record(plan, tp, setting, run_setting(plan, tp, setting, rollouts),
-                                 timings, compile_s)
+            rec = setting_record(plan, tp, setting, run_setting(plan, tp, setting, rollouts), timings, compile_s)
             records.append(rec)
-            log(f"[eval] {rec['variant']} {tp.task} {rec['split']} k={rec['interval']} "
+            log(
+                f"[eval] {rec['variant']} {tp.task} {rec['split']} k={rec['interval']} "
                 f"d={rec['latency']} {rec['latency_mode']}: {rec['successes']}/{rec['episodes']}"
                 f" = {rec['rate']:.2f} [{rec['ci_low']:.2f}, {rec['ci_high']:.2f}] "
-                f"({rec['wall_s']:.1f}s)")
+                f"({rec['wall_s']:.1f}s)"
+            )
     return records
 
 
 # ----------------------------------------------------------------------------- pipeline
-def evaluate_in_process(job: EvalJob, timings: Callable[[], dict],
-                        log: Callable = print) -> list[dict]:
+def evaluate_in_process(job: EvalJob, timings: Callable[[], dict], log: Callable = print) -> list[dict]:
     """plan -> compile -> run -> records, all in this process. timings() -> the speed timings
     (`speed_timings`; called before planning in the latency-aware modes, whose schedules need
     them, else after the compiles, on a quieter machine)."""
@@ -897,17 +1053,33 @@ def run_job(job: EvalJob, measured: dict | None = None, log: Callable = print) -
     return evaluate_in_process(job, timings, log)
 
 
-def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, intervals=(1,),
-             episodes: int = 50, split: str = "seen", latency: int = 0,
-             latency_mode: str = "none", seed: int = 0, seed_range: str = "reporting",
-             videos: int = 0,
-             out_dir: str | None = None, expert: bool = False, time_scale: float = 1.0,
-             timings_ms: dict | None = None, batch_size: int = 64, speed_calls: int = 100,
-             env_factory: Callable | None = None, which: str = "best",
-             log: Callable = print, baseline: str | None = None,
-             with_baseline: bool = False, compile_workers: int | None = None,
-             agent: "Agent | None" = None, random_weights: dict | None = None,
-             processes: int | None = None) -> list[dict]:
+def evaluate(
+    ckpt_path: str | None,
+    tasks: Sequence[str] | None = None,
+    intervals=(1,),
+    episodes: int = 50,
+    split: str = "seen",
+    latency: int = 0,
+    latency_mode: str = "none",
+    seed: int = 0,
+    seed_range: str = "reporting",
+    videos: int = 0,
+    out_dir: str | None = None,
+    expert: bool = False,
+    time_scale: float = 1.0,
+    timings_ms: dict | None = None,
+    batch_size: int = 64,
+    speed_calls: int = 100,
+    env_factory: Callable | None = None,
+    which: str = "best",
+    log: Callable = print,
+    baseline: str | None = None,
+    with_baseline: bool = False,
+    compile_workers: int | None = None,
+    agent: "Agent | None" = None,
+    random_weights: dict | None = None,
+    processes: int | None = None,
+) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
     Returns one record (a JSON-ready dict, see the module doc) per task x setting, in task
@@ -953,20 +1125,30 @@ def evaluate(ckpt_path: str | None, tasks: Sequence[str] | None = None, interval
         or a module-level env_factory) and the GPU is not preallocated, else 1.
     """
     settings = EvalSettings.checked(
-        intervals=intervals, episodes=episodes, split=split, latency=latency,
-        latency_mode=latency_mode, seed=seed, seed_range=seed_range, videos=videos,
-        out_dir=out_dir, time_scale=time_scale, timings_ms=timings_ms, batch_size=batch_size,
-        speed_calls=speed_calls, with_baseline=with_baseline, compile_workers=compile_workers,
-        processes=processes)
+        intervals=intervals,
+        episodes=episodes,
+        split=split,
+        latency=latency,
+        latency_mode=latency_mode,
+        seed=seed,
+        seed_range=seed_range,
+        videos=videos,
+        out_dir=out_dir,
+        time_scale=time_scale,
+        timings_ms=timings_ms,
+        batch_size=batch_size,
+        speed_calls=speed_calls,
+        with_baseline=with_baseline,
+        compile_workers=compile_workers,
+        processes=processes,
+    )
     source = AgentSource(ckpt_path, which, expert, baseline, random_weights)
-    job = prepare(settings, source, tasks, agent=agent, env_factory=env_factory,
-                  processes=processes, log=log)
+    job = prepare(settings, source, tasks, agent=agent, env_factory=env_factory, processes=processes, log=log)
     return run_job(job, log=log)
 
 
 # ----------------------------------------------------------------------------- worker processes
-def evaluate_in_processes(job: EvalJob, timings: Callable[[], dict],
-                          log: Callable = print) -> list[dict]:
+def evaluate_in_processes(job: EvalJob, timings: Callable[[], dict], log: Callable = print) -> list[dict]:
     """The multi-process wrapper: job.processes worker processes (`hirt_jax.eval_worker`, one
     group of tasks each, every job.processes-th task), so that their tracing, which holds the
     GIL, runs in parallel too. The workers share the device and rebuild the agent from
@@ -975,33 +1157,39 @@ def evaluate_in_processes(job: EvalJob, timings: Callable[[], dict],
     and writes its timings (timings() -> `speed_timings`) into every record. Per-setting
     `wall_s` and `env_steps_per_s` then include the sharing of the device with the other
     workers, and `compile_s_all_tasks` is that worker's own. Returns the records in task order."""
-    sp = timings() if job.settings.latency_mode != "none" else None   # schedules need it now
+    sp = timings() if job.settings.latency_mode != "none" else None  # schedules need it now
     n_proc, tasks = job.processes, job.tasks
-    spec = worker_spec(job, {k: float(sp[k]) for k in ("vlm_ms", "policy_ms", "step_ms")}
-                       if sp else {})
+    spec = worker_spec(job, {k: float(sp[k]) for k in ("vlm_ms", "policy_ms", "step_ms")} if sp else {})
     log(f"[eval] {len(tasks)} task(s) in {n_proc} worker processes")
     if _gpu_preallocated():
-        log("[eval] note: this process preallocated most of the GPU memory and the workers "
+        log(
+            "[eval] note: this process preallocated most of the GPU memory and the workers "
             "share the rest; set XLA_PYTHON_CLIENT_PREALLOCATE=false before jax starts, as "
-            "eval.py does")
+            "eval.py does"
+        )
     groups = [tasks[i::n_proc] for i in range(n_proc)]
     recs = _run_workers([(g, {**spec, "tasks": list(g)}) for g in groups], log)
     sp = timings()
     step = job.agent.meta.get("step")
     if any(r["ckpt_step"] not in (None, step) for r in recs if r["variant"] != "do-nothing"):
-        raise EvalError(f"a worker loaded another checkpoint step than this process ({step}): "
-                        "was the run still training? evaluate a finished run or one step dir")
+        raise EvalError(
+            f"a worker loaded another checkpoint step than this process ({step}): "
+            "was the run still training? evaluate a finished run or one step dir"
+        )
     by_task = {t: [r for r in recs if r["task"] == t] for t in tasks}
-    return [{**r, **_speed_fields(sp, r["interval"], r["variant"] == "do-nothing")}
-            for t in tasks for r in by_task[t]]
+    return [{**r, **_speed_fields(sp, r["interval"], r["variant"] == "do-nothing")} for t in tasks for r in by_task[t]]
 
 
 def worker_spec(job: EvalJob, measured: dict) -> dict:
     """The JSON spec of a worker process (less its "tasks"): the agent source, the env
     factory's import path, the settings and the speed timings measured here (ms; {} when
     they are taken after the workers finish)."""
-    return {"source": job.source.to_json(), "env_factory": job.env_factory_path,
-            "settings": job.settings.to_json(), "measured": measured}
+    return {
+        "source": job.source.to_json(),
+        "env_factory": job.env_factory_path,
+        "settings": job.settings.to_json(),
+        "measured": measured,
+    }
 
 
 def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
@@ -1010,13 +1198,12 @@ def evaluate_spec(spec: dict, log: Callable = print) -> list[dict]:
     process with the given speed timings."""
     factory = _import_object(spec["env_factory"]) if spec.get("env_factory") else None
     settings = EvalSettings.checked(processes=1, **spec["settings"])
-    job = prepare(settings, AgentSource(**spec["source"]), spec["tasks"], env_factory=factory,
-                  processes=1, log=log)
+    job = prepare(settings, AgentSource(**spec["source"]), spec["tasks"], env_factory=factory, processes=1, log=log)
     return run_job(job, measured=spec["measured"], log=log)
 
 
 def _import_path(fn) -> str | None:
-    """"module:qualname" of a module-level function (a child process can import it), else None."""
+    """ "module:qualname" of a module-level function (a child process can import it), else None."""
     mod, qual = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
     if not inspect.isfunction(fn) or not mod or mod == "__main__" or "<" in qual:
         return None
@@ -1038,19 +1225,20 @@ def _import_object(path: str):
 def _cpu_count() -> int:
     try:
         return len(os.sched_getaffinity(0))
-    except AttributeError:   # pragma: no cover - not Linux
+    except AttributeError:  # pragma: no cover - not Linux
         return os.cpu_count() or 1
 
 
 def _gpu_preallocated() -> bool:
     """True when this process runs on a GPU that JAX preallocates (most of its memory is then
     this process's, and worker processes would share what is left)."""
-    return jax.default_backend() == "gpu" and \
-        os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "true").lower() not in ("false", "0")
+    return jax.default_backend() == "gpu" and os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "true").lower() not in (
+        "false",
+        "0",
+    )
 
 
-def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory,
-                 factory_path: str | None) -> int:
+def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_factory, factory_path: str | None) -> int:
     """Worker processes for an evaluation: see `evaluate`. rebuildable: a worker can build
     the same agent (from the checkpoint / expert / baseline / random_weights arguments).
     factory_path: `_import_path(user_factory)`."""
@@ -1062,12 +1250,15 @@ def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_fa
         raise EvalError(f"processes must be an integer >= 1, got {processes!r}")
     if processes > 1 and n_tasks > 1:
         if not rebuildable:
-            raise EvalError("processes > 1 needs an agent a worker can rebuild (a checkpoint, "
-                            "the expert, the baseline or random_weights=), not agent=; "
-                            "use processes=1")
+            raise EvalError(
+                "processes > 1 needs an agent a worker can rebuild (a checkpoint, "
+                "the expert, the baseline or random_weights=), not agent=; "
+                "use processes=1"
+            )
         if user_factory is not None and factory_path is None:
-            raise EvalError("processes > 1 needs env_factory to be a module-level function "
-                            "(workers import it); use processes=1")
+            raise EvalError(
+                "processes > 1 needs env_factory to be a module-level function (workers import it); use processes=1"
+            )
     return min(processes, n_tasks)
 
 
@@ -1077,14 +1268,17 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
     the others are stopped, its last lines of output are logged and EvalError names it."""
     tmp = tempfile.mkdtemp(prefix="hirt_eval_")
     cache = jax.config.jax_compilation_cache_dir
-    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",   # share the device
-           "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
-           "HIRT_JAX_CACHE_DIR": str(cache) if cache else "off"}
+    env = {
+        **os.environ,
+        "XLA_PYTHON_CLIENT_PREALLOCATE": "false",  # share the device
+        "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
+        "HIRT_JAX_CACHE_DIR": str(cache) if cache else "off",
+    }
     procs, readers, tails = [], [], []
     lock = threading.Lock()
 
     def relay(i, names, stream, tail):
-        for line in stream:          # always drained, so a worker never blocks on its pipe
+        for line in stream:  # always drained, so a worker never blocks on its pipe
             line = line.rstrip()
             if line:
                 tail.append(line)
@@ -1092,7 +1286,7 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
                 try:
                     with lock:
                         log(f"[eval] [worker {i}: {','.join(names)}]{line[6:]}")
-                except Exception:    # noqa: BLE001 - a broken log must not stall the worker
+                except Exception:  # noqa: BLE001 - a broken log must not stall the worker
                     pass
 
     try:
@@ -1100,12 +1294,15 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
             spec_path = os.path.join(tmp, f"spec{i}.json")
             with open(spec_path, "w") as f:
                 json.dump(spec, f)
-            p = subprocess.Popen([sys.executable, "-m", "hirt_jax.eval_worker", spec_path,
-                                  os.path.join(tmp, f"out{i}.json")], stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, text=True, env=env)
+            p = subprocess.Popen(
+                [sys.executable, "-m", "hirt_jax.eval_worker", spec_path, os.path.join(tmp, f"out{i}.json")],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                env=env,
+            )
             tails.append(collections.deque(maxlen=30))
-            readers.append(threading.Thread(target=relay, args=(i, names, p.stdout, tails[-1]),
-                                            daemon=True))
+            readers.append(threading.Thread(target=relay, args=(i, names, p.stdout, tails[-1]), daemon=True))
             readers[-1].start()
             procs.append(p)
         failed = None
@@ -1125,11 +1322,11 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
         if failed is not None:
             names, p = jobs[failed][0], procs[failed]
             with lock:
-                log(f"[eval] worker {failed} ({', '.join(names)}) failed; its last output:\n"
-                    + "\n".join(tails[failed]))
+                log(
+                    f"[eval] worker {failed} ({', '.join(names)}) failed; its last output:\n" + "\n".join(tails[failed])
+                )
             last = tails[failed][-1] if tails[failed] else "(no output)"
-            raise EvalError(f"evaluation worker {failed} ({', '.join(names)}) exited with code "
-                            f"{p.returncode}: {last}")
+            raise EvalError(f"evaluation worker {failed} ({', '.join(names)}) exited with code {p.returncode}: {last}")
         records = []
         for i in range(len(jobs)):
             with open(os.path.join(tmp, f"out{i}.json")) as f:
@@ -1144,19 +1341,22 @@ def _run_workers(jobs: list[tuple[tuple[str, ...], dict]], log: Callable) -> lis
 
 
 # ----------------------------------------------------------------------------- reporting
-NEAR_M = 0.05   # "came near" an object: the end effector within 5 cm of it
+NEAR_M = 0.05  # "came near" an object: the end effector within 5 cm of it
 
 
-def failure_counts(success: np.ndarray, near_target: np.ndarray, near_distractor: np.ndarray,
-                   near: float = NEAR_M) -> dict:
+def failure_counts(
+    success: np.ndarray, near_target: np.ndarray, near_distractor: np.ndarray, near: float = NEAR_M
+) -> dict:
     """Why the failed episodes failed, from the closest approaches (m, [E] each) that the
     rollout tracks: {"wrong_object": came near a distractor and never near the target,
     "near_not_finished": came near the target but did not succeed, "never_near": neither}."""
     fail = ~np.asarray(success, bool)
     at_t, at_d = near_target < near, near_distractor < near
-    return {"wrong_object": int((fail & at_d & ~at_t).sum()),
-            "near_not_finished": int((fail & at_t).sum()),
-            "never_near": int((fail & ~at_t & ~at_d).sum())}
+    return {
+        "wrong_object": int((fail & at_d & ~at_t).sum()),
+        "near_not_finished": int((fail & at_t).sum()),
+        "never_near": int((fail & ~at_t & ~at_d).sum()),
+    }
 
 
 def average_records(records: list[dict]) -> list[dict]:
@@ -1164,38 +1364,57 @@ def average_records(records: list[dict]) -> list[dict]:
     Wilson CI on the pooled episodes."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
-        groups.setdefault((r["variant"], r["ckpt"], r["split"], r["interval"], r["latency"],
-                           r["latency_mode"]), []).append(r)
+        groups.setdefault(
+            (r["variant"], r["ckpt"], r["split"], r["interval"], r["latency"], r["latency_mode"]), []
+        ).append(r)
     out = []
     for (v, ck, sp, k, d, m), rs in groups.items():
         s, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
         lo, hi = wilson_interval(s, n)
         fails = [r.get("failures") for r in rs]
-        out.append({**{kk: rs[0][kk] for kk in ("vlm_ms", "policy_ms", "step_ms", "hz_in_turn",
-                                                 "hz_parallel", "device_kind")},
-                    "failures": {kk: sum(f[kk] for f in fails) for kk in fails[0]}
-                    if all(fails) else None,
-                    "variant": v, "ckpt": ck, "task": "average", "split": sp, "interval": k,
-                    "latency": d, "latency_mode": m, "episodes": n, "successes": s,
-                    "rate": float(np.mean([r["rate"] for r in rs])), "ci_low": lo, "ci_high": hi})
+        out.append(
+            {
+                **{
+                    kk: rs[0][kk]
+                    for kk in ("vlm_ms", "policy_ms", "step_ms", "hz_in_turn", "hz_parallel", "device_kind")
+                },
+                "failures": {kk: sum(f[kk] for f in fails) for kk in fails[0]} if all(fails) else None,
+                "variant": v,
+                "ckpt": ck,
+                "task": "average",
+                "split": sp,
+                "interval": k,
+                "latency": d,
+                "latency_mode": m,
+                "episodes": n,
+                "successes": s,
+                "rate": float(np.mean([r["rate"] for r in rs])),
+                "ci_low": lo,
+                "ci_high": hi,
+            }
+        )
     return out
 
 
 def format_table(records: list[dict]) -> str:
     rows = records + average_records(records)
-    head = f"{'variant':12s} {'task':22s} {'split':12s} {'k':>3s} {'d':>3s} {'mode':8s} " \
-           f"{'success':>9s} {'95% CI':>14s} {'steps':>6s} {'Hz(turn)':>9s} {'Hz(par)':>8s} " \
-           f"{'fail wrong/near/never':>21s}"
+    head = (
+        f"{'variant':12s} {'task':22s} {'split':12s} {'k':>3s} {'d':>3s} {'mode':8s} "
+        f"{'success':>9s} {'95% CI':>14s} {'steps':>6s} {'Hz(turn)':>9s} {'Hz(par)':>8s} "
+        f"{'fail wrong/near/never':>21s}"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         ms = r.get("mean_steps")
         f = r.get("failures")
         fails = "-" if not f else f"{f['wrong_object']}/{f['near_not_finished']}/{f['never_near']}"
-        lines.append(f"{r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} "
-                     f"{r['interval']:3d} {r['latency']:3d} {r['latency_mode']:8s} "
-                     f"{r['successes']:4d}/{r['episodes']:<4d} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] "
-                     f"{(f'{ms:.1f}' if ms is not None else '-'):>6s} "
-                     f"{_hz(r['hz_in_turn']):>9s} {_hz(r['hz_parallel']):>8s} {fails:>21s}")
+        lines.append(
+            f"{r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} "
+            f"{r['interval']:3d} {r['latency']:3d} {r['latency_mode']:8s} "
+            f"{r['successes']:4d}/{r['episodes']:<4d} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] "
+            f"{(f'{ms:.1f}' if ms is not None else '-'):>6s} "
+            f"{_hz(r['hz_in_turn']):>9s} {_hz(r['hz_parallel']):>8s} {fails:>21s}"
+        )
     return "\n".join(lines)
 
 
@@ -1203,22 +1422,47 @@ def _hz(x):
     return "inf" if x == float("inf") else f"{x:.1f}"
 
 
-CSV_FIELDS = ("variant", "ckpt", "task", "split", "interval", "latency", "latency_mode", "time_scale",
-              "episodes", "successes", "rate", "ci_low", "ci_high", "mean_steps", "vlm_ms",
-              "policy_ms", "step_ms", "hz_in_turn", "hz_parallel", "device_kind", "cpu",
-              "env_steps_per_s", "seed_range", "seed_first", "fail_wrong_object",
-              "fail_near_not_finished", "fail_never_near")
+CSV_FIELDS = (
+    "variant",
+    "ckpt",
+    "task",
+    "split",
+    "interval",
+    "latency",
+    "latency_mode",
+    "time_scale",
+    "episodes",
+    "successes",
+    "rate",
+    "ci_low",
+    "ci_high",
+    "mean_steps",
+    "vlm_ms",
+    "policy_ms",
+    "step_ms",
+    "hz_in_turn",
+    "hz_parallel",
+    "device_kind",
+    "cpu",
+    "env_steps_per_s",
+    "seed_range",
+    "seed_first",
+    "fail_wrong_object",
+    "fail_near_not_finished",
+    "fail_never_near",
+)
 
 
 def write_outputs(records: list[dict], out_dir: str, plot: bool = True) -> dict:
     """results.json, results.csv and success_vs_hz.png under out_dir; returns their paths."""
     import csv
+
     os.makedirs(out_dir, exist_ok=True)
-    paths = {"json": os.path.join(out_dir, "results.json"),
-             "csv": os.path.join(out_dir, "results.csv")}
+    paths = {"json": os.path.join(out_dir, "results.json"), "csv": os.path.join(out_dir, "results.csv")}
     with open(paths["json"] + ".tmp", "w") as f:
-        json.dump({"records": records, "average": average_records(records),
-                   "hardware": speed.hardware_info()}, f, indent=1)
+        json.dump(
+            {"records": records, "average": average_records(records), "hardware": speed.hardware_info()}, f, indent=1
+        )
     os.replace(paths["json"] + ".tmp", paths["json"])
     with open(paths["csv"], "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
@@ -1235,8 +1479,10 @@ def plot_success_vs_hz(records: list[dict], path: str) -> None:
     """Average success against effective control rate (in-turn Hz) across intervals, one
     curve per (variant, checkpoint, latency setting), like the paper's Figure 3."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     avg = average_records(records)
     fig, ax = plt.subplots(figsize=(5.5, 4))
     curves: dict[tuple, list[dict]] = {}
@@ -1251,15 +1497,19 @@ def plot_success_vs_hz(records: list[dict], path: str) -> None:
             continue
         x = [min(r["hz_in_turn"], cap) for r in rs]
         y = [100 * r["rate"] for r in rs]
-        err = [[max(0.0, 100 * (r["rate"] - r["ci_low"])) for r in rs],
-               [max(0.0, 100 * (r["ci_high"] - r["rate"])) for r in rs]]
-        run = os.path.basename(os.path.dirname(ck.rstrip("/"))) if ck and "/checkpoints/" in ck \
+        err = [
+            [max(0.0, 100 * (r["rate"] - r["ci_low"])) for r in rs],
+            [max(0.0, 100 * (r["ci_high"] - r["rate"])) for r in rs],
+        ]
+        run = (
+            os.path.basename(os.path.dirname(ck.rstrip("/")))
+            if ck and "/checkpoints/" in ck
             else os.path.basename(str(ck).rstrip("/"))
+        )
         label = f"{v} [{run}] ({sp}{'' if m == 'none' else ', ' + m})"
         ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
         for xi, yi, r in zip(x, y, rs):
-            ax.annotate(f"k={r['interval']}", (xi, yi), textcoords="offset points", xytext=(4, 4),
-                        fontsize=7)
+            ax.annotate(f"k={r['interval']}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.set_xlabel("effective control rate, run in turn (Hz)")
     ax.set_ylabel("average success rate (%)")
     ax.set_ylim(-2, 102)

@@ -11,6 +11,7 @@ Chain (per update):
      (and its schedule) steps once every k micro-steps.
 Parameters stay float32 (master weights); bf16 compute casts a copy inside the loss.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -29,18 +30,31 @@ def schedule(peak_lr: float, warmup_steps: int, total_steps: int, end_frac: floa
 
 def param_labels(params: Any, trainable: Any) -> Any:
     """'frozen' where trainable is False, else 'vlm' under params['vlm'], 'policy' elsewhere."""
+
     def label(path, keep):
         if not keep:
             return "frozen"
         top = getattr(path[0], "key", None) if path else None
         return "vlm" if top == "vlm" else "policy"
+
     return jax.tree_util.tree_map_with_path(label, trainable)
 
 
-def make_optimizer(params: Any, trainable: Any, *, lr_policy: float, lr_vlm: float,
-                   warmup_steps: int, total_steps: int, weight_decay: float = 1e-4,
-                   clip_norm: float = 1.0, end_lr_frac: float = 0.1, b1: float = 0.9,
-                   b2: float = 0.999, grad_accum: int = 1) -> optax.GradientTransformation:
+def make_optimizer(
+    params: Any,
+    trainable: Any,
+    *,
+    lr_policy: float,
+    lr_vlm: float,
+    warmup_steps: int,
+    total_steps: int,
+    weight_decay: float = 1e-4,
+    clip_norm: float = 1.0,
+    end_lr_frac: float = 0.1,
+    b1: float = 0.9,
+    b2: float = 0.999,
+    grad_accum: int = 1,
+) -> optax.GradientTransformation:
     """total_steps / warmup_steps are in micro-steps (train steps); with grad_accum = k the
     schedules run over total_steps // k optimiser updates."""
     k = max(int(grad_accum), 1)
@@ -50,14 +64,14 @@ def make_optimizer(params: Any, trainable: Any, *, lr_policy: float, lr_vlm: flo
     frozen = jax.tree_util.tree_map(lambda l: l == "frozen", labels)
 
     def adamw(lr):
-        return optax.adamw(schedule(lr, warm, opt_steps, end_lr_frac), b1=b1, b2=b2,
-                           weight_decay=weight_decay)
+        return optax.adamw(schedule(lr, warm, opt_steps, end_lr_frac), b1=b1, b2=b2, weight_decay=weight_decay)
 
     tx = optax.chain(
         optax.masked(optax.set_to_zero(), frozen),
         optax.clip_by_global_norm(clip_norm) if clip_norm and clip_norm > 0 else optax.identity(),
-        optax.multi_transform({"vlm": adamw(lr_vlm), "policy": adamw(lr_policy),
-                               "frozen": optax.set_to_zero()}, labels),
+        optax.multi_transform(
+            {"vlm": adamw(lr_vlm), "policy": adamw(lr_policy), "frozen": optax.set_to_zero()}, labels
+        ),
     )
     if k > 1:
         tx = optax.MultiSteps(tx, every_k_schedule=k)

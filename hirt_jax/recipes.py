@@ -12,6 +12,7 @@ gets the same run from `get_recipe(name)` (see `Recipe.configs`).
 
 Measured success and wall time of each recipe: docs/RESULTS.md.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,6 +28,7 @@ class Recipe:
     """One complete training setup. `model_sets` and `train_sets` are `train_config.make_configs`
     overrides ("key=value") of the model config (e.g. policy.context_len=2) and of the
     TrainConfig (e.g. lr_policy=1e-3)."""
+
     name: str
     summary: str
     tasks: tuple[str, ...]
@@ -52,40 +54,67 @@ class Recipe:
     def configs(self, api, variant: str | None = None, sets=(), **train_kwargs):
         """(model config, TrainConfig) of this recipe; `sets` and `train_kwargs` win."""
         from hirt_jax import train_config
+
         kw = {"steps": self.steps, "batch_size": self.batch_size, **train_kwargs}
-        return train_config.make_configs(api, self.preset, variant or self.variant,
-                               [*self.model_sets, *self.train_sets, *sets], **kw)
+        return train_config.make_configs(
+            api, self.preset, variant or self.variant, [*self.model_sets, *self.train_sets, *sets], **kw
+        )
 
 
-RECIPES: dict[str, Recipe] = {r.name: r for r in (
-    Recipe(
-        name="cpu",
-        summary="the main job on a 2-core CPU, ~16 minutes cold: HiRT tiny at 32 px with a "
-                "2-frame context, reach + button (record ~4 min, train ~9 min, evaluate ~3.5 min)",
-        tasks=("reach", "button"), episodes_per_task=128, image_size=32,
-        model_sets=(f"policy.stages={_STAGES_32PX}", "vit.image_size=32", "policy.context_len=2",
-                    "policy.use_front=true"),
-        train_sets=("lr_policy=1e-3", "warmup_steps=50", "aug_shift=2", "val_every=200", "log_every=50"),
-        steps=400, batch_size=32, eval_episodes=32, eval_intervals=(1, 4)),
-    Recipe(
-        name="gpu",
-        summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos "
-                "per task",
-        tasks=("reach", "button", "push"), episodes_per_task=1000, image_size=64,
-        record_batch=500,
-        model_sets=("policy.use_front=true",),
-        train_sets=("lr_policy=1e-3", "warmup_steps=200", "aug_shift=4", "val_every=500", "log_every=100"),
-        steps=6000, batch_size=64, eval_episodes=64, eval_intervals=(1, 2, 4, 6, 8)),
-    Recipe(
-        name="state",
-        summary="the pipeline's ceiling: an MLP on the privileged state (target given), "
-                "reach + button, ~2 min of training on a 2-core CPU",
-        tasks=("reach", "button"), episodes_per_task=256, image_size=16,
-        model_api="hirt_jax.models.state_policy", preset="mlp", variant="state",
-        train_sets=("lr_policy=3e-3", "warmup_steps=100", "weight_decay=0.0", "val_every=500",
-                    "log_every=100"),
-        steps=3000, batch_size=256, eval_episodes=64, eval_intervals=(1,)),
-)}
+RECIPES: dict[str, Recipe] = {
+    r.name: r
+    for r in (
+        Recipe(
+            name="cpu",
+            summary="the main job on a 2-core CPU, ~16 minutes cold: HiRT tiny at 32 px with a "
+            "2-frame context, reach + button (record ~4 min, train ~9 min, evaluate ~3.5 min)",
+            tasks=("reach", "button"),
+            episodes_per_task=128,
+            image_size=32,
+            model_sets=(
+                f"policy.stages={_STAGES_32PX}",
+                "vit.image_size=32",
+                "policy.context_len=2",
+                "policy.use_front=true",
+            ),
+            train_sets=("lr_policy=1e-3", "warmup_steps=50", "aug_shift=2", "val_every=200", "log_every=50"),
+            steps=400,
+            batch_size=32,
+            eval_episodes=32,
+            eval_intervals=(1, 4),
+        ),
+        Recipe(
+            name="gpu",
+            summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task",
+            tasks=("reach", "button", "push"),
+            episodes_per_task=1000,
+            image_size=64,
+            record_batch=500,
+            model_sets=("policy.use_front=true",),
+            train_sets=("lr_policy=1e-3", "warmup_steps=200", "aug_shift=4", "val_every=500", "log_every=100"),
+            steps=6000,
+            batch_size=64,
+            eval_episodes=64,
+            eval_intervals=(1, 2, 4, 6, 8),
+        ),
+        Recipe(
+            name="state",
+            summary="the pipeline's ceiling: an MLP on the privileged state (target given), "
+            "reach + button, ~2 min of training on a 2-core CPU",
+            tasks=("reach", "button"),
+            episodes_per_task=256,
+            image_size=16,
+            model_api="hirt_jax.models.state_policy",
+            preset="mlp",
+            variant="state",
+            train_sets=("lr_policy=3e-3", "warmup_steps=100", "weight_decay=0.0", "val_every=500", "log_every=100"),
+            steps=3000,
+            batch_size=256,
+            eval_episodes=64,
+            eval_intervals=(1,),
+        ),
+    )
+}
 
 
 def get_recipe(name: str) -> Recipe:

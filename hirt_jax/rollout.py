@@ -53,10 +53,10 @@ observation before action s is applied; tick s applies one action and steps the 
 
 Batches are sharded over all local devices along the env axis (`jax.sharding.Mesh`).
 """
+
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import os
 from typing import Any, Callable, NamedTuple
@@ -107,6 +107,7 @@ class Schedule:
     release     bool  [N]  the newest call's action becomes the applied action this tick
     n_slots     int        ring size (latents in flight + the one in use)
     """
+
     vlm_launch: np.ndarray
     vlm_slot: np.ndarray
     policy_call: np.ndarray
@@ -116,7 +117,7 @@ class Schedule:
     interval: int
     vlm_delay: int
     mode: str = "none"
-    call_ticks: tuple[int, ...] = ()     # ticks per policy call (diagnostics)
+    call_ticks: tuple[int, ...] = ()  # ticks per policy call (diagnostics)
 
     def __post_init__(self):
         n = len(self.vlm_launch)
@@ -125,9 +126,19 @@ class Schedule:
                 raise ValueError(f"Schedule.{f} has length {len(getattr(self, f))}, expected {n}")
 
     def __hash__(self):  # usable as a static jit argument
-        return hash((self.length, self.interval, self.vlm_delay, self.mode, self.n_slots,
-                     self.vlm_launch.tobytes(), self.policy_call.tobytes(),
-                     self.read_slot.tobytes(), self.release.tobytes()))
+        return hash(
+            (
+                self.length,
+                self.interval,
+                self.vlm_delay,
+                self.mode,
+                self.n_slots,
+                self.vlm_launch.tobytes(),
+                self.policy_call.tobytes(),
+                self.read_slot.tobytes(),
+                self.release.tobytes(),
+            )
+        )
 
     def __eq__(self, other):
         return isinstance(other, Schedule) and hash(self) == hash(other)
@@ -146,17 +157,18 @@ class Schedule:
 
     def xs(self) -> dict:
         """The per-tick arrays as jnp (the scan's xs)."""
-        return {"t": jnp.arange(self.length, dtype=jnp.int32),
-                "vlm_launch": jnp.asarray(self.vlm_launch, bool),
-                "vlm_slot": jnp.asarray(self.vlm_slot, jnp.int32),
-                "policy_call": jnp.asarray(self.policy_call, bool),
-                "read_slot": jnp.asarray(self.read_slot, jnp.int32),
-                "release": jnp.asarray(self.release, bool)}
+        return {
+            "t": jnp.arange(self.length, dtype=jnp.int32),
+            "vlm_launch": jnp.asarray(self.vlm_launch, bool),
+            "vlm_slot": jnp.asarray(self.vlm_slot, jnp.int32),
+            "policy_call": jnp.asarray(self.policy_call, bool),
+            "read_slot": jnp.asarray(self.read_slot, jnp.int32),
+            "release": jnp.asarray(self.release, bool),
+        }
 
     # -- constructors --------------------------------------------------------------------
     @staticmethod
-    def from_calls(length: int, call_ticks, interval: int, vlm_delay: int,
-                   mode: str = "none") -> "Schedule":
+    def from_calls(length: int, call_ticks, interval: int, vlm_delay: int, mode: str = "none") -> "Schedule":
         """Builds the tick arrays from per-call durations (see the module doc).
 
         call_ticks: callable n -> ticks of policy call n (>= 1); interval k >= 1; vlm_delay
@@ -184,7 +196,7 @@ class Schedule:
         for i, lt in enumerate(launch_ticks):
             vlm_launch[lt] = True
             launch_idx[lt] = i
-        read_idx = np.zeros(length, np.int64)        # newest launch delivered by tick s
+        read_idx = np.zeros(length, np.int64)  # newest launch delivered by tick s
         j = 0
         for t in range(length):
             while j + 1 < len(deliver) and deliver[j + 1] <= t:
@@ -199,8 +211,18 @@ class Schedule:
         latest = np.maximum.accumulate(np.where(launch_idx >= 0, launch_idx, 0))
         n_slots = int((latest - read_idx).max()) + 1
         vlm_slot = np.where(launch_idx >= 0, launch_idx % n_slots, 0).astype(np.int32)
-        return Schedule(vlm_launch, vlm_slot, policy_call, (read_idx % n_slots).astype(np.int32),
-                        release, n_slots, interval, vlm_delay, mode, tuple(durs))
+        return Schedule(
+            vlm_launch,
+            vlm_slot,
+            policy_call,
+            (read_idx % n_slots).astype(np.int32),
+            release,
+            n_slots,
+            interval,
+            vlm_delay,
+            mode,
+            tuple(durs),
+        )
 
     @staticmethod
     def ideal(length: int, interval: int = 1, latency: int = 0) -> "Schedule":
@@ -208,9 +230,15 @@ class Schedule:
         return Schedule.from_calls(length, lambda n: 1, interval, latency, "none")
 
     @staticmethod
-    def latency_aware(length: int, interval: int, t_vlm_s: float, t_policy_s: float,
-                      ctrl_dt: float = 0.05, mode: str = "in-turn",
-                      time_scale: float = 1.0) -> "Schedule":
+    def latency_aware(
+        length: int,
+        interval: int,
+        t_vlm_s: float,
+        t_policy_s: float,
+        ctrl_dt: float = 0.05,
+        mode: str = "in-turn",
+        time_scale: float = 1.0,
+    ) -> "Schedule":
         """Compute times (seconds, at batch 1; multiplied by `time_scale`, e.g. 4.0 for
         hardware 4x slower than the one measured) turned into ticks of ctrl_dt."""
         if mode not in ("parallel", "in-turn"):
@@ -225,8 +253,8 @@ class Schedule:
             h = ticks(tp)
             return Schedule.from_calls(length, lambda n: h, interval, d, mode)
         return Schedule.from_calls(
-            length, lambda n: ticks(tv + tp) if n % interval == 0 else ticks(tp),
-            interval, 0, mode)
+            length, lambda n: ticks(tv + tp) if n % interval == 0 else ticks(tp), interval, 0, mode
+        )
 
 
 def _check_interval(k) -> None:
@@ -244,15 +272,17 @@ class Policy:
     init(state: batched env State) -> carry pytree (leading axis B)
     act(carry, state, frames [B,T,H,W,3], frame_mask [B,T], latent [B,D]) -> (action [B,4], carry)
     """
+
     init: Callable[[Any], Any]
     act: Callable[..., tuple[jax.Array, Any]]
 
 
 def from_policy_fn(policy_fn: PolicyFn) -> Policy:
     """Wraps a stateless learned policy (frames, frame_mask, latent) -> action [B,4]."""
-    return Policy(init=lambda state: jnp.zeros((), jnp.int32),
-                  act=lambda carry, state, frames, mask, latent: (
-                      policy_fn(frames, mask, latent).astype(jnp.float32), carry))
+    return Policy(
+        init=lambda state: jnp.zeros((), jnp.int32),
+        act=lambda carry, state, frames, mask, latent: (policy_fn(frames, mask, latent).astype(jnp.float32), carry),
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,6 +303,7 @@ def expert_policy(env) -> Policy:
     """The env's scripted expert as a Policy (uses privileged `obs["state"]`, ignores the
     latent and frames), so `--expert` runs through the same rollout code path.
     act returns action float32 [B, 4] (Δxyz in m per control tick, gripper 0/1)."""
+
     def init(state):
         b = state.success.shape[0]
         e0 = env.expert_init() if hasattr(env, "expert_init") else jnp.zeros((), jnp.int32)
@@ -312,6 +343,7 @@ class RolloutResult(NamedTuple):
     near_target / near_distractor f32 [B]: the closest the end effector came to the target
     and to any distractor over the counted ticks (m; for envs whose privileged state has
     `target_pos` and `distractor_pos`, else None): the failure analysis of `evaluate`."""
+
     success: jax.Array
     steps: jax.Array
     n_vlm: jax.Array
@@ -330,8 +362,7 @@ def _distances(st: dict | None):
         return None
     ee = st["ee_pos"]
     d = st["distractor_pos"].reshape(ee.shape[0], -1, 3)
-    return (jnp.linalg.norm(ee - st["target_pos"], axis=-1),
-            jnp.linalg.norm(ee[:, None] - d, axis=-1).min(-1))
+    return (jnp.linalg.norm(ee - st["target_pos"], axis=-1), jnp.linalg.norm(ee[:, None] - d, axis=-1).min(-1))
 
 
 def push_frame(frames, mask, new):
@@ -363,8 +394,7 @@ def policy_image(obs, views: tuple[str, ...] = ("wrist",)):
     if tuple(views) == ("state",):
         st = obs["state"]
         lead = st[POLICY_STATE_KEYS[0]].shape[:-1]
-        return jnp.concatenate([st[k].reshape(*lead, -1).astype(jnp.float32)
-                                for k in POLICY_STATE_KEYS], -1)
+        return jnp.concatenate([st[k].reshape(*lead, -1).astype(jnp.float32) for k in POLICY_STATE_KEYS], -1)
     if "state" in views:
         raise ValueError(f"policy inputs {views}: the state view cannot be mixed with cameras")
     return obs[views[0]] if len(views) == 1 else jnp.concatenate([obs[v] for v in views], -1)
@@ -376,10 +406,20 @@ def policy_input_spec(env, views: tuple[str, ...]) -> jax.ShapeDtypeStruct:
     return jax.eval_shape(lambda o: policy_image(o, views), obs)
 
 
-def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, schedule: Schedule,
-                       context: int, record_actions: bool = False, record_frames: int = 0,
-                       views: tuple[str, ...] = ("wrist",), xs: dict | None = None,
-                       zero_action=None):
+def rollout_from_state(
+    env,
+    vlm_fn: VlmFn,
+    policy: Policy,
+    state0,
+    tokens,
+    schedule: Schedule,
+    context: int,
+    record_actions: bool = False,
+    record_frames: int = 0,
+    views: tuple[str, ...] = ("wrist",),
+    xs: dict | None = None,
+    zero_action=None,
+):
     """Runs one episode from a batched initial State (traceable; see `rollout`).
 
     state0: batched State (leading axis B); tokens int32 [B,L]; views: cameras of the policy's
@@ -397,11 +437,21 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
     a_shape = jax.eval_shape(lambda c: policy.act(c, state0, frames, mask, ring[0])[0], pcarry)
     zero_a = jnp.zeros(a_shape.shape, jnp.float32)
     near0 = _distances(state0.obs.get("state"))
-    carry = dict(state=state0, frames=frames, mask=mask, ring=ring, pcarry=pcarry,
-                 pending=zero_a, applied=zero_a, success=jnp.zeros(B, bool),
-                 finished=jnp.zeros(B, bool), steps=jnp.zeros(B, jnp.int32),
-                 n_vlm=jnp.zeros((), jnp.int32), n_policy=jnp.zeros((), jnp.int32),
-                 near=near0)
+    carry = dict(
+        state=state0,
+        frames=frames,
+        mask=mask,
+        ring=ring,
+        pcarry=pcarry,
+        pending=zero_a,
+        applied=zero_a,
+        success=jnp.zeros(B, bool),
+        finished=jnp.zeros(B, bool),
+        steps=jnp.zeros(B, jnp.int32),
+        n_vlm=jnp.zeros((), jnp.int32),
+        n_policy=jnp.zeros((), jnp.int32),
+        near=near0,
+    )
     step_env = jax.vmap(env.step)
 
     def tick(c, x):
@@ -409,15 +459,21 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         # 1. VLM (only when due: a real conditional on an unbatched scalar).
         ring, n_vlm = jax.lax.cond(
             x["vlm_launch"],
-            lambda r, n: (r.at[x["vlm_slot"]].set(vlm_fn(st.obs["front"], tokens)
-                                                  .astype(r.dtype)), n + 1),
-            lambda r, n: (r, n), c["ring"], c["n_vlm"])
+            lambda r, n: (r.at[x["vlm_slot"]].set(vlm_fn(st.obs["front"], tokens).astype(r.dtype)), n + 1),
+            lambda r, n: (r, n),
+            c["ring"],
+            c["n_vlm"],
+        )
         # 2. Policy call (only when due).
         latent = ring[x["read_slot"]]
         pending, pcarry, n_pol = jax.lax.cond(
             x["policy_call"],
             lambda p, pc, n: (*policy.act(pc, st, c["frames"], c["mask"], latent), n + 1),
-            lambda p, pc, n: (p, pc, n), c["pending"], c["pcarry"], c["n_policy"])
+            lambda p, pc, n: (p, pc, n),
+            c["pending"],
+            c["pcarry"],
+            c["n_policy"],
+        )
         applied = jnp.where(x["release"], pending, c["applied"])
         if zero_action is not None:
             applied = jnp.where(zero_action, jnp.zeros_like(applied), applied)
@@ -430,17 +486,30 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         frames, fmask = push_frame(c["frames"], c["mask"], policy_image(nst.obs, views))
         near = c["near"]
         if near is not None:
-            near = tuple(jnp.where(counting, jnp.minimum(a, b), a)
-                         for a, b in zip(near, _distances(nst.obs.get("state"))))
+            near = tuple(
+                jnp.where(counting, jnp.minimum(a, b), a) for a, b in zip(near, _distances(nst.obs.get("state")))
+            )
         out = {}
         if record_actions:
             out["actions"] = applied
         if record_frames:
             out["front"] = nst.obs["front"][:record_frames]
             out["wrist"] = nst.obs["wrist"][:record_frames]
-        return dict(state=nst, frames=frames, mask=fmask, ring=ring, pcarry=pcarry,
-                    pending=pending, applied=applied, success=c["success"] | succ_now,
-                    finished=finished, steps=steps, n_vlm=n_vlm, n_policy=n_pol, near=near), out
+        return dict(
+            state=nst,
+            frames=frames,
+            mask=fmask,
+            ring=ring,
+            pcarry=pcarry,
+            pending=pending,
+            applied=applied,
+            success=c["success"] | succ_now,
+            finished=finished,
+            steps=steps,
+            n_vlm=n_vlm,
+            n_policy=n_pol,
+            near=near,
+        ), out
 
     c, ys = jax.lax.scan(tick, carry, schedule.xs() if xs is None else xs)
     front = wrist = None
@@ -448,8 +517,7 @@ def rollout_from_state(env, vlm_fn: VlmFn, policy: Policy, state0, tokens, sched
         front = jnp.concatenate([state0.obs["front"][None, :record_frames], ys["front"]], 0)
         wrist = jnp.concatenate([state0.obs["wrist"][None, :record_frames], ys["wrist"]], 0)
     near = c["near"] or (None, None)
-    return RolloutResult(c["success"], c["steps"], c["n_vlm"], c["n_policy"],
-                         ys.get("actions"), front, wrist, *near)
+    return RolloutResult(c["success"], c["steps"], c["n_vlm"], c["n_policy"], ys.get("actions"), front, wrist, *near)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -474,6 +542,7 @@ class Rollout:
     1: not sharded). `precompile` fills an internal table of ahead-of-time executables keyed by
     the (keys, tokens) shapes and dtypes; calls with those shapes run the executable.
     """
+
     schedule: Schedule
     jitted: Any
     fns: tuple
@@ -484,19 +553,19 @@ class Rollout:
         """The `jitted` arguments of a call (ValueError for a schedule that does not fit)."""
         sch = self.schedule if schedule is None else schedule
         if not compatible(sch, self.schedule):
-            raise ValueError(f"schedule (length {sch.length}, n_slots {sch.n_slots}) does not "
-                             f"fit this rollout (length {self.schedule.length}, n_slots "
-                             f"{self.schedule.n_slots}); build another with make_rollout")
+            raise ValueError(
+                f"schedule (length {sch.length}, n_slots {sch.n_slots}) does not "
+                f"fit this rollout (length {self.schedule.length}, n_slots "
+                f"{self.schedule.n_slots}); build another with make_rollout"
+            )
         return keys, tokens, sch.xs(), jnp.asarray(zero_action, bool), self.fns
 
-    def __call__(self, keys, tokens, schedule: Schedule | None = None,
-                 zero_action=False) -> RolloutResult:
+    def __call__(self, keys, tokens, schedule: Schedule | None = None, zero_action=False) -> RolloutResult:
         a = self.args(keys, tokens, schedule, zero_action)
         exe = self._executables.get(_arg_shapes(a))
         return exe(*a) if exe is not None else self.jitted(*a)
 
-    def lower(self, keys, tokens, schedule: Schedule | None = None,
-              zero_action=False) -> jax.stages.Lowered:
+    def lower(self, keys, tokens, schedule: Schedule | None = None, zero_action=False) -> jax.stages.Lowered:
         """`jitted.lower` for these arguments (HLO inspection, compile timing)."""
         return self.jitted.lower(*self.args(keys, tokens, schedule, zero_action))
 
@@ -506,8 +575,7 @@ class Rollout:
         rollouts can compile at once. compiler_options: XLA options for this compile (e.g.
         `rollout_compiler_options()`)."""
         a = self.args(keys, tokens)
-        self._executables[_arg_shapes(a)] = self.jitted.lower(*a).compile(
-            compiler_options=compiler_options or None)
+        self._executables[_arg_shapes(a)] = self.jitted.lower(*a).compile(compiler_options=compiler_options or None)
 
 
 def _arg_shapes(args: tuple) -> tuple:
@@ -515,10 +583,17 @@ def _arg_shapes(args: tuple) -> tuple:
     return tuple((x.shape, str(x.dtype)) for x in args[:2])
 
 
-def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn | ExpertPolicy,
-                 schedule: Schedule, context: int, record_actions: bool = False,
-                 record_frames: int = 0, shard: bool = True,
-                 views: tuple[str, ...] = ("wrist",)) -> Rollout:
+def make_rollout(
+    env,
+    vlm_fn: VlmFn,
+    policy: Policy | PolicyFn | ExpertPolicy,
+    schedule: Schedule,
+    context: int,
+    record_actions: bool = False,
+    record_frames: int = 0,
+    shard: bool = True,
+    views: tuple[str, ...] = ("wrist",),
+) -> Rollout:
     """Builds the `Rollout` of `env` with these models for schedules like `schedule` (jitted
     once, compiled on the first call or by `Rollout.precompile`).
 
@@ -545,16 +620,27 @@ def make_rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn | ExpertPolicy,
         vlm_p, pol_p = fns
         pol = policy if pol_p is None else from_policy_fn(pol_p)
         state0 = jax.vmap(env.reset)(keys)
-        return rollout_from_state(env, vlm_p, pol, state0, tokens, schedule, context,
-                                  record_actions, record_frames, tuple(views), xs=xs,
-                                  zero_action=zero_action)
+        return rollout_from_state(
+            env,
+            vlm_p,
+            pol,
+            state0,
+            tokens,
+            schedule,
+            context,
+            record_actions,
+            record_frames,
+            tuple(views),
+            xs=xs,
+            zero_action=zero_action,
+        )
 
     devices = jax.local_devices()
     if shard and len(devices) > 1:
         mesh = Mesh(np.array(devices), ("batch",))
         in_s, repl = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
         jitted = jax.jit(run, in_shardings=(in_s, in_s, repl, repl, repl))
-        fns = jax.device_put(fns, repl)   # weights replicated once, not re-sent every call
+        fns = jax.device_put(fns, repl)  # weights replicated once, not re-sent every call
         return Rollout(schedule, jitted, fns, len(devices))
     return Rollout(schedule, jax.jit(run), fns)
 
@@ -564,10 +650,19 @@ def compatible(a: Schedule, b: Schedule) -> bool:
     return a.length == b.length and a.n_slots == b.n_slots
 
 
-def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn | ExpertPolicy, keys, tokens,
-            schedule: Schedule, context: int, record_actions: bool = False,
-            record_frames: int = 0, shard: bool = True,
-            views: tuple[str, ...] = ("wrist",)) -> RolloutResult:
+def rollout(
+    env,
+    vlm_fn: VlmFn,
+    policy: Policy | PolicyFn | ExpertPolicy,
+    keys,
+    tokens,
+    schedule: Schedule,
+    context: int,
+    record_actions: bool = False,
+    record_frames: int = 0,
+    shard: bool = True,
+    views: tuple[str, ...] = ("wrist",),
+) -> RolloutResult:
     """Convenience: build, pad the batch to a multiple of the local device count, run, and
     strip the padding. keys: [B] typed key array or uint32 [B,2]; tokens int32 [B,L]; the
     other arguments as for `make_rollout`. Returns the RolloutResult of the B envs."""
@@ -577,12 +672,13 @@ def rollout(env, vlm_fn: VlmFn, policy: Policy | PolicyFn | ExpertPolicy, keys, 
     if pad:
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)], 0)
         tokens = jnp.concatenate([tokens, jnp.repeat(tokens[-1:], pad, 0)], 0)
-    fn = make_rollout(env, vlm_fn, policy, schedule, context, record_actions, record_frames,
-                      shard, views)
+    fn = make_rollout(env, vlm_fn, policy, schedule, context, record_actions, record_frames, shard, views)
     res = fn(keys, jnp.asarray(tokens))
     if pad:
-        res = res._replace(success=res.success[:B], steps=res.steps[:B],
-                           actions=None if res.actions is None else res.actions[:, :B],
-                           **{k: getattr(res, k)[:B] for k in ("near_target", "near_distractor")
-                              if getattr(res, k) is not None})
+        res = res._replace(
+            success=res.success[:B],
+            steps=res.steps[:B],
+            actions=None if res.actions is None else res.actions[:, :B],
+            **{k: getattr(res, k)[:B] for k in ("near_target", "near_distractor") if getattr(res, k) is not None},
+        )
     return res

@@ -10,6 +10,7 @@
 * Batched rollout throughput (env steps per second with the models in the loop) is measured
   separately by bench/rollout_throughput.py.
 """
+
 from __future__ import annotations
 
 import platform
@@ -40,8 +41,13 @@ def cpu_model() -> str:
 def hardware_info() -> dict:
     """{'device_kind', 'platform', 'n_devices', 'cpu', 'jax'} of this process."""
     d = jax.devices()[0]
-    return {"device_kind": d.device_kind, "platform": d.platform, "n_devices": jax.device_count(),
-            "cpu": cpu_model(), "jax": jax.__version__}
+    return {
+        "device_kind": d.device_kind,
+        "platform": d.platform,
+        "n_devices": jax.device_count(),
+        "cpu": cpu_model(),
+        "jax": jax.__version__,
+    }
 
 
 def time_calls(fn: Callable, *args, n: int = MIN_CALLS, warmup: int = 3) -> dict:
@@ -57,8 +63,12 @@ def time_calls(fn: Callable, *args, n: int = MIN_CALLS, warmup: int = 3) -> dict
         jax.block_until_ready(fn(*args))
         ts[i] = time.perf_counter() - t0
     ms = ts * 1e3
-    return {"median_ms": float(np.median(ms)), "p10_ms": float(np.percentile(ms, 10)),
-            "p90_ms": float(np.percentile(ms, 90)), "n": n}
+    return {
+        "median_ms": float(np.median(ms)),
+        "p10_ms": float(np.percentile(ms, 10)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "n": n,
+    }
 
 
 def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-turn") -> float:
@@ -74,10 +84,18 @@ def effective_hz(t_policy_ms: float, t_vlm_ms: float, k: int, mode: str = "in-tu
     return float("inf") if t <= 0 else 1e3 / t
 
 
-def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
-                    context: int, token_len: int, key: Any = None, views: int = 1,
-                    workers: int = 3, compiler_options: dict | None = None,
-                    frame_spec: Any = None) -> list[tuple[str, Callable, tuple]]:
+def compile_modules(
+    vlm_fn: Callable,
+    policy_fn: Callable,
+    image_hw: tuple[int, int],
+    context: int,
+    token_len: int,
+    key: Any = None,
+    views: int = 1,
+    workers: int = 3,
+    compiler_options: dict | None = None,
+    frame_spec: Any = None,
+) -> list[tuple[str, Callable, tuple]]:
     """Ahead-of-time compiles the three programs `measure_modules` times, `workers` at a time
     (threads: XLA compiles outside the GIL), so a caller can compile them while it compiles
     other programs and time them later (`time_modules`) on a quiet machine.
@@ -99,7 +117,7 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     if frame_spec is None or frame_spec.dtype == jnp.uint8:
         shape = (H, W, 3 * views) if frame_spec is None else tuple(frame_spec.shape)
         frames = jax.random.randint(k2, (1, context, *shape), 0, 256).astype(jnp.uint8)
-    else:   # a non-image policy input (the privileged state view)
+    else:  # a non-image policy input (the privileged state view)
         frames = jax.random.normal(k2, (1, context, *frame_spec.shape)).astype(frame_spec.dtype)
     wrist = frames[:, -1]
     mask = jnp.ones((1, context), bool)
@@ -112,7 +130,7 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
     def apply(f, *a):
         return f(*a)
 
-    z = jax.eval_shape(apply, vlm_p, image, tokens)     # the latent's shape: no VLM compile
+    z = jax.eval_shape(apply, vlm_p, image, tokens)  # the latent's shape: no VLM compile
     latent = jax.random.normal(k3, z.shape).astype(z.dtype)
 
     def agent_step(vlm_p, pol_p, frames, mask, image, wrist, tokens):
@@ -120,9 +138,11 @@ def compile_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, 
         frames, mask = push_frame(frames, mask, wrist)
         return pol_p(frames, mask, z), frames, mask
 
-    jobs = (("vlm", apply, (vlm_p, image, tokens)),
-            ("policy", apply, (pol_p, frames, mask, latent)),
-            ("step", agent_step, (vlm_p, pol_p, frames, mask, image, wrist, tokens)))
+    jobs = (
+        ("vlm", apply, (vlm_p, image, tokens)),
+        ("policy", apply, (pol_p, frames, mask, latent)),
+        ("step", agent_step, (vlm_p, pol_p, frames, mask, image, wrist, tokens)),
+    )
 
     def build(job):
         name, fn, args = job
@@ -149,22 +169,34 @@ def time_modules(compiled: list[tuple[str, Callable, tuple]], n: int = MIN_CALLS
     return out
 
 
-def measure_modules(vlm_fn: Callable, policy_fn: Callable, image_hw: tuple[int, int],
-                    context: int, token_len: int, n: int = MIN_CALLS, key: Any = None,
-                    views: int = 1) -> dict:
+def measure_modules(
+    vlm_fn: Callable,
+    policy_fn: Callable,
+    image_hw: tuple[int, int],
+    context: int,
+    token_len: int,
+    n: int = MIN_CALLS,
+    key: Any = None,
+    views: int = 1,
+) -> dict:
     """Latency (ms) at batch 1 of the VLM, the policy and the whole agent step (no physics,
     no rendering). vlm_fn(image [1,H,W,3] u8, tokens [1,L]) -> latent [1,D];
     policy_fn(frames [1,T,H,W,3*views] u8, mask [1,T], latent [1,D]) -> action [1,4].
     Returns {'vlm_ms', 'policy_ms', 'step_ms', '*_p10_ms', '*_p90_ms', 'n', **hardware_info()}.
     """
-    return time_modules(compile_modules(vlm_fn, policy_fn, image_hw, context, token_len, key=key,
-                                        views=views), n=n)
+    return time_modules(compile_modules(vlm_fn, policy_fn, image_hw, context, token_len, key=key, views=views), n=n)
 
 
 def hz_table(t_policy_ms: float, t_vlm_ms: float, intervals) -> list[dict]:
     """[{'interval', 'hz_in_turn', 'hz_parallel'}] for each k."""
-    return [{"interval": int(k), "hz_in_turn": effective_hz(t_policy_ms, t_vlm_ms, k, "in-turn"),
-             "hz_parallel": effective_hz(t_policy_ms, t_vlm_ms, k, "parallel")} for k in intervals]
+    return [
+        {
+            "interval": int(k),
+            "hz_in_turn": effective_hz(t_policy_ms, t_vlm_ms, k, "in-turn"),
+            "hz_parallel": effective_hz(t_policy_ms, t_vlm_ms, k, "parallel"),
+        }
+        for k in intervals
+    ]
 
 
 def format_hz_table(rows: list[dict]) -> str:

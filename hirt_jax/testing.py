@@ -9,6 +9,7 @@ benchmarks: pure jnp, a few thousand parameters, compiled in seconds. `model_api
 Images are mean-pooled to 4 x 4 (any H, W divisible by 4); the instruction is a masked mean
 of byte embeddings. The embedding table is the frozen "base VLM" (`trainable_mask`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 class ToyConfig:
     """Config of the toy model: every field and property the pipeline reads from a model
     config (HiRTConfig has the same names)."""
+
     preset: str = "toy"
     variant: str = "hirt"
     context_len: int = 3
@@ -29,8 +31,8 @@ class ToyConfig:
     hidden: int = 64
     max_text_len: int = 32
     compute_dtype: str = "float32"
-    policy_inputs = ("wrist",)          # the wrist camera only
-    vlm_every_step = False              # the VLM runs every k-th step (as HiRT's, but vanilla-vla's)
+    policy_inputs = ("wrist",)  # the wrist camera only
+    vlm_every_step = False  # the VLM runs every k-th step (as HiRT's, but vanilla-vla's)
 
     def __post_init__(self):
         for name in ("context_len", "latent_dim", "hidden", "max_text_len"):
@@ -42,8 +44,11 @@ class ToyConfig:
 
 
 def get_config(preset="toy", variant="hirt", **overrides):
-    cfg = ToyConfig(variant=variant, async_sampling=variant != "hirt-as",
-                    context_len=1 if variant in ("hirt-ic", "vanilla-vla") else 3)
+    cfg = ToyConfig(
+        variant=variant,
+        async_sampling=variant != "hirt-as",
+        context_len=1 if variant in ("hirt-ic", "vanilla-vla") else 3,
+    )
     names = [f.name for f in dataclasses.fields(ToyConfig)]
     bad = [k for k in overrides if k not in names]
     if bad:
@@ -55,10 +60,18 @@ def init_params(cfg: ToyConfig, key):
     k = jax.random.split(key, 6)
     n = lambda kk, s, sc=0.3: sc * jax.random.normal(kk, s, jnp.float32)  # noqa: E731
     feat = 4 * 4 * 3
-    return {"vlm": {"base": {"tok": n(k[0], (259, 8))},
-                    "head": {"w": n(k[1], (feat + 8, cfg.latent_dim)), "b": jnp.zeros(cfg.latent_dim)}},
-            "policy": {"w1": n(k[2], (2 * feat + cfg.latent_dim, cfg.hidden)), "b1": jnp.zeros(cfg.hidden),
-                       "w2": n(k[3], (cfg.hidden, 4), 0.1), "b2": jnp.zeros(4)}}
+    return {
+        "vlm": {
+            "base": {"tok": n(k[0], (259, 8))},
+            "head": {"w": n(k[1], (feat + 8, cfg.latent_dim)), "b": jnp.zeros(cfg.latent_dim)},
+        },
+        "policy": {
+            "w1": n(k[2], (2 * feat + cfg.latent_dim, cfg.hidden)),
+            "b1": jnp.zeros(cfg.hidden),
+            "w2": n(k[3], (cfg.hidden, 4), 0.1),
+            "b2": jnp.zeros(4),
+        },
+    }
 
 
 def _pool(img):  # uint8 [..., H, W, 3] -> f32 [..., 48]
@@ -79,7 +92,7 @@ def vlm_latent(cfg, params, image, tokens):
 
 def policy_action(cfg, params, frames, frame_mask, latent):
     p = params["policy"]
-    f = _pool(frames).astype(p["w1"].dtype)                       # [B, T, 48]
+    f = _pool(frames).astype(p["w1"].dtype)  # [B, T, 48]
     m = frame_mask[..., None].astype(f.dtype)
     mean = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
     h = jax.nn.gelu(jnp.concatenate([f[:, -1], mean, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])

@@ -3,6 +3,7 @@
 Token ids: ``PAD_ID = 0``, ``BOS_ID = 1``, ``EOS_ID = 2``, byte ``b`` -> ``b + 3``.
 ``VOCAB_SIZE = 259``. Padding is on the right, so ``mask = tokens != 0``.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -44,8 +45,10 @@ def tokenize(texts: str | Sequence[str], max_len: int, truncate: bool = False) -
     for i, t in enumerate(texts):
         ids = [b + BYTE_OFFSET for b in str(t).encode("utf-8")]
         if len(ids) + 2 > max_len and not truncate:
-            raise TextTooLong(f"instruction {str(t)!r} needs {len(ids) + 2} tokens but the text "
-                              f"length is {max_len} (set max_text_len >= {len(ids) + 2})")
+            raise TextTooLong(
+                f"instruction {str(t)!r} needs {len(ids) + 2} tokens but the text "
+                f"length is {max_len} (set max_text_len >= {len(ids) + 2})"
+            )
         ids = [BOS_ID] + ids[: max_len - 2] + [EOS_ID]
         out[i, : len(ids)] = ids
     return out

@@ -7,6 +7,7 @@
 No training code: `hirt_jax.checkpoint` (loading a policy for inference) and
 `hirt_jax.train_lib` (training) both build on it.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,8 +33,13 @@ def check_int(name: str, v, lo: int, hi: int | None = None) -> None:
 
 def check_float(name: str, v, lo: float, hi: float = math.inf, *, hi_open: bool = False) -> None:
     """TrainError unless v is a finite real number (not a bool) in [lo, hi] ([lo, hi) if hi_open)."""
-    ok = (not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v) and v >= lo
-          and (v < hi if hi_open else v <= hi))
+    ok = (
+        not isinstance(v, bool)
+        and isinstance(v, numbers.Real)
+        and math.isfinite(v)
+        and v >= lo
+        and (v < hi if hi_open else v <= hi)
+    )
     if not ok:
         rng = f">= {lo}" if hi == math.inf else f"in [{lo}, {hi}{')' if hi_open else ']'}"
         raise TrainError(f"{name}={v!r}: want a finite number {rng}")
@@ -41,31 +47,31 @@ def check_float(name: str, v, lo: float, hi: float = math.inf, *, hi_open: bool 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 2000               # train (micro-)steps
-    batch_size: int = 32            # global batch, divisible by the device count
+    steps: int = 2000  # train (micro-)steps
+    batch_size: int = 32  # global batch, divisible by the device count
     lr_policy: float = 3e-4
-    lr_vlm: float = 1e-4            # LoRA / heads of the VLM
+    lr_vlm: float = 1e-4  # LoRA / heads of the VLM
     warmup_steps: int = 100
     end_lr_frac: float = 0.1
     weight_decay: float = 1e-4
     clip_norm: float = 1.0
-    grad_accum: int = 1             # optax.MultiSteps(k) when > 1
+    grad_accum: int = 1  # optax.MultiSteps(k) when > 1
     seed: int = 0
-    val_fraction: float = 0.1       # held-out episodes
-    val_batches: int = 2            # fixed validation windows = val_batches * batch_size
-    val_every: int = 250            # validation + checkpoint every M steps (and at the end)
+    val_fraction: float = 0.1  # held-out episodes
+    val_batches: int = 2  # fixed validation windows = val_batches * batch_size
+    val_every: int = 250  # validation + checkpoint every M steps (and at the end)
     log_every: int = 25
-    keep_last: int = 3              # checkpoints kept besides the best-by-val
-    aug_shift: int = 0              # random shift in pixels (0 = off)
-    aug_jitter: float = 0.0         # colour jitter strength (0 = off)
+    keep_last: int = 3  # checkpoints kept besides the best-by-val
+    aug_shift: int = 0  # random shift in pixels (0 = off)
+    aug_jitter: float = 0.0  # colour jitter strength (0 = off)
     # Weight of the auxiliary target loss: MSE of the policy's aux head (policy.aux_target)
     # against the demos' privileged target position, normalised per axis (0 = off).
     aux_target_weight: float = 0.0
-    data_on_device: str = "auto"    # auto | device | host
-    device_data_max_frac: float = 0.5   # 'auto' keeps data on device if it uses < this share
-    prefetch: int = 2               # host loader queue depth
-    image_size: int = 0             # expected demo image size (0 = take the data's)
-    vlm_weights: str = ""           # pretrained VLM (HF InstructBLIP dir or converted Orbax dir), merged at init
+    data_on_device: str = "auto"  # auto | device | host
+    device_data_max_frac: float = 0.5  # 'auto' keeps data on device if it uses < this share
+    prefetch: int = 2  # host loader queue depth
+    image_size: int = 0  # expected demo image size (0 = take the data's)
+    vlm_weights: str = ""  # pretrained VLM (HF InstructBLIP dir or converted Orbax dir), merged at init
     # bf16 compute: the model config's `compute_dtype` (params stay f32 master weights; the
     # loss casts a bf16 copy, so the gradient flows back to the f32 leaves).
 
@@ -74,12 +80,20 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Every field in its range (raises TrainError naming the field and the range)."""
-        for name in ("steps", "batch_size", "grad_accum", "val_batches", "val_every", "log_every",
-                     "keep_last", "prefetch"):
+        for name in (
+            "steps",
+            "batch_size",
+            "grad_accum",
+            "val_batches",
+            "val_every",
+            "log_every",
+            "keep_last",
+            "prefetch",
+        ):
             check_int(name, getattr(self, name), 1)
         for name in ("warmup_steps", "aug_shift", "image_size"):
             check_int(name, getattr(self, name), 0)
-        check_int("seed", self.seed, 0, 2 ** 31 - 1)
+        check_int("seed", self.seed, 0, 2**31 - 1)
         for name in ("lr_policy", "lr_vlm", "weight_decay", "clip_norm", "aux_target_weight"):  # 0 = off
             check_float(name, getattr(self, name), 0.0)
         for name in ("end_lr_frac", "aug_jitter", "device_data_max_frac"):
@@ -93,8 +107,15 @@ class TrainConfig:
 
 
 # Train fields that may change between a run and its --resume (checkpoint.check_compatible).
-RESUME_MAY_CHANGE = ("steps", "log_every", "data_on_device", "prefetch", "device_data_max_frac",
-                     "val_every", "keep_last")
+RESUME_MAY_CHANGE = (
+    "steps",
+    "log_every",
+    "data_on_device",
+    "prefetch",
+    "device_data_max_frac",
+    "val_every",
+    "keep_last",
+)
 
 
 # ----------------------------------------------------------------------------- model API
@@ -102,9 +123,11 @@ RESUME_MAY_CHANGE = ("steps", "log_every", "data_on_device", "prefetch", "device
 
 # Registered Models APIs, name -> module: a name from the command line or a checkpoint must be
 # one of these; no module is ever imported from a free string (a checkpoint is data, not code).
-_API_MODULES = {"hirt_jax.models": "hirt_jax.models",
-                "hirt_jax.models.state_policy": "hirt_jax.models.state_policy",
-                "toy": "hirt_jax.testing"}
+_API_MODULES = {
+    "hirt_jax.models": "hirt_jax.models",
+    "hirt_jax.models.state_policy": "hirt_jax.models.state_policy",
+    "toy": "hirt_jax.testing",
+}
 MODEL_APIS = tuple(_API_MODULES)
 
 
@@ -117,6 +140,7 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
     if not isinstance(name, str) or name not in MODEL_APIS:
         raise TrainError(f"unknown model API {name!r}; registered: {', '.join(MODEL_APIS)}")
     from hirt_jax.text import tokenize
+
     m = importlib.import_module(_API_MODULES[name])
 
     def from_dict(d):
@@ -124,9 +148,16 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
         return m.get_config(d.pop("preset"), d.pop("variant"), **d)
 
     return types.SimpleNamespace(
-        name=name, get_config=m.get_config, config_from_dict=from_dict, init_params=m.init_params,
-        vlm_latent=m.vlm_latent, policy_action=m.policy_action, trainable_mask=m.trainable_mask,
-        tokenize=tokenize, policy_action_aux=getattr(m, "policy_action_aux", None))
+        name=name,
+        get_config=m.get_config,
+        config_from_dict=from_dict,
+        init_params=m.init_params,
+        vlm_latent=m.vlm_latent,
+        policy_action=m.policy_action,
+        trainable_mask=m.trainable_mask,
+        tokenize=tokenize,
+        policy_action_aux=getattr(m, "policy_action_aux", None),
+    )
 
 
 def config_to_dict(cfg) -> dict:
@@ -146,7 +177,7 @@ def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_k
             if k in tnames:
                 cur = getattr(TrainConfig(), k)
                 if isinstance(cur, str) and not isinstance(val, str):
-                    val = raw           # a path or a name, whatever JSON makes of it
+                    val = raw  # a path or a name, whatever JSON makes of it
                 tupd[k] = coerce(k, cur, val, what="--set")
             else:
                 mupd[k.replace(".", "__")] = val

@@ -15,6 +15,7 @@ device-resident and host-loader paths draw the same windows.
 Data parallel: Mesh over all devices with one axis "data"; the batch is sharded on it,
 params / optimiser state / device-resident dataset are replicated. Works on one device.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,8 +46,7 @@ class NonFiniteLoss(TrainError):
 
 def all_finite(tree) -> jax.Array:
     """bool []: every floating leaf of `tree` is finite."""
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
 
 
@@ -71,8 +71,7 @@ def truncate_metrics(path: str, step: int) -> None:
 
 
 def cast_floating(tree, dtype):
-    return jax.tree_util.tree_map(
-        lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+    return jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
 def freeze(params, trainable):
@@ -114,6 +113,7 @@ def _bc_loss(out):
 @dataclasses.dataclass
 class Setup:
     """Everything a run needs, built by `build`."""
+
     api: Any
     mcfg: Any
     tcfg: TrainConfig
@@ -121,15 +121,15 @@ class Setup:
     tables: D.Tables
     stats: dict
     on_device: bool
-    arrays_host: dict            # numpy: wrist, front, action, tokens
-    arrays_dev: dict | None      # replicated device arrays (+ index tables) when on_device
+    arrays_host: dict  # numpy: wrist, front, action, tokens
+    arrays_dev: dict | None  # replicated device arrays (+ index tables) when on_device
     tx: optax.GradientTransformation
-    step_fn: Any                 # (state, data_or_batch, step) -> (state, metrics)
-    eval_fn: Any                 # (params, batch) -> (loss, aux)
+    step_fn: Any  # (state, data_or_batch, step) -> (state, metrics)
+    eval_fn: Any  # (params, batch) -> (loss, aux)
     val_batches: list
-    key: jax.Array               # PRNGKey(seed), uint32 [2]
+    key: jax.Array  # PRNGKey(seed), uint32 [2]
     data_bytes: int
-    init_fn: Any                 # key -> {'params', 'opt_state'} (replicated)
+    init_fn: Any  # key -> {'params', 'opt_state'} (replicated)
 
 
 def make_mesh() -> Mesh:
@@ -148,16 +148,16 @@ def device_fits(nbytes: int, frac: float) -> bool:
         stats = {}
     limit = stats.get("bytes_limit")
     if limit is None:  # CPU: "device" memory is host memory; be modest
-        limit = 8 * 2 ** 30
+        limit = 8 * 2**30
     return nbytes < frac * limit
 
 
 def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
     """int32 [E, max_text_len]: every episode's instruction, whole (TrainError otherwise)."""
     from hirt_jax.text import TextTooLong
+
     try:
-        return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], mcfg.max_text_len),
-                          np.int32)
+        return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], mcfg.max_text_len), np.int32)
     except TextTooLong as e:
         raise TrainError(f"{e} (--set max_text_len=...)") from None
 
@@ -177,17 +177,26 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
     T, asyn, B = int(mcfg.context_len), bool(mcfg.async_sampling), tcfg.batch_size
     abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
     trainable = api.trainable_mask(mcfg, abstract)
-    tx = optim.make_optimizer(abstract, trainable, lr_policy=tcfg.lr_policy, lr_vlm=tcfg.lr_vlm,
-                              warmup_steps=tcfg.warmup_steps, total_steps=tcfg.steps,
-                              weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm,
-                              end_lr_frac=tcfg.end_lr_frac, grad_accum=tcfg.grad_accum)
+    tx = optim.make_optimizer(
+        abstract,
+        trainable,
+        lr_policy=tcfg.lr_policy,
+        lr_vlm=tcfg.lr_vlm,
+        warmup_steps=tcfg.warmup_steps,
+        total_steps=tcfg.steps,
+        weight_decay=tcfg.weight_decay,
+        clip_norm=tcfg.clip_norm,
+        end_lr_frac=tcfg.end_lr_frac,
+        grad_accum=tcfg.grad_accum,
+    )
     dtype = mcfg.compute_dtype
     key = jax.random.PRNGKey(tcfg.seed)
 
     def step_fn(state, data, step, stats):
         if on_device:
-            idx = D.sample_indices(D.step_key(key, step, 0), data["targets"], data["ep_start"],
-                                   data["step_ep"], B, T, asyn)
+            idx = D.sample_indices(
+                D.step_key(key, step, 0), data["targets"], data["ep_start"], data["step_ep"], B, T, asyn
+            )
             batch = D.gather(data, idx, views=mcfg.policy_inputs)
         else:
             batch = data
@@ -197,8 +206,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         lf = functools.partial(loss_fn, api, mcfg, dtype, stats, aux_weight=tcfg.aux_target_weight)
         # Frozen leaves (the base VLM under LoRA) get no gradient: XLA then drops their
         # weight-gradient products, which otherwise are computed and thrown away.
-        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(
-            freeze(state["params"], trainable), batch)
+        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(freeze(state["params"], trainable), batch)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         new = {"params": params, "opt_state": opt_state}
@@ -225,12 +233,17 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
             compiled = lowered.compile()
         return compiled(pkey)
 
-    fns = {"tx": tx,
-           "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl)),
-           "eval": jax.jit(lambda params, batch, stats: _bc_loss(loss_fn(
-               api, mcfg, dtype, stats, params, batch, tcfg.aux_target_weight)),
-                           out_shardings=repl),
-           "init": init_fn}
+    fns = {
+        "tx": tx,
+        "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl)),
+        "eval": jax.jit(
+            lambda params, batch, stats: _bc_loss(
+                loss_fn(api, mcfg, dtype, stats, params, batch, tcfg.aux_target_weight)
+            ),
+            out_shardings=repl,
+        ),
+        "init": init_fn,
+    }
     if len(_FN_CACHE) > 8:
         _FN_CACHE.clear()
     _FN_CACHE[ck] = fns
@@ -243,26 +256,34 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
     tcfg = tcfg.validate()
     n_dev = jax.device_count()
     if tcfg.batch_size % n_dev:
-        raise TrainError(f"batch size {tcfg.batch_size} is not divisible by the {n_dev} devices "
-                         f"(use a multiple of {n_dev})")
+        raise TrainError(
+            f"batch size {tcfg.batch_size} is not divisible by the {n_dev} devices (use a multiple of {n_dev})"
+        )
     D.validate_demos(demos, tcfg.image_size or None)
     tables = D.build_tables(demos, tcfg.val_fraction, tcfg.seed)
     stats = stats or D.norm_stats(demos, tables.train_steps)
     T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
     mesh = make_mesh()
     repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    arrays = {"wrist": np.asarray(demos.wrist), "front": np.asarray(demos.front),
-              "action": np.asarray(demos.action, np.float32), "tokens": tokenize_episodes(api, mcfg, demos)}
+    arrays = {
+        "wrist": np.asarray(demos.wrist),
+        "front": np.asarray(demos.front),
+        "action": np.asarray(demos.action, np.float32),
+        "tokens": tokenize_episodes(api, mcfg, demos),
+    }
     if "state" in mcfg.policy_inputs:
         if (tcfg.aug_shift, tcfg.aug_jitter) != (0, 0.0):
-            raise TrainError("image augmentation (aug_shift, aug_jitter) does not apply to a state "
-                             "policy; set both to 0")
+            raise TrainError(
+                "image augmentation (aug_shift, aug_jitter) does not apply to a state policy; set both to 0"
+            )
         arrays["state"] = D.policy_state(demos)
     if tcfg.aux_target_weight > 0:
         if getattr(api, "policy_action_aux", None) is None or not getattr(
-                getattr(mcfg, "policy", None), "aux_target", False):
-            raise TrainError("aux_target_weight > 0 needs a model with an auxiliary target head "
-                             "(--set policy.aux_target=true)")
+            getattr(mcfg, "policy", None), "aux_target", False
+        ):
+            raise TrainError(
+                "aux_target_weight > 0 needs a model with an auxiliary target head (--set policy.aux_target=true)"
+            )
         arrays["aux_target"] = D.aux_targets(demos, tables.train_steps)
     tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
     nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
@@ -285,20 +306,38 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
     # Fixed validation windows (no augmentation), built once on the host.
     val_batches = []
     if len(tables.val_steps):
-        vkey = jax.random.fold_in(jax.random.PRNGKey(tcfg.seed), 2 ** 31 - 1)
+        vkey = jax.random.fold_in(jax.random.PRNGKey(tcfg.seed), 2**31 - 1)
         for i in range(max(tcfg.val_batches, 1)):
-            idx = jax.device_get(D.sample_indices(jax.random.fold_in(vkey, i), tables.val_steps,
-                                                  tables.ep_start, tables.step_ep, B, T, asyn))
-            hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np,
-                          views=mcfg.policy_inputs)
+            idx = jax.device_get(
+                D.sample_indices(
+                    jax.random.fold_in(vkey, i), tables.val_steps, tables.ep_start, tables.step_ep, B, T, asyn
+                )
+            )
+            hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=mcfg.policy_inputs)
             val_batches.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
-    return Setup(api, mcfg, tcfg, mesh, tables, stats, on_device, arrays, arrays_dev, fns["tx"], step_fn,
-                 eval_fn, val_batches, key, nbytes, fns["init"])
+    return Setup(
+        api,
+        mcfg,
+        tcfg,
+        mesh,
+        tables,
+        stats,
+        on_device,
+        arrays,
+        arrays_dev,
+        fns["tx"],
+        step_fn,
+        eval_fn,
+        val_batches,
+        key,
+        nbytes,
+        fns["init"],
+    )
 
 
 def init_state(setup: Setup) -> dict:
     """{'params', 'opt_state'} replicated over the mesh (params from PRNGKey(seed) folded)."""
-    return setup.init_fn(jax.random.fold_in(setup.key, 2 ** 31 - 2))
+    return setup.init_fn(jax.random.fold_in(setup.key, 2**31 - 2))
 
 
 def abstract_state(setup: Setup) -> dict:
@@ -311,13 +350,19 @@ def abstract_state(setup: Setup) -> dict:
 
 def host_loader(setup: Setup, start_step: int) -> D.HostLoader:
     shard = NamedSharding(setup.mesh, P("data"))
-    tab = {"targets": setup.tables.train_steps, "ep_start": setup.tables.ep_start,
-           "step_ep": setup.tables.step_ep}
-    return D.HostLoader(setup.arrays_host, tab, setup.key, setup.tcfg.batch_size,
-                        int(setup.mcfg.context_len), bool(setup.mcfg.async_sampling), start_step,
-                        put=lambda b: jax.tree_util.tree_map(lambda x: _put_global(x, shard), b),
-                        prefetch=setup.tcfg.prefetch,
-                        views=setup.mcfg.policy_inputs)
+    tab = {"targets": setup.tables.train_steps, "ep_start": setup.tables.ep_start, "step_ep": setup.tables.step_ep}
+    return D.HostLoader(
+        setup.arrays_host,
+        tab,
+        setup.key,
+        setup.tcfg.batch_size,
+        int(setup.mcfg.context_len),
+        bool(setup.mcfg.async_sampling),
+        start_step,
+        put=lambda b: jax.tree_util.tree_map(lambda x: _put_global(x, shard), b),
+        prefetch=setup.tcfg.prefetch,
+        views=setup.mcfg.policy_inputs,
+    )
 
 
 def validate(setup: Setup, params) -> float | None:
@@ -333,13 +378,21 @@ def validate(setup: Setup, params) -> float | None:
 def run_meta(setup: Setup, demos, extra: dict | None = None) -> dict:
     dm = dict(getattr(demos, "meta", {}) or {})
     tasks = dm.get("tasks") or sorted({str(t) for t in demos.ep_task})
-    meta = {"model_api": setup.api.name, "preset": setup.mcfg.preset, "variant": setup.mcfg.variant,
-            "tasks": list(tasks), "env_config": dm.get("env_config", {}),
-            "image_size": D.demos_image_size(demos), "split": dm.get("split"),
-            "data_config_hash": dm.get("config_hash"),
-            "n_episodes": int(len(demos.ep_offset)), "train_episodes": setup.tables.train_eps.tolist(),
-            "val_episodes": setup.tables.val_eps.tolist(), "jax_version": jax.__version__,
-            "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}"}
+    meta = {
+        "model_api": setup.api.name,
+        "preset": setup.mcfg.preset,
+        "variant": setup.mcfg.variant,
+        "tasks": list(tasks),
+        "env_config": dm.get("env_config", {}),
+        "image_size": D.demos_image_size(demos),
+        "split": dm.get("split"),
+        "data_config_hash": dm.get("config_hash"),
+        "n_episodes": int(len(demos.ep_offset)),
+        "train_episodes": setup.tables.train_eps.tolist(),
+        "val_episodes": setup.tables.val_eps.tolist(),
+        "jax_version": jax.__version__,
+        "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+    }
     meta.update(extra or {})
     return meta
 
@@ -360,9 +413,19 @@ def load_pretrained_vlm(state: dict, path: str) -> dict:
     return dict(state, params=params)
 
 
-def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = False,
-          stop_after: int | None = None, meta_extra: dict | None = None, progress: bool = True,
-          log=print) -> dict:
+def train(
+    run_dir: str,
+    api,
+    mcfg,
+    tcfg: TrainConfig,
+    demos,
+    *,
+    resume: bool = False,
+    stop_after: int | None = None,
+    meta_extra: dict | None = None,
+    progress: bool = True,
+    log=print,
+) -> dict:
     """Train (or resume) into run_dir. `stop_after` ends this invocation after that global
     step (a simulated kill; the last step is checkpointed). Returns {'params', 'step',
     'val_loss', 'history', 'setup'}. Raises TrainError (incl. NonFiniteLoss) / D.DataError."""
@@ -374,8 +437,9 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
     stats = None
     if latest is not None and not resume:
         ckpt.close()
-        raise TrainError(f"{run_dir} already holds checkpoints (step {latest}); pass --resume to "
-                         "continue it or choose another --out")
+        raise TrainError(
+            f"{run_dir} already holds checkpoints (step {latest}); pass --resume to continue it or choose another --out"
+        )
     if latest is not None:
         saved = ckpt.restore_json(latest)
         C.check_compatible(saved["config"], config, saved["meta"], demos)
@@ -402,24 +466,31 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
         json.dump(config, f, indent=1)
 
     from tensorboardX import SummaryWriter
+
     tb = SummaryWriter(os.path.join(run_dir, "tb"))
     truncate_metrics(os.path.join(run_dir, "metrics.jsonl"), step)
     mfile = open(os.path.join(run_dir, "metrics.jsonl"), "a")
     end = tcfg.steps if stop_after is None else min(tcfg.steps, stop_after)
     loader = None if setup.on_device or step >= end else host_loader(setup, step)
     bar = None
-    if progress:   # a tqdm bar on a terminal, plain periodic lines otherwise
+    if progress:  # a tqdm bar on a terminal, plain periodic lines otherwise
         from envs_mjx.console import progress_bar
+
         bar = progress_bar(total=tcfg.steps, initial=step, desc="train", unit="step", log=log)
     history, val_loss, pending = [], None, []
     last_t, last_s = time.perf_counter(), step
     best = ckpt.best_val()
 
     def save(s, params_state, v):
-        ckpt.save(s, params_state, rng=np.asarray(jax.device_get(setup.key)), config=config,
-                  norm_stats=setup.stats, meta={**meta, "step": s, "val_loss": v,
-                                                "sampler": {"seed": tcfg.seed, "step": s}},
-                  val_loss=v)
+        ckpt.save(
+            s,
+            params_state,
+            rng=np.asarray(jax.device_get(setup.key)),
+            config=config,
+            norm_stats=setup.stats,
+            meta={**meta, "step": s, "val_loss": v, "sampler": {"seed": tcfg.seed, "step": s}},
+            val_loss=v,
+        )
 
     def emit(rec):
         mfile.write(json.dumps(rec) + "\n")
@@ -452,31 +523,47 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
                     finite = mm.pop("finite")
                     if not (math.isfinite(mm["loss"]) and finite):
                         last = ckpt.latest_step()
-                        what = (f"non-finite loss ({mm['loss']})" if not math.isfinite(mm["loss"])
-                                else "non-finite update (parameters or optimiser state)")
+                        what = (
+                            f"non-finite loss ({mm['loss']})"
+                            if not math.isfinite(mm["loss"])
+                            else "non-finite update (parameters or optimiser state)"
+                        )
                         raise NonFiniteLoss(
                             f"{what} at step {s}; training stopped, last good "
                             f"checkpoint: {'step ' + str(last) if last is not None else 'none'} in "
-                            f"{ckpt.directory} (lower the learning rate or check the data)")
+                            f"{ckpt.directory} (lower the learning rate or check the data)"
+                        )
                     history.append((s, mm["loss"]))
                 now = time.perf_counter()
                 sps = (step - last_s) * tcfg.batch_size / max(now - last_t, 1e-9)
                 last_t, last_s = now, step
-                rec = {"step": step, **mm, "samples_per_s": sps,
-                       "lr_policy": float(optim.schedule(tcfg.lr_policy, tcfg.warmup_steps // tcfg.grad_accum,
-                                                         max(tcfg.steps // tcfg.grad_accum, 1),
-                                                         tcfg.end_lr_frac)(step // tcfg.grad_accum))}
+                rec = {
+                    "step": step,
+                    **mm,
+                    "samples_per_s": sps,
+                    "lr_policy": float(
+                        optim.schedule(
+                            tcfg.lr_policy,
+                            tcfg.warmup_steps // tcfg.grad_accum,
+                            max(tcfg.steps // tcfg.grad_accum, 1),
+                            tcfg.end_lr_frac,
+                        )(step // tcfg.grad_accum)
+                    ),
+                }
                 if boundary:
                     val_loss = validate(setup, state["params"])
                     rec["val_loss"] = val_loss
-                emit(rec)   # before the checkpoint: a resume truncates to the restored step
+                emit(rec)  # before the checkpoint: a resume truncates to the restored step
                 if boundary:
                     save(step, state, val_loss)
                     if val_loss is not None:
                         best = val_loss if best is None else min(best, val_loss)
                 if bar is not None:
-                    bar.set_postfix(loss=f"{mm['loss']:.4f}", sps=f"{sps:.0f}",
-                                    **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
+                    bar.set_postfix(
+                        loss=f"{mm['loss']:.4f}",
+                        sps=f"{sps:.0f}",
+                        **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}),
+                    )
             if bar is not None:
                 bar.update(1)
     finally:
@@ -489,5 +576,13 @@ def train(run_dir: str, api, mcfg, tcfg: TrainConfig, demos, *, resume: bool = F
         tb.close()
     if step > first_step + 1:
         timing["steady_s_per_step"] = (time.perf_counter() - t_steady) / (step - s_steady)
-    return {"params": state["params"], "state": state, "step": step, "val_loss": val_loss,
-            "best_val_loss": best, "history": history, "setup": setup, "timing": timing}
+    return {
+        "params": state["params"],
+        "state": state,
+        "step": step,
+        "val_loss": val_loss,
+        "best_val_loss": best,
+        "history": history,
+        "setup": setup,
+        "timing": timing,
+    }

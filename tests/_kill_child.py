@@ -7,6 +7,7 @@ an orbax temporary step, its final rename included), "delete" (renames into the 
 removals) and "any" (every counted event), so a kill can be placed inside a checkpoint
 write, a commit, a deletion or the metrics / TensorBoard files.
 """
+
 import json
 import os
 import signal
@@ -14,8 +15,18 @@ import sys
 
 EVENTS = ("open", "os.rename", "os.mkdir", "os.remove", "os.rmdir", "shutil.rmtree")
 # Training config of the kill tests (toy model); tests/test_faults.py uses the same one.
-CFG = dict(steps=8, batch_size=4, val_every=2, log_every=1, warmup_steps=2, val_fraction=0.2,
-           val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, keep_last=1)
+CFG = dict(
+    steps=8,
+    batch_size=4,
+    val_every=2,
+    log_every=1,
+    warmup_steps=2,
+    val_fraction=0.2,
+    val_batches=1,
+    lr_policy=3e-3,
+    lr_vlm=1e-3,
+    keep_last=1,
+)
 
 
 def kind(event: str, args: tuple, run: str) -> str | None:
@@ -23,7 +34,7 @@ def kind(event: str, args: tuple, run: str) -> str | None:
     if event not in EVENTS:
         return None
     if event in ("os.remove", "os.rmdir") and args[1] not in (None, -1):
-        return "delete"               # shutil.rmtree's fd-relative removals
+        return "delete"  # shutil.rmtree's fd-relative removals
     path = os.fsdecode(args[0]) if isinstance(args[0], (str, bytes)) else ""
     if not os.path.isabs(path) or not path.startswith(run):
         return None
@@ -41,6 +52,7 @@ def kind(event: str, args: tuple, run: str) -> str | None:
 def counter(run: str, counts: dict, kill: tuple | None = None):
     """An audit hook counting events under `run` into `counts`; with kill = (kind, n) it
     SIGKILLs the process at the n-th event of that kind."""
+
     def hook(event, args):
         k = kind(event, args, run)
         if k is None:
@@ -50,12 +62,14 @@ def counter(run: str, counts: dict, kill: tuple | None = None):
             counts[k] += 1
         if kill and counts[kill[0]] == kill[1]:
             os.kill(os.getpid(), signal.SIGKILL)
+
     return hook
 
 
 def main(spec: dict) -> None:
     from envs_mjx import runtime
-    runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+    runtime.setup()  # before jax: XLA flags, third-party noise filters
     from hirt_jax import data as D
     from hirt_jax import train_config as TC
     from hirt_jax import train_lib as TL

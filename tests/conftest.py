@@ -28,10 +28,12 @@ import pytest  # noqa: E402
 
 # -- shared compiled env work (session scope: compiled once, reused by several test files) --
 
+
 @pytest.fixture(scope="session")
 def reach_env():
     """make_env("reach/red", "seen", EnvConfig(render=False))."""
     from envs_mjx.env import EnvConfig, make_env
+
     return make_env("reach/red", "seen", EnvConfig(render=False))
 
 
@@ -39,4 +41,5 @@ def reach_env():
 def reach_fns(reach_env):
     """(jit(vmap(reset)), jit(vmap(step))) of `reach_env`."""
     import jax
+
     return jax.jit(jax.vmap(reach_env.reset)), jax.jit(jax.vmap(reach_env.step))

@@ -1,4 +1,5 @@
 """The auxiliary target head (policy.aux_target) and its training loss (aux_target_weight)."""
+
 import dataclasses
 
 import jax
@@ -12,8 +13,15 @@ from hirt_jax import train_config as TC
 from hirt_jax import train_lib as TL
 
 API = TC.model_api()
-SMALL = ["policy.context_len=2", "policy.stages=[[1,3,2,8,1],[2,3,2,16,1]]", "policy.head_channels=0",
-         "vit.image_size=16", "vit.depth=1", "lm.depth=1", "qformer.num_layers=1"]
+SMALL = [
+    "policy.context_len=2",
+    "policy.stages=[[1,3,2,8,1],[2,3,2,16,1]]",
+    "policy.head_channels=0",
+    "vit.image_size=16",
+    "vit.depth=1",
+    "lm.depth=1",
+    "qformer.num_layers=1",
+]
 
 
 def _demos_with_targets(n_episodes=8, length=6, seed=0):
@@ -53,19 +61,27 @@ def test_aux_head_only_with_the_flag_and_never_changes_the_action():
 
 def test_aux_weight_without_the_head_is_refused_before_compiling():
     demos, _ = _demos_with_targets()
-    mcfg, tcfg = TC.make_configs(API, "tiny", "hirt", [*SMALL, "aux_target_weight=1.0"], steps=2,
-                                 batch_size=4)
+    mcfg, tcfg = TC.make_configs(API, "tiny", "hirt", [*SMALL, "aux_target_weight=1.0"], steps=2, batch_size=4)
     with pytest.raises(TC.TrainError, match="policy.aux_target=true"):
         TL.build(API, mcfg, tcfg, demos)
 
 
 def test_gather_takes_the_aux_label_of_the_target_step():
     demos, _ = _demos_with_targets()
-    arrays = {"wrist": demos.wrist, "front": demos.front, "action": demos.action,
-              "tokens": np.zeros((len(demos.ep_length), 4), np.int32),
-              "aux_target": np.arange(len(demos.action) * 3, dtype=np.float32).reshape(-1, 3)}
-    idx = {"frame_idx": np.array([[3, 4], [7, 8]]), "frame_mask": np.ones((2, 2), bool),
-           "vlm_idx": np.array([3, 8]), "ep": np.array([0, 1]), "step_idx": np.array([4, 8])}
+    arrays = {
+        "wrist": demos.wrist,
+        "front": demos.front,
+        "action": demos.action,
+        "tokens": np.zeros((len(demos.ep_length), 4), np.int32),
+        "aux_target": np.arange(len(demos.action) * 3, dtype=np.float32).reshape(-1, 3),
+    }
+    idx = {
+        "frame_idx": np.array([[3, 4], [7, 8]]),
+        "frame_mask": np.ones((2, 2), bool),
+        "vlm_idx": np.array([3, 8]),
+        "ep": np.array([0, 1]),
+        "step_idx": np.array([4, 8]),
+    }
     batch = D.gather(arrays, idx, xp=np)
     np.testing.assert_array_equal(batch["aux_target"], arrays["aux_target"][[4, 8]])
     assert "aux_target" not in D.gather({k: v for k, v in arrays.items() if k != "aux_target"}, idx, xp=np)
@@ -75,15 +91,22 @@ def test_loss_adds_the_weighted_aux_error_and_validation_reports_bc_only():
     """loss_fn with a stand-in model whose aux prediction is known: the aux term is the summed
     squared error times the weight; validation (_bc_loss) keeps the BC loss alone."""
     import types
+
     stats = {"mean": jnp.zeros(3), "std": jnp.ones(3)}
     pred = jnp.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])
     api = types.SimpleNamespace(
         vlm_latent=lambda cfg, p, image, tokens: jnp.zeros((2, 1)),
         policy_action=lambda cfg, p, f, m, z: (jnp.zeros((2, 3)), jnp.zeros(2)),
-        policy_action_aux=lambda cfg, p, f, m, z: (jnp.zeros((2, 3)), jnp.zeros(2), pred))
-    batch = {"image": None, "tokens": None, "frames": None, "frame_mask": None,
-             "action": jnp.array([[0.5, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]]),
-             "aux_target": jnp.zeros((2, 3))}
+        policy_action_aux=lambda cfg, p, f, m, z: (jnp.zeros((2, 3)), jnp.zeros(2), pred),
+    )
+    batch = {
+        "image": None,
+        "tokens": None,
+        "frames": None,
+        "frame_mask": None,
+        "action": jnp.array([[0.5, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]]),
+        "aux_target": jnp.zeros((2, 3)),
+    }
     bc, m_bc = TL.loss_fn(api, None, "float32", stats, {}, batch)
     loss, m = TL.loss_fn(api, None, "float32", stats, {}, batch, aux_weight=0.5)
     np.testing.assert_allclose(m["aux"], (1 + 4 + 9 + 0) / 2)

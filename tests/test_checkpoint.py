@@ -1,4 +1,5 @@
 """Checkpoints: round trip through load_policy, exact kill-and-resume, retention, refusals."""
+
 import json
 import os
 
@@ -16,8 +17,19 @@ DEMOS = D.synthetic_demos(6, (6, 10), 16, seed=1)
 
 
 def _cfg(**kw):
-    base = dict(steps=8, batch_size=4, val_every=4, log_every=2, warmup_steps=2, val_fraction=0.2,
-                val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, aug_shift=1, aug_jitter=0.1)
+    base = dict(
+        steps=8,
+        batch_size=4,
+        val_every=4,
+        log_every=2,
+        warmup_steps=2,
+        val_fraction=0.2,
+        val_batches=1,
+        lr_policy=3e-3,
+        lr_vlm=1e-3,
+        aug_shift=1,
+        aug_jitter=0.1,
+    )
     base.update(kw)
     return TC.make_configs(API, "toy", "hirt", **base)
 
@@ -30,9 +42,8 @@ def _equal(a, b):
 
 
 def test_round_trip_and_load_policy(tmp_path):
-    mcfg, tcfg = _cfg()   # one config for the whole file: it compiles once
-    res = TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False, meta_extra={"data": "x"},
-                   stop_after=4)
+    mcfg, tcfg = _cfg()  # one config for the whole file: it compiles once
+    res = TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False, meta_extra={"data": "x"}, stop_after=4)
     cfg, params, stats, meta = C.load_policy(str(tmp_path))
     assert cfg == mcfg
     _equal(params, res["params"])
@@ -77,7 +88,7 @@ def test_keeps_last_n_and_best(tmp_path):
     state = {"params": {"w": np.ones(3, np.float32)}, "opt_state": {"m": np.zeros(3, np.float32)}}
     for step, v in [(1, 5.0), (2, 0.5), (3, 4.0), (4, 3.0), (5, 6.0)]:
         ck.save(step, state, rng=np.zeros(2, np.uint32), config={}, norm_stats={}, meta={}, val_loss=v)
-    assert sorted(ck.mngr.all_steps()) == [2, 4, 5]   # last two + best (val 0.5)
+    assert sorted(ck.mngr.all_steps()) == [2, 4, 5]  # last two + best (val 0.5)
     assert ck.best_val() == 0.5
     ck.close()
 
@@ -86,10 +97,12 @@ def test_loading_a_policy_imports_no_training_code():
     """checkpoint.py and what it builds on (train_config.py) import neither the training
     library nor the optimiser, anywhere in the file: inference loads checkpoints without them."""
     import ast
+
     for mod in (C, TC):
         tree = ast.parse(open(mod.__file__, encoding="utf-8").read())
         names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-        names |= {f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
-                  for a in n.names}
-        assert not {x for x in names if "train_lib" in x or x.startswith(("optax", "hirt_jax.optim"))}, \
-            (mod.__name__, names)
+        names |= {f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+        assert not {x for x in names if "train_lib" in x or x.startswith(("optax", "hirt_jax.optim"))}, (
+            mod.__name__,
+            names,
+        )

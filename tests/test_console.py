@@ -1,5 +1,6 @@
 """CLI output: third-party start-up noise filtered at its source (envs_mjx.runtime), real
 warnings kept, -q / -v, progress bars only on a terminal (envs_mjx.console)."""
+
 import importlib.util
 import io
 import logging
@@ -31,7 +32,7 @@ def test_progress_plain_lines_off_terminal():
         bar.set_postfix(loss="0.5")
     bar.close()
     bar.close()
-    assert len(lines) == 4 and lines[-1].startswith("train: 4/4 steps (100%)")    # close adds no repeat
+    assert len(lines) == 4 and lines[-1].startswith("train: 4/4 steps (100%)")  # close adds no repeat
     lines = []
     bar = console.progress_bar(4, "train", unit="step", every_s=1e9, log=lines.append, stream=_Stream(False))
     bar.update(3)
@@ -51,7 +52,7 @@ def test_progress_bar_on_terminal():
     bar = console.progress_bar(3, "record", unit="ep", stream=s)
     bar.update(3)
     bar.close()
-    assert "record" in s.getvalue() and "3/3" in s.getvalue()      # tqdm drew on the terminal stream
+    assert "record" in s.getvalue() and "3/3" in s.getvalue()  # tqdm drew on the terminal stream
 
 
 def test_warp_notice_filter(monkeypatch, capsys):
@@ -62,7 +63,7 @@ def test_warp_notice_filter(monkeypatch, capsys):
         def exec_module(self, module):
             print("Failed to import warp: No module named 'warp'")
             print("Failed to import mujoco_warp: No module named 'warp'")
-            print("Failed to import warp: CUDA driver too old")      # a real problem: kept
+            print("Failed to import warp: CUDA driver too old")  # a real problem: kept
             print("something else")
 
     monkeypatch.setenv(runtime.VERBOSE_ENV, "0")
@@ -98,17 +99,25 @@ def test_set_up_process_is_quiet_and_fast_on_cpu():
     point (`python -m envs_mjx.tasks`, `hirt_jax.models.summary`, `hirt_jax.weights`) start no
     jax backend, so the entry point's `runtime.setup()` still comes first; it sets the XLA CPU
     flag, and MJX's import then prints nothing."""
-    code = ("import sys, os; import hirt_jax, envs_mjx, envs_mjx.console\n"
-            "assert 'jax' not in sys.modules, 'a package imported jax'\n"
-            "import envs_mjx.tasks, hirt_jax.models, hirt_jax.weights\n"
-            "from jax._src import xla_bridge\n"
-            "assert not xla_bridge._backends, 'importing a package started a jax backend'\n"
-            "from envs_mjx import runtime; runtime.setup()\n"
-            "assert runtime._accelerator_expected() or runtime.CPU_FLAG in os.environ['XLA_FLAGS'].split()\n"
-            "import mujoco.mjx; sys.stdout.write('ok')")
+    code = (
+        "import sys, os; import hirt_jax, envs_mjx, envs_mjx.console\n"
+        "assert 'jax' not in sys.modules, 'a package imported jax'\n"
+        "import envs_mjx.tasks, hirt_jax.models, hirt_jax.weights\n"
+        "from jax._src import xla_bridge\n"
+        "assert not xla_bridge._backends, 'importing a package started a jax backend'\n"
+        "from envs_mjx import runtime; runtime.setup()\n"
+        "assert runtime._accelerator_expected() or runtime.CPU_FLAG in os.environ['XLA_FLAGS'].split()\n"
+        "import mujoco.mjx; sys.stdout.write('ok')"
+    )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         cwd=ROOT, env={**env, "PYTHONPATH": ROOT})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env={**env, "PYTHONPATH": ROOT},
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout == "ok" and "warp" not in out.stderr
 
@@ -126,4 +135,5 @@ def test_verbosity_flags(monkeypatch):
     console.apply_verbosity(p.parse_args(["-v"]))
     assert runtime.verbose()
     from absl import logging as absl_logging
+
     absl_logging.set_verbosity(absl_logging.WARNING)

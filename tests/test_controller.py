@@ -1,4 +1,5 @@
 """DLS IK controller: commanded EE displacements are reached, joint limits hold."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,10 +14,12 @@ CFG = ctl.ControllerConfig()
 
 def test_update_target_clips_and_clamps():
     t = jnp.array([0.5, 0.0, 0.2])
-    np.testing.assert_allclose(ctl.update_target(t, jnp.array([1.0, -1.0, 0.005]), CFG),
-                               [0.52, -0.02, 0.205], atol=1e-7)
-    np.testing.assert_allclose(ctl.update_target(jnp.array([0.75, 0.35, 0.45]), jnp.ones(3), CFG),
-                               CFG.workspace_hi, atol=1e-7)
+    np.testing.assert_allclose(
+        ctl.update_target(t, jnp.array([1.0, -1.0, 0.005]), CFG), [0.52, -0.02, 0.205], atol=1e-7
+    )
+    np.testing.assert_allclose(
+        ctl.update_target(jnp.array([0.75, 0.35, 0.45]), jnp.ones(3), CFG), CFG.workspace_hi, atol=1e-7
+    )
 
 
 def test_bad_config():
@@ -47,11 +50,11 @@ def test_reaches_commanded_displacements_within_5mm(reach_env, reach_fns):
     # Start points and commanded displacements spanning the workspace (corners, centre, low/high).
     starts = np.array([[0.45, 0.0, 0.25], [0.35, -0.2, 0.1], [0.6, 0.2, 0.3], [0.7, -0.25, 0.05]], np.float32)
     deltas = np.array([[0.10, 0.15, -0.10], [0.25, 0.35, 0.2], [-0.2, -0.35, -0.25], [-0.35, 0.4, 0.3]], np.float32)
-    steps = int(np.ceil(np.abs(deltas).max() / CFG.max_delta)) + 30   # move + settle
+    steps = int(np.ceil(np.abs(deltas).max() / CFG.max_delta)) + 30  # move + settle
     grip0 = lambda d: jnp.concatenate([d, jnp.zeros((d.shape[0], 1), d.dtype)], 1)
     zeros = jnp.zeros((3, 4))
 
-    for group in ([0, 1, 2], [3, 0, 1]):                 # batches of 3, like test_env's
+    for group in ([0, 1, 2], [3, 0, 1]):  # batches of 3, like test_env's
         st, de = starts[group], deltas[group]
         s = reset(jax.random.split(jax.random.PRNGKey(0), 3))
         task = dict(s.info["task"], target_xy=jnp.full_like(s.info["task"]["target_xy"], 5.0))  # never "success"

@@ -1,4 +1,5 @@
 """hirt_jax.data: windows, padding, asynchronous VLM index, gather, host loader, augmentation."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,13 +9,17 @@ from hirt_jax import data as D
 
 
 def _arrays(demos, L=8):
-    return {"wrist": demos.wrist, "front": demos.front, "action": demos.action,
-            "tokens": np.arange(len(demos.ep_offset) * L, dtype=np.int32).reshape(-1, L)}
+    return {
+        "wrist": demos.wrist,
+        "front": demos.front,
+        "action": demos.action,
+        "tokens": np.arange(len(demos.ep_offset) * L, dtype=np.int32).reshape(-1, L),
+    }
 
 
 def test_window_padding_and_mask():
     T = 6
-    t = jnp.array([10, 12, 15, 20], jnp.int32)   # episode starts at 10
+    t = jnp.array([10, 12, 15, 20], jnp.int32)  # episode starts at 10
     start = jnp.full(4, 10, jnp.int32)
     out = D.window_indices(t, start, jnp.zeros(4), T, True)
     fi, fm = np.asarray(out["frame_idx"]), np.asarray(out["frame_mask"])
@@ -42,8 +47,15 @@ def test_async_vlm_index_inside_window_and_uniform(t, start, bins):
     ep_start = np.zeros(64, np.int32)
     ep_start[start:] = start
     step_ep = np.zeros(64, np.int32)
-    idx = D.sample_indices(jax.random.PRNGKey(1), jnp.array([t], jnp.int32), jnp.asarray(ep_start),
-                           jnp.asarray(step_ep), n, T, async_sampling=True)
+    idx = D.sample_indices(
+        jax.random.PRNGKey(1),
+        jnp.array([t], jnp.int32),
+        jnp.asarray(ep_start),
+        jnp.asarray(step_ep),
+        n,
+        T,
+        async_sampling=True,
+    )
     v = np.asarray(idx["vlm_idx"])
     lo = max(t - T + 1, start)
     assert v.min() >= lo and v.max() <= t
@@ -58,8 +70,15 @@ def test_async_vlm_index_inside_window_and_uniform(t, start, bins):
 def test_hirt_as_takes_latest_step():
     demos = D.synthetic_demos(4, (5, 9), 8)
     tab = D.build_tables(demos, 0.0)
-    idx = D.sample_indices(jax.random.PRNGKey(0), jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start),
-                           jnp.asarray(tab.step_ep), 200, 6, async_sampling=False)
+    idx = D.sample_indices(
+        jax.random.PRNGKey(0),
+        jnp.asarray(tab.train_steps),
+        jnp.asarray(tab.ep_start),
+        jnp.asarray(tab.step_ep),
+        200,
+        6,
+        async_sampling=False,
+    )
     np.testing.assert_array_equal(idx["vlm_idx"], idx["step_idx"])
 
 
@@ -68,8 +87,9 @@ def test_gather_matches_manual_and_host_equals_device():
     tab = D.build_tables(demos, 0.2)
     arrays = _arrays(demos)
     key = jax.random.PRNGKey(7)
-    idx = D.sample_indices(key, jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start),
-                           jnp.asarray(tab.step_ep), 16, 4, True)
+    idx = D.sample_indices(
+        key, jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start), jnp.asarray(tab.step_ep), 16, 4, True
+    )
     dev = jax.jit(D.gather)({k: jnp.asarray(v) for k, v in arrays.items()}, idx)
     host = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
     for k in dev:
@@ -83,16 +103,31 @@ def test_gather_matches_manual_and_host_equals_device():
     np.testing.assert_array_equal(host["action"][0], demos.action[t])
     np.testing.assert_array_equal(host["tokens"][0], arrays["tokens"][e])
     # host loader yields the same batches as the pure function of (key, step)
-    loader = D.HostLoader(arrays, {"targets": tab.train_steps, "ep_start": tab.ep_start,
-                                   "step_ep": tab.step_ep}, key, 16, 4, True, start_step=3,
-                          put=lambda b: b)
+    loader = D.HostLoader(
+        arrays,
+        {"targets": tab.train_steps, "ep_start": tab.ep_start, "step_ep": tab.step_ep},
+        key,
+        16,
+        4,
+        True,
+        start_step=3,
+        put=lambda b: b,
+    )
     try:
         s, b = next(loader)
         assert s == 3
-        idx3 = D.sample_indices(D.step_key(key, 3, 0), jnp.asarray(tab.train_steps),
-                                jnp.asarray(tab.ep_start), jnp.asarray(tab.step_ep), 16, 4, True)
-        np.testing.assert_array_equal(b["frames"], np.asarray(D.gather(
-            {k: jnp.asarray(v) for k, v in arrays.items()}, idx3)["frames"]))
+        idx3 = D.sample_indices(
+            D.step_key(key, 3, 0),
+            jnp.asarray(tab.train_steps),
+            jnp.asarray(tab.ep_start),
+            jnp.asarray(tab.step_ep),
+            16,
+            4,
+            True,
+        )
+        np.testing.assert_array_equal(
+            b["frames"], np.asarray(D.gather({k: jnp.asarray(v) for k, v in arrays.items()}, idx3)["frames"])
+        )
         assert next(loader)[0] == 4
     finally:
         loader.close()
@@ -116,6 +151,7 @@ def test_split_norm_and_validation():
     with pytest.raises(D.DataError, match="image size 16"):
         D.validate_demos(demos, 16)
     import dataclasses
+
     bad = dataclasses.replace(demos, ep_length=demos.ep_length + 3)
     with pytest.raises(D.DataError, match="outside"):
         D.validate_demos(bad)
@@ -125,8 +161,15 @@ def test_augment_shapes_and_identity():
     demos = D.synthetic_demos(2, 6, 16)
     tab = D.build_tables(demos, 0.0)
     arrays = {k: jnp.asarray(v) for k, v in _arrays(demos).items()}
-    idx = D.sample_indices(jax.random.PRNGKey(0), jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start),
-                           jnp.asarray(tab.step_ep), 4, 3, True)
+    idx = D.sample_indices(
+        jax.random.PRNGKey(0),
+        jnp.asarray(tab.train_steps),
+        jnp.asarray(tab.ep_start),
+        jnp.asarray(tab.step_ep),
+        4,
+        3,
+        True,
+    )
     b = D.gather(arrays, idx)
     assert D.augment(jax.random.PRNGKey(1), b, 0, 0.0) is b
     a = jax.jit(lambda k, x: D.augment(k, x, 2, 0.2))(jax.random.PRNGKey(1), b)
@@ -143,8 +186,15 @@ def test_gather_two_views_stacks_wrist_then_front_and_augments():
     demos = D.synthetic_demos(4, 8, 8, seed=1)
     tab = D.build_tables(demos, 0.0)
     arrays = _arrays(demos)
-    idx = D.sample_indices(jax.random.PRNGKey(2), jnp.asarray(tab.train_steps), jnp.asarray(tab.ep_start),
-                           jnp.asarray(tab.step_ep), 6, 3, True)
+    idx = D.sample_indices(
+        jax.random.PRNGKey(2),
+        jnp.asarray(tab.train_steps),
+        jnp.asarray(tab.ep_start),
+        jnp.asarray(tab.step_ep),
+        6,
+        3,
+        True,
+    )
     one = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np)
     two = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=("wrist", "front"))
     assert two["frames"].shape == one["frames"].shape[:-1] + (6,)

@@ -1,4 +1,5 @@
 """Demo container loader: round trip and clear one-line errors (synthetic data, no env)."""
+
 import json
 import os
 
@@ -13,12 +14,20 @@ H, S = 8, 5
 
 def _eps(n, L=3, seed0=0):
     r = np.random.default_rng(seed0)
-    return [{"front": r.integers(0, 255, (L, H, H, 3), dtype=np.uint8),
-             "wrist": r.integers(0, 255, (L, H, H, 3), dtype=np.uint8),
-             "action": r.normal(size=(L, 4)).astype(np.float32),
-             "state": r.normal(size=(L, S)).astype(np.float32),
-             "length": L, "seed": seed0 + i, "success": True, "task": "button",
-             "instruction": f"press the red button {i}"} for i in range(n)]
+    return [
+        {
+            "front": r.integers(0, 255, (L, H, H, 3), dtype=np.uint8),
+            "wrist": r.integers(0, 255, (L, H, H, 3), dtype=np.uint8),
+            "action": r.normal(size=(L, 4)).astype(np.float32),
+            "state": r.normal(size=(L, S)).astype(np.float32),
+            "length": L,
+            "seed": seed0 + i,
+            "success": True,
+            "task": "button",
+            "instruction": f"press the red button {i}",
+        }
+        for i in range(n)
+    ]
 
 
 def _make(tmp_path, shards=((2, 3), (1, 4))):
@@ -82,7 +91,7 @@ def test_mismatches(tmp_path):
     mpath = os.path.join(out, ds.META_NAME)
     bad = dict(meta, state_dim=S + 1)
     json.dump(bad, open(mpath, "w"))
-    assert "config_hash" in _err(out)           # hand-edited meta no longer matches its hash
+    assert "config_hash" in _err(out)  # hand-edited meta no longer matches its hash
     bad = dict(meta, format_version=99)
     json.dump(bad, open(mpath, "w"))
     assert "format_version" in _err(out)

@@ -1,4 +1,5 @@
 """Env core: reset/step shapes, expert success, NaN handling, bad input, splits, rendering."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,12 +10,12 @@ from envs_mjx.env import SEEN_SCENE, EnvConfig, make_env
 
 @pytest.fixture(scope="module")
 def env(reach_env):
-    return reach_env          # session-scoped (conftest.py): shared with other test files
+    return reach_env  # session-scoped (conftest.py): shared with other test files
 
 
 @pytest.fixture(scope="module")
 def fns(reach_fns):
-    return reach_fns          # jit(vmap(reset)), jit(vmap(step)): compiled once per session
+    return reach_fns  # jit(vmap(reset)), jit(vmap(step)): compiled once per session
 
 
 def test_bad_input_errors(env):
@@ -43,7 +44,7 @@ def test_reset_step_expert_nan(env, fns):
     assert s.obs["front"].shape == (3, 64, 64, 3) and s.obs["front"].dtype == jnp.uint8
     assert s.obs["state"]["target_pos"].shape == (3, 3)
     assert s.info["geom_rgba"].shape == (3, env.mj_model.ngeom, 4)
-    assert np.all(np.asarray(s.info["task"]["colour_ids"][:, 0]) == 0)          # reach/red: target red
+    assert np.all(np.asarray(s.info["task"]["colour_ids"][:, 0]) == 0)  # reach/red: target red
     assert not np.any(s.done) and np.all(s.step_count == 0)
 
     # env 1 gets NaN actions; env 2 gets a NaN injected into its physics state.
@@ -64,8 +65,8 @@ def test_reset_step_expert_nan(env, fns):
     assert bool(s.success[0]) and bool(s.done[0]), "the scripted expert should reach the target"
     ee, tgt = np.asarray(s.obs["state"]["ee_pos"][0]), np.asarray(s.obs["state"]["target_pos"][0])
     assert np.linalg.norm(ee - tgt) < 0.03
-    assert int(s.step_count[2]) == 1                      # frozen after the NaN ended it
-    assert not bool(s.success[1])                         # zero actions: stays put
+    assert int(s.step_count[2]) == 1  # frozen after the NaN ended it
+    assert not bool(s.success[1])  # zero actions: stays put
     # done is sticky: one more step changes nothing for finished envs
     s2 = step(s, jnp.zeros((3, 4)))
     np.testing.assert_array_equal(s2.data.qpos[0], s.data.qpos[0])

@@ -2,6 +2,7 @@
 too), damaged checkpoints and shards, diverging updates and bad flags. Every bad input is
 refused with one line naming the problem and the fix, before any expensive work and without
 changing what is already written. Toy model and synthetic demos: seconds per test."""
+
 import json
 import os
 import re
@@ -31,8 +32,18 @@ from hirt_jax import train_lib as TL
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 API = TC.model_api("toy")
 DEMOS = D.synthetic_demos(6, (6, 10), 16, seed=1)
-BASE = dict(steps=8, batch_size=4, val_every=2, log_every=1, warmup_steps=2, val_fraction=0.2,
-            val_batches=1, lr_policy=3e-3, lr_vlm=1e-3, keep_last=1)   # = _kill_child.CFG
+BASE = dict(
+    steps=8,
+    batch_size=4,
+    val_every=2,
+    log_every=1,
+    warmup_steps=2,
+    val_fraction=0.2,
+    val_batches=1,
+    lr_policy=3e-3,
+    lr_vlm=1e-3,
+    keep_last=1,
+)  # = _kill_child.CFG
 
 
 def _cfg(**kw):
@@ -72,7 +83,7 @@ def test_half_deleted_step_is_never_offered(tmp_path):
     run = tmp_path / "run"
     _train(run, stop_after=2)
     ck = run / "checkpoints"
-    shutil.copytree(ck / "2", ck / "4")          # what an interrupted recursive delete leaves
+    shutil.copytree(ck / "2", ck / "4")  # what an interrupted recursive delete leaves
     for item in ("config", "meta", "norm_stats", "commit_success.txt"):
         p = ck / "4" / item
         os.remove(p) if p.is_file() else shutil.rmtree(p)
@@ -81,7 +92,7 @@ def test_half_deleted_step_is_never_offered(tmp_path):
     with pytest.raises(C.CheckpointError, match="not a complete checkpoint") as e:
         C.load_policy(str(ck / "4"))
     _one_line(str(e.value))
-    res = _train(run, resume=True)                 # resumes from 2; the debris goes to the trash
+    res = _train(run, resume=True)  # resumes from 2; the debris goes to the trash
     assert res["step"] == 8 and not (ck / C.TRASH).exists()
     _check_offered(str(ck))
 
@@ -93,7 +104,7 @@ def test_deletion_is_a_rename(tmp_path, monkeypatch):
     _train(run, stop_after=2)
     real_rmtree = shutil.rmtree
 
-    def dying_rmtree(path, *a, **kw):   # one item goes, then the process "dies"
+    def dying_rmtree(path, *a, **kw):  # one item goes, then the process "dies"
         if not os.path.exists(path):
             return real_rmtree(path, *a, **kw)
         for d, subdirs, _ in os.walk(path):
@@ -104,7 +115,7 @@ def test_deletion_is_a_rename(tmp_path, monkeypatch):
 
     monkeypatch.setattr(shutil, "rmtree", dying_rmtree)
     with pytest.raises(KeyboardInterrupt):
-        _train(run, resume=True)                 # the saves from step 4 on retire old steps
+        _train(run, resume=True)  # the saves from step 4 on retire old steps
     monkeypatch.undo()
     ck = str(run / "checkpoints")
     for n in sorted(n for n in os.listdir(ck) if n.isdigit()):
@@ -118,14 +129,18 @@ def test_every_load_failure_is_a_checkpoint_error(tmp_path):
     step = run / "checkpoints" / "2"
     cfg_file = step / "config" / "metadata"
     good = cfg_file.read_text()
-    for bad in ("{not json", "[]", json.dumps({"model": {"latent_dim": -3}, "train": {}}),
-                json.dumps({**json.loads(good), "model": {"nope": 1}})):
+    for bad in (
+        "{not json",
+        "[]",
+        json.dumps({"model": {"latent_dim": -3}, "train": {}}),
+        json.dumps({**json.loads(good), "model": {"nope": 1}}),
+    ):
         cfg_file.write_text(bad)
         with pytest.raises(C.CheckpointError) as e:
             C.load_policy(str(run))
         _one_line(str(e.value))
     cfg_file.write_text(good)
-    for f in (step / "params").rglob("*"):       # array data gone, markers left
+    for f in (step / "params").rglob("*"):  # array data gone, markers left
         if f.is_file() and "d" in f.relative_to(step / "params").parts[:-1]:
             f.unlink()
     with pytest.raises(C.CheckpointError, match="unreadable checkpoint") as e:
@@ -156,13 +171,13 @@ def test_checkpoint_names_no_module_to_import(tmp_path):
 
 def test_metrics_truncated_to_the_restored_step(tmp_path):
     run = tmp_path / "run"
-    _train(run, stop_after=3)                    # records of steps 1, 2, 3
+    _train(run, stop_after=3)  # records of steps 1, 2, 3
     # as after a kill between step 3's record and its checkpoint: the resume restores step 2
     _train(tmp_path / "ref", stop_after=2)
     shutil.rmtree(run / "checkpoints")
     os.rename(tmp_path / "ref" / "checkpoints", run / "checkpoints")
     with open(run / "metrics.jsonl", "a") as f:
-        f.write('{"step": 4, "lo')                # torn last line
+        f.write('{"step": 4, "lo')  # torn last line
     _train(run, resume=True)
     steps = [json.loads(line)["step"] for line in open(run / "metrics.jsonl")]
     assert steps == list(range(1, 9)), steps
@@ -177,8 +192,8 @@ def _nan_after(n):
     real = TL.optim.make_optimizer
 
     def make(*a, **kw):
-        return optax.chain(real(*a, **kw),
-                           optax.scale_by_schedule(lambda c: jnp.where(c >= n, jnp.nan, 1.0)))
+        return optax.chain(real(*a, **kw), optax.scale_by_schedule(lambda c: jnp.where(c >= n, jnp.nan, 1.0)))
+
     return make
 
 
@@ -194,13 +209,37 @@ def test_non_finite_update_is_never_saved(tmp_path, monkeypatch):
     assert "last good checkpoint: step 2" in str(e.value)
 
 
-@pytest.mark.parametrize("sets", [
-    ["lr_policy=NaN"], ["lr_policy=Infinity"], ["lr_vlm=-1e-3"], ["lr_policy=-Infinity"],
-    ["val_every=0"], ["log_every=0"], ["val_every=-1"], ["val_fraction=1.5"], ["val_fraction=-0.1"],
-    ["warmup_steps=-10"], ["steps=0"], ["batch_size=0"], ["keep_last=0"], ["prefetch=0"],
-    ["grad_accum=0"], ["val_batches=0"], ["clip_norm=NaN"], ["weight_decay=-1"], ["seed=-1"],
-    ["aug_shift=-1"], ["aug_jitter=2"], ["end_lr_frac=NaN"], ["device_data_max_frac=1.5"],
-    ["image_size=-16"], ["latent_dim=0"], ["hidden=-1"]])
+@pytest.mark.parametrize(
+    "sets",
+    [
+        ["lr_policy=NaN"],
+        ["lr_policy=Infinity"],
+        ["lr_vlm=-1e-3"],
+        ["lr_policy=-Infinity"],
+        ["val_every=0"],
+        ["log_every=0"],
+        ["val_every=-1"],
+        ["val_fraction=1.5"],
+        ["val_fraction=-0.1"],
+        ["warmup_steps=-10"],
+        ["steps=0"],
+        ["batch_size=0"],
+        ["keep_last=0"],
+        ["prefetch=0"],
+        ["grad_accum=0"],
+        ["val_batches=0"],
+        ["clip_norm=NaN"],
+        ["weight_decay=-1"],
+        ["seed=-1"],
+        ["aug_shift=-1"],
+        ["aug_jitter=2"],
+        ["end_lr_frac=NaN"],
+        ["device_data_max_frac=1.5"],
+        ["image_size=-16"],
+        ["latent_dim=0"],
+        ["hidden=-1"],
+    ],
+)
 def test_config_refuses_nonsense(sets):
     key = sets[0].split("=")[0]
     with pytest.raises(TC.TrainError, match=key) as e:
@@ -210,13 +249,25 @@ def test_config_refuses_nonsense(sets):
 
 def test_model_and_env_configs_refuse_nonsense():
     api = TC.model_api("hirt_jax.models")
-    for s in ("latent_dim=0", "vit.layer_norm_eps=NaN", "lm.rope_theta=-1", "policy.mlp_dim=0",
-              "lora.alpha=Infinity", "max_text_len=-4"):
+    for s in (
+        "latent_dim=0",
+        "vit.layer_norm_eps=NaN",
+        "lm.rope_theta=-1",
+        "policy.mlp_dim=0",
+        "lora.alpha=Infinity",
+        "max_text_len=-4",
+    ):
         with pytest.raises(TC.TrainError, match=s.split("=")[0]):
             TC.make_configs(api, "tiny", "hirt", [s])
     from envs_mjx.env import EnvConfig
-    for kw in ({"solver_iterations": 0}, {"ls_iterations": -1}, {"ctrl_dt": float("nan")},
-               {"max_delta": float("inf")}, {"episode_length": 2.5}):
+
+    for kw in (
+        {"solver_iterations": 0},
+        {"ls_iterations": -1},
+        {"ctrl_dt": float("nan")},
+        {"max_delta": float("inf")},
+        {"episode_length": 2.5},
+    ):
         with pytest.raises(ValueError, match=next(iter(kw))):
             EnvConfig(**kw)
 
@@ -225,10 +276,20 @@ def test_model_and_env_configs_refuse_nonsense():
 
 
 def _eps(n=1, L=2, H=16, S=3, task="reach/red"):
-    return [{"front": np.zeros((L, H, H, 3), np.uint8), "wrist": np.zeros((L, H, H, 3), np.uint8),
-             "action": np.zeros((L, 4), np.float32), "state": np.zeros((L, S), np.float32),
-             "length": L, "seed": i, "success": True, "task": task, "instruction": "touch it"}
-            for i in range(n)]
+    return [
+        {
+            "front": np.zeros((L, H, H, 3), np.uint8),
+            "wrist": np.zeros((L, H, H, 3), np.uint8),
+            "action": np.zeros((L, 4), np.float32),
+            "state": np.zeros((L, S), np.float32),
+            "length": L,
+            "seed": i,
+            "success": True,
+            "task": task,
+            "instruction": "touch it",
+        }
+        for i in range(n)
+    ]
 
 
 def _dataset(path, H=16, S=3):
@@ -277,6 +338,7 @@ def test_record_resume_refuses_foreign_or_damaged_shards(tmp_path):
     """A reused shard used to be trusted by name: one of another recording was kept (and the
     dataset then failed to load), a truncated one gave a raw OSError."""
     from envs_mjx.env import EnvConfig
+
     out = tmp_path / "rec"
     os.makedirs(out)
     shard = out / "shard-00000.h5"
@@ -286,8 +348,7 @@ def test_record_resume_refuses_foreign_or_damaged_shards(tmp_path):
             shard.write_bytes(shard.read_bytes()[:2000])
         before = _snapshot(out)
         with pytest.raises(ds.DatasetError) as e:
-            recording.record(["reach/red"], 1, "seen", str(out), batch=1, cfg=EnvConfig(image_size=16),
-                       progress=False)
+            recording.record(["reach/red"], 1, "seen", str(out), batch=1, cfg=EnvConfig(image_size=16), progress=False)
         msg = _one_line(str(e.value))
         assert expect in msg and "delete shard-00000.h5 to re-record it" in msg, msg
         assert _snapshot(out) == before
@@ -299,6 +360,7 @@ def test_record_resume_refuses_foreign_or_damaged_shards(tmp_path):
 @pytest.fixture(scope="module")
 def train_cli():
     import runpy
+
     return runpy.run_path(os.path.join(ROOT, "train.py"))["main"]
 
 
@@ -314,8 +376,14 @@ def test_train_cli_zero_and_negative_counts(train_cli, tmp_path):
     """--steps 0 trained 700 steps and --batch-size 0 used 16, both exiting 0."""
     out = tmp_path / "run"
     nodata = ["--data", str(tmp_path / "nodata"), "--out", str(out)]
-    for flag, v in (("--steps", "0"), ("--steps", "-5"), ("--batch-size", "0"),
-                    ("--batch-size", "-1"), ("--episodes", "0"), ("--eval-episodes", "-1")):
+    for flag, v in (
+        ("--steps", "0"),
+        ("--steps", "-5"),
+        ("--batch-size", "0"),
+        ("--batch-size", "-1"),
+        ("--episodes", "0"),
+        ("--eval-episodes", "-1"),
+    ):
         assert f"{flag} {v}" in _train_err(train_cli, [flag, v, *nodata])
     assert "lr_policy=nan" in _train_err(train_cli, ["--set", "lr_policy=NaN", *nodata])
     assert "seed=-3" in _train_err(train_cli, ["--seed", "-3", *nodata])
@@ -332,8 +400,7 @@ def test_train_cli_refuses_in_a_subprocess_before_importing_jax():
         finally:
             assert "jax" not in sys.modules, "jax was imported before the refusal"
     """)
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and r.stderr.strip() == "train.py: error: --steps 0: want an integer >= 1"
 
 
@@ -350,8 +417,9 @@ def test_train_cli_bad_paths_and_eval_flags_before_work(train_cli, tmp_path):
     assert "--eval-intervals 'abc'" in _train_err(train_cli, [*nodata, *out, "--eval-intervals", "abc"])
     for bad in ("0", "1,-2", ","):
         assert "interval" in _train_err(train_cli, [*nodata, *out, "--eval-intervals", bad])
-    assert "is a file, not a dataset directory" in _train_err(train_cli, ["--data", str(f), *out,
-                                                                          "--eval-episodes", "0"])
+    assert "is a file, not a dataset directory" in _train_err(
+        train_cli, ["--data", str(f), *out, "--eval-episodes", "0"]
+    )
     assert not (tmp_path / "run").exists()
 
 
@@ -361,16 +429,28 @@ def _container(path, demos):
     eps = []
     for i, (o, n) in enumerate(zip(demos.ep_offset, demos.ep_length)):
         s = slice(int(o), int(o + n))
-        eps.append({k: getattr(demos, k)[s] for k in ds.STEP_FIELDS} | {
-            "length": int(n), "seed": int(demos.ep_seed[i]), "success": True,
-            "task": str(demos.ep_task[i]), "instruction": str(demos.ep_instruction[i])})
-    meta = {"format_version": ds.FORMAT_VERSION, "image_size": int(demos.wrist.shape[1]),
-            "state_dim": int(demos.state.shape[1]), "tasks": sorted(set(demos.ep_task)),
-            "env_config": {"image_size": int(demos.wrist.shape[1])}}
+        eps.append(
+            {k: getattr(demos, k)[s] for k in ds.STEP_FIELDS}
+            | {
+                "length": int(n),
+                "seed": int(demos.ep_seed[i]),
+                "success": True,
+                "task": str(demos.ep_task[i]),
+                "instruction": str(demos.ep_instruction[i]),
+            }
+        )
+    meta = {
+        "format_version": ds.FORMAT_VERSION,
+        "image_size": int(demos.wrist.shape[1]),
+        "state_dim": int(demos.state.shape[1]),
+        "tasks": sorted(set(demos.ep_task)),
+        "env_config": {"image_size": int(demos.wrist.shape[1])},
+    }
     meta["hash_fields"] = sorted(meta)
     meta["config_hash"] = ds.config_hash({k: meta[k] for k in meta["hash_fields"]})
-    ds.write_shard(os.path.join(path, "shard-00000.h5"), eps, meta["config_hash"],
-                    meta["image_size"], meta["state_dim"])
+    ds.write_shard(
+        os.path.join(path, "shard-00000.h5"), eps, meta["config_hash"], meta["image_size"], meta["state_dim"]
+    )
     meta.update(shards=["shard-00000.h5"], n_steps=int(len(demos.action)), complete=True)
     with open(os.path.join(path, ds.META_NAME), "w") as f:
         json.dump(meta, f)
@@ -385,8 +465,24 @@ def test_failed_final_evaluation_exits_non_zero(train_cli, tmp_path, monkeypatch
 
     monkeypatch.setattr(E, "evaluate", broken)
     run = tmp_path / "run"
-    msg = _train_err(train_cli, ["--data", data, "--out", str(run), "--steps", "2", "--batch-size", "4",
-                                 "--set", "val_every=2", "--eval-episodes", "2", "--no-baseline"])
+    msg = _train_err(
+        train_cli,
+        [
+            "--data",
+            data,
+            "--out",
+            str(run),
+            "--steps",
+            "2",
+            "--batch-size",
+            "4",
+            "--set",
+            "val_every=2",
+            "--eval-episodes",
+            "2",
+            "--no-baseline",
+        ],
+    )
     assert "final evaluation failed (RuntimeError: no env for this task)" in msg and "eval.py --ckpt" in msg
     assert json.loads((run / "main_job_summary.json").read_text())["step"] == 2
     assert C.committed_steps(str(run / "checkpoints")) == [2]
@@ -395,7 +491,7 @@ def test_failed_final_evaluation_exits_non_zero(train_cli, tmp_path, monkeypatch
 def _main_err(main, argv, capsys):
     try:
         code = main(argv)
-    except SystemExit as e:   # argparse-style refusals
+    except SystemExit as e:  # argparse-style refusals
         code = e.code
     err = capsys.readouterr().err.strip().splitlines()
     assert code not in (0, None), (code, err)
@@ -403,16 +499,27 @@ def _main_err(main, argv, capsys):
     return err[-1]
 
 
-@pytest.mark.parametrize("flags, expect", [
-    (["--batch-size", "0"], "batch size"), (["--batch-size", "-1"], "batch size"),
-    (["--episodes", "0"], "episodes"), (["--intervals", "0"], "interval"),
-    (["--videos", "-1"], "videos"), (["--speed-calls", "0"], "speed calls"),
-    (["--time-scale", "nan"], "time scale"), (["--processes", "0"], "processes"),
-    (["--compile-workers", "0"], "compile workers"), (["--vlm-ms", "-1"], "vlm_ms"),
-    (["--latency", "-1"], "latency"), (["--split", "nope"], "split")])
+@pytest.mark.parametrize(
+    "flags, expect",
+    [
+        (["--batch-size", "0"], "batch size"),
+        (["--batch-size", "-1"], "batch size"),
+        (["--episodes", "0"], "episodes"),
+        (["--intervals", "0"], "interval"),
+        (["--videos", "-1"], "videos"),
+        (["--speed-calls", "0"], "speed calls"),
+        (["--time-scale", "nan"], "time scale"),
+        (["--processes", "0"], "processes"),
+        (["--compile-workers", "0"], "compile workers"),
+        (["--vlm-ms", "-1"], "vlm_ms"),
+        (["--latency", "-1"], "latency"),
+        (["--split", "nope"], "split"),
+    ],
+)
 def test_eval_cli_flags_checked_before_loading(flags, expect, tmp_path, capsys):
     """eval.py --batch-size 0 / -1 gave raw tracebacks after compiling everything."""
     import runpy
+
     main = runpy.run_path(os.path.join(ROOT, "eval.py"))["main"]
     line = _main_err(main, ["--ckpt", str(tmp_path / "missing"), *flags], capsys)
     assert line.startswith("eval.py: error: ") and expect in line, line
@@ -420,6 +527,7 @@ def test_eval_cli_flags_checked_before_loading(flags, expect, tmp_path, capsys):
 
 def test_eval_cli_bad_out_and_missing_ckpt(tmp_path, capsys):
     import runpy
+
     main = runpy.run_path(os.path.join(ROOT, "eval.py"))["main"]
     f = tmp_path / "file"
     f.write_text("keep me")
@@ -432,6 +540,7 @@ def test_record_and_check_experts_bad_outputs(tmp_path, capsys):
     """record --out <file> gave a raw traceback; check_experts --json <dir> failed only
     after the whole check (the results were lost)."""
     from envs_mjx import check_experts
+
     f = tmp_path / "file"
     f.write_text("keep me")
     line = _main_err(rec.main, ["--out", str(f), "--tasks", "reach/red"], capsys)
@@ -447,7 +556,7 @@ def test_record_and_check_experts_bad_outputs(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- kills
 
-_COUNTING: dict = {}     # run dir and counts while the in-process baseline is counted
+_COUNTING: dict = {}  # run dir and counts while the in-process baseline is counted
 
 
 def _count_in_process(event, args):
@@ -455,13 +564,18 @@ def _count_in_process(event, args):
         _COUNTING["hook"](event, args)
 
 
-sys.addaudithook(_count_in_process)   # audit hooks cannot be removed: idle unless counting
+sys.addaudithook(_count_in_process)  # audit hooks cannot be removed: idle unless counting
 
 
 def _child(run, kill):
     spec = {"run": str(run), "kill": kill}
-    return subprocess.run([sys.executable, "-u", os.path.join(ROOT, "tests", "_kill_child.py"),
-                           json.dumps(spec)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-u", os.path.join(ROOT, "tests", "_kill_child.py"), json.dumps(spec)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def _check_offered(ck):
@@ -495,7 +609,7 @@ def _kill_cycles(tmp_path, kills, seed):
         n = int(rng.integers(1, max(left // 2, 1) + 1))
         r = _child(run, [kind, n])
         assert r.returncode == -signal.SIGKILL, (i, kind, n, r.returncode, r.stderr[-3000:])
-        resumed = re.findall(r"resumed .* at step (\d+)", r.stdout)   # absent if killed before
+        resumed = re.findall(r"resumed .* at step (\d+)", r.stdout)  # absent if killed before
         assert resumed in ([], [str(done)] if done else []), (i, done, resumed)
         _check_offered(ck)
     done = max(C.committed_steps(ck), default=0)
@@ -516,8 +630,11 @@ def test_kills_during_saves_and_deletions_resume_bit_equal(tmp_path):
 
 @pytest.mark.slow
 def test_many_random_kills_resume_bit_equal(tmp_path):
-    _kill_cycles(tmp_path, ["delete", "save", "any", "delete", "any", "save", "any", "delete",
-                            "any", "save", "any", "any"], seed=1)
+    _kill_cycles(
+        tmp_path,
+        ["delete", "save", "any", "delete", "any", "save", "any", "delete", "any", "save", "any", "any"],
+        seed=1,
+    )
 
 
 # ----------------------------------------------------------------------------- renderer
@@ -528,13 +645,13 @@ def test_capsule_seen_from_inside_hits_the_outer_hemisphere():
     a capsule (0.05, 0.1) looking along +z the hit was at 0.05 m (inside) instead of 0.15 m."""
     import mujoco
     from envs_mjx import render as R
+
     assert float(R._hit_capsule([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.05, 0.1])) == pytest.approx(0.15)
-    m = mujoco.MjModel.from_xml_string(
-        '<mujoco><worldbody><geom type="capsule" size="0.05 0.1"/></worldbody></mujoco>')
+    m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom type="capsule" size="0.05 0.1"/></worldbody></mujoco>')
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     rng, gid = np.random.default_rng(0), np.zeros(1, np.int32)
-    o = rng.uniform(-0.08, 0.08, (200, 3)) * [1, 1, 2]          # most origins inside
+    o = rng.uniform(-0.08, 0.08, (200, 3)) * [1, 1, 2]  # most origins inside
     v = rng.normal(size=(200, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     got = np.asarray(R._hit_capsule(list(o.T), list(v.T), [0.05, 0.1]))
@@ -547,6 +664,7 @@ def _box_faces(m, g):
     """Faces (axis, offset, (lo, hi) on the other two axes) of an axis-aligned box geom in its
     body frame, or [] for other geoms."""
     import mujoco
+
     if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX or not np.allclose(np.abs(m.geom_quat[g]), [1, 0, 0, 0]):
         return []
     c, s = m.geom_pos[g], m.geom_size[g]
@@ -562,10 +680,11 @@ def test_no_coplanar_faces_of_differently_coloured_panda_boxes():
     """Coplanar faces of two boxes of one body in different colours z-fight (the finger and
     its pad covered ~21 wrist-camera pixels with a noise pattern)."""
     from envs_mjx.panda import load_model
+
     m = load_model()
     boxes = [g for g in range(m.ngeom) if _box_faces(m, g)]
     for i, a in enumerate(boxes):
-        for b in boxes[i + 1:]:
+        for b in boxes[i + 1 :]:
             if m.geom_bodyid[a] != m.geom_bodyid[b] or np.allclose(m.geom_rgba[a], m.geom_rgba[b]):
                 continue
             for ax, off, rest, span in _box_faces(m, a):

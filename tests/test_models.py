@@ -1,4 +1,5 @@
 """Unit tests of hirt_jax.models (tiny preset, batch 2, 32x32 images; big presets abstractly)."""
+
 import dataclasses
 import functools
 
@@ -10,8 +11,17 @@ import pytest
 from flax import traverse_util
 
 from hirt_jax import text
-from hirt_jax.models import (VARIANTS, HiRT, MAPHead, count_params, get_config, init_params, policy_action,
-                             random_params, trainable_mask, vlm_latent)
+from hirt_jax.models import (
+    VARIANTS,
+    MAPHead,
+    count_params,
+    get_config,
+    init_params,
+    policy_action,
+    random_params,
+    trainable_mask,
+    vlm_latent,
+)
 from hirt_jax.models.film_cnn import FiLM, FiLMEfficientNet
 from hirt_jax.models.layers import LORA_LEAVES
 from hirt_jax.models.llm import LlamaModel
@@ -45,7 +55,8 @@ def _perturb(tree, key, scale=0.1):
     leaves, td = jax.tree_util.tree_flatten(tree)
     keys = jax.random.split(key, len(leaves))
     return jax.tree_util.tree_unflatten(
-        td, [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)])
+        td, [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)]
+    )
 
 
 def test_random_params_match_the_init_tree_and_run():
@@ -58,8 +69,11 @@ def test_random_params_match_the_init_tree_and_run():
         assert a.shape == b.shape and a.dtype == b.dtype
     same = [bool((a == b).all()) for a, b in zip(jax.tree_util.tree_leaves(r0), jax.tree_util.tree_leaves(r0b))]
     assert all(same)
-    differ = [bool((a != b).any()) for a, b in zip(jax.tree_util.tree_leaves(r0), jax.tree_util.tree_leaves(r1))
-              if a.ndim >= 2]
+    differ = [
+        bool((a != b).any())
+        for a, b in zip(jax.tree_util.tree_leaves(r0), jax.tree_util.tree_leaves(r1))
+        if a.ndim >= 2
+    ]
     assert differ and all(differ)
     scales = [x for p, x in traverse_util.flatten_dict(r0).items() if p[-1] == "scale"]
     assert scales and all(bool((x == 1).all()) for x in scales)
@@ -91,15 +105,21 @@ def test_get_config_overrides_and_errors():
     assert get_config("tiny", "hirt").async_sampling is True
     assert get_config("tiny", "rt1").uses_vlm is False
     assert get_config("tiny", "vanilla-vla").vlm_every_step is True
-    for bad, msg in [(dict(nope=1), "unknown config field"), (dict(vit__nope=1), "unknown config field"),
-                     (dict(foo__x=1), "unknown config section"), (dict(latent_dim="a"), "want int"),
-                     (dict(compute_dtype="f8"), "compute_dtype"), (dict(vit__num_heads=3), "divisible")]:
+    for bad, msg in [
+        (dict(nope=1), "unknown config field"),
+        (dict(vit__nope=1), "unknown config field"),
+        (dict(foo__x=1), "unknown config section"),
+        (dict(latent_dim="a"), "want int"),
+        (dict(compute_dtype="f8"), "compute_dtype"),
+        (dict(vit__num_heads=3), "divisible"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             get_config("tiny", "hirt", **bad)
     with pytest.raises(ValueError, match="unknown variant"):
         get_config("tiny", "hirt-x")
     # the benches' --set KEY=VALUE strings
     from hirt_jax.models import parse_sets
+
     sets = parse_sets(["compute_dtype=bfloat16", "vit.depth=1", "lora__rank=2"])
     assert sets == {"compute_dtype": "bfloat16", "vit__depth": 1, "lora__rank": 2}
     assert get_config("tiny", "hirt", **sets).vit.depth == 1
@@ -127,8 +147,7 @@ def test_shapes_dtypes_abstract_every_variant(variant):
     assert jax.tree_util.tree_structure(m) == jax.tree_util.tree_structure(params)
 
 
-@pytest.mark.parametrize("variant", [pytest.param(v, marks=() if v == "hirt" else pytest.mark.slow)
-                                     for v in VARIANTS])
+@pytest.mark.parametrize("variant", [pytest.param(v, marks=() if v == "hirt" else pytest.mark.slow) for v in VARIANTS])
 def test_shapes_dtypes_under_jit(variant):
     cfg, params = _model(variant)
     assert set(params) == {"vlm", "policy"}
@@ -166,8 +185,9 @@ def test_large_presets_abstract(preset):
     lat = jax.eval_shape(functools.partial(vlm_latent, cfg), params, img, tok)
     assert lat.shape == (1, cfg.latent_dim)
     fr = jax.ShapeDtypeStruct((1, 6, 64, 64, 3), jnp.uint8)
-    a, g = jax.eval_shape(functools.partial(policy_action, cfg), params, fr,
-                          jax.ShapeDtypeStruct((1, 6), jnp.bool_), lat)
+    a, g = jax.eval_shape(
+        functools.partial(policy_action, cfg), params, fr, jax.ShapeDtypeStruct((1, 6), jnp.bool_), lat
+    )
     assert a.shape == (1, 3) and g.shape == (1,)
 
 
@@ -220,9 +240,12 @@ def test_lora_at_init_equals_base():
     ref_tree = jax.eval_shape(functools.partial(init_params, cfg0), jax.random.PRNGKey(0))["vlm"]
     assert jax.tree_util.tree_structure(ref_tree) == jax.tree_util.tree_structure(base)
     img, tok, _, _ = _inputs(cfg)
-    np.testing.assert_allclose(_fns(cfg)[0](params, img, tok),
-                               jax.jit(functools.partial(vlm_latent, cfg0))({"vlm": base}, img, tok),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        _fns(cfg)[0](params, img, tok),
+        jax.jit(functools.partial(vlm_latent, cfg0))({"vlm": base}, img, tok),
+        rtol=1e-5,
+        atol=1e-5,
+    )
 
 
 def test_map_masked_tokens_cannot_change_output():
@@ -280,7 +303,7 @@ def test_gradients_only_where_mask_allows():
     def loss(p):
         z = vlm_latent(cfg, p, img, tok)
         a, g = policy_action(cfg, p, fr, fm, z)
-        return jnp.sum(a ** 2) + jnp.sum(g ** 2)
+        return jnp.sum(a**2) + jnp.sum(g**2)
 
     labels = jax.tree_util.tree_map(lambda t: "train" if t else "freeze", mask)
     tx = optax.multi_transform({"train": optax.adam(1e-2), "freeze": optax.set_to_zero()}, labels)

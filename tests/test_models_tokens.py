@@ -1,4 +1,5 @@
 """Two instruction streams in vlm_latent: LM ids (``tokens``) and Q-Former ids (``qformer_tokens``)."""
+
 import functools
 
 import jax
@@ -19,7 +20,7 @@ def _model(variant="hirt"):
 def _inputs():
     img = jnp.asarray(np.random.RandomState(0).randint(0, 256, (2, 32, 32, 3)), jnp.uint8)
     lm = jnp.asarray(text.tokenize(["pick up the red block", "reach"], 16, truncate=True))
-    qf = jnp.asarray(text.tokenize(["red block", "reach the ball"], 8, truncate=True))   # other ids, other length
+    qf = jnp.asarray(text.tokenize(["red block", "reach the ball"], 8, truncate=True))  # other ids, other length
     return img, lm, qf
 
 
@@ -33,7 +34,7 @@ def test_vlm_two_streams_default_and_masks():
     np.testing.assert_array_equal(z_default, f(params, img, lm, None))
     z = f(params, img, lm, qf)
     assert z.shape == (2, cfg.latent_dim) and np.isfinite(z).all()
-    assert not np.allclose(z, z_default, atol=1e-6)   # the Q-Former stream is used
+    assert not np.allclose(z, z_default, atol=1e-6)  # the Q-Former stream is used
     # padding (id 0) is masked in each stream independently
     np.testing.assert_allclose(f(params, img, lm, jnp.pad(qf, ((0, 0), (0, 5)))), z, atol=1e-5)
     np.testing.assert_allclose(f(params, img, jnp.pad(lm, ((0, 0), (0, 4))), qf), z, atol=1e-5)

@@ -1,4 +1,5 @@
 """Scene MJCF: Menagerie kinematic chain, joint ranges, collision filtering, cameras."""
+
 import mujoco
 import numpy as np
 import pytest
@@ -14,8 +15,14 @@ def model():
 def test_chain_matches_menagerie_at_zero(model):
     d = mujoco.MjData(model)
     mujoco.mj_forward(model, d)
-    want = {"link1": (0, 0, 0.333), "link3": (0, 0, 0.649), "link4": (0.0825, 0, 0.649),
-            "link5": (0, 0, 1.033), "link7": (0.088, 0, 1.033), "hand": (0.088, 0, 0.926)}
+    want = {
+        "link1": (0, 0, 0.333),
+        "link3": (0, 0, 0.649),
+        "link4": (0.0825, 0, 0.649),
+        "link5": (0, 0, 1.033),
+        "link7": (0.088, 0, 1.033),
+        "hand": (0.088, 0, 0.926),
+    }
     for body, pos in want.items():
         np.testing.assert_allclose(d.body(body).xpos, pos, atol=1e-6, err_msg=body)
     # hand rotated -45 deg about z relative to link7 (which points down at q = 0)
@@ -44,8 +51,7 @@ def test_joint_ranges_and_actuators(model):
 
 
 def test_only_hand_and_pads_collide(model):
-    colliding = {model.geom(i).name for i in range(model.ngeom)
-                 if model.geom_contype[i] or model.geom_conaffinity[i]}
+    colliding = {model.geom(i).name for i in range(model.ngeom) if model.geom_contype[i] or model.geom_conaffinity[i]}
     assert colliding == {"hand_c", "left_pad", "right_pad", "table_plane"}
     assert mujoco.mjtGeom.mjGEOM_MESH not in set(model.geom_type)
 

@@ -1,4 +1,5 @@
 """Named recipes: valid configs for their own model, and train.py fills left-out flags from them."""
+
 import os
 
 import pytest
@@ -24,6 +25,7 @@ def test_unknown_recipe_is_refused():
 
 def test_train_cli_takes_the_recipes_values_and_flags_win():
     from hirt_jax.cli.train import parse_args as parse
+
     a = parse([])
     r = RC.get_recipe("cpu")
     assert (a.recipe, a.steps, a.batch_size, a.preset, a.variant) == ("cpu", r.steps, r.batch_size, "tiny", "hirt")

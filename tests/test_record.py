@@ -1,4 +1,5 @@
 """Recorder: a tiny recording loads back, is byte-identical on rerun, and resumes."""
+
 import os
 
 import numpy as np
@@ -27,26 +28,28 @@ def test_record_load_deterministic_resume(tmp_path):
     assert not [f for f in os.listdir(a) if ".tmp" in f]
     before = _files(a)
     mtime = os.path.getmtime(os.path.join(a, "shard-00000.h5"))
-    record(["dynamic_reach"], 2, "seen", a, batch=2, cfg=cfg, progress=False)    # resume: skips the shard
+    record(["dynamic_reach"], 2, "seen", a, batch=2, cfg=cfg, progress=False)  # resume: skips the shard
     assert os.path.getmtime(os.path.join(a, "shard-00000.h5")) == mtime
     assert _files(a) == before
     record(["dynamic_reach"], 2, "seen", b, batch=2, cfg=cfg, progress=False)
-    assert _files(b) == before                          # same command -> same bytes
+    assert _files(b) == before  # same command -> same bytes
 
 
 def test_action_noise_keeps_clean_labels(tmp_path):
     """DART noise changes the visited states, not the labels (the expert's clipped action)."""
     import pytest
+
     cfg = EnvConfig(image_size=16)
     clean = record(["dynamic_reach"], 2, "seen", str(tmp_path / "c"), batch=2, cfg=cfg, progress=False)
-    noisy = record(["dynamic_reach"], 2, "seen", str(tmp_path / "n"), batch=2, cfg=cfg, progress=False,
-                   action_noise=0.01)
+    noisy = record(
+        ["dynamic_reach"], 2, "seen", str(tmp_path / "n"), batch=2, cfg=cfg, progress=False, action_noise=0.01
+    )
     assert noisy["action_noise"] == 0.01 and "action_noise" not in clean
     assert noisy["config_hash"] != clean["config_hash"]
     c, n = ds.load(str(tmp_path / "c")), ds.load(str(tmp_path / "n"))
-    np.testing.assert_array_equal(c.state[0], n.state[0])          # same reset (same seeds)
+    np.testing.assert_array_equal(c.state[0], n.state[0])  # same reset (same seeds)
     L = min(c.ep_length[0], n.ep_length[0])
-    assert not np.allclose(c.state[1:L], n.state[1:L])              # noise moved the arm
-    assert np.abs(n.action[:, :3]).max() <= cfg.max_delta + 1e-6    # labels: clean, clipped
+    assert not np.allclose(c.state[1:L], n.state[1:L])  # noise moved the arm
+    assert np.abs(n.action[:, :3]).max() <= cfg.max_delta + 1e-6  # labels: clean, clipped
     with pytest.raises(ValueError, match="action-noise"):
         record(["dynamic_reach"], 2, "seen", str(tmp_path / "x"), cfg=cfg, action_noise=0.5)

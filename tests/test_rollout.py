@@ -4,6 +4,7 @@ A point mass in 3-D chases a random target. Images are 8x8 and *encode the state
 front[..., 0] = step_count, front[..., 1] = quantised pos x, front[..., 2] = a per-seed byte;
 wrist[..., 0] = step_count, wrist[..., 1] = quantised pos y, wrist[..., 2] = quantised pos z.
 """
+
 from __future__ import annotations
 
 import jax
@@ -36,12 +37,13 @@ class FakeEnv:
         self.tol = tol
 
     def _obs(self, pos, target, t, seed_byte):
-        front = jnp.stack([jnp.full((H, H), t % 256, jnp.uint8), jnp.full((H, H), _q(pos[0])),
-                           jnp.full((H, H), seed_byte)], -1)
-        wrist = jnp.stack([jnp.full((H, H), t % 256, jnp.uint8), jnp.full((H, H), _q(pos[1])),
-                           jnp.full((H, H), _q(pos[2]))], -1)
-        return {"front": front, "wrist": wrist,
-                "state": {"pos": pos, "target": target}}
+        front = jnp.stack(
+            [jnp.full((H, H), t % 256, jnp.uint8), jnp.full((H, H), _q(pos[0])), jnp.full((H, H), seed_byte)], -1
+        )
+        wrist = jnp.stack(
+            [jnp.full((H, H), t % 256, jnp.uint8), jnp.full((H, H), _q(pos[1])), jnp.full((H, H), _q(pos[2]))], -1
+        )
+        return {"front": front, "wrist": wrist, "state": {"pos": pos, "target": target}}
 
     def reset(self, key):
         k1, k2 = jax.random.split(key)
@@ -49,8 +51,16 @@ class FakeEnv:
         seed_byte = jax.random.randint(k2, (), 0, 256).astype(jnp.uint8)
         pos = jnp.zeros(3)
         t = jnp.zeros((), jnp.int32)
-        return FakeState(pos, target, self._obs(pos, target, t, seed_byte), jnp.float32(0.0),
-                         jnp.array(False), jnp.array(False), t, {"seed_byte": seed_byte})
+        return FakeState(
+            pos,
+            target,
+            self._obs(pos, target, t, seed_byte),
+            jnp.float32(0.0),
+            jnp.array(False),
+            jnp.array(False),
+            t,
+            {"seed_byte": seed_byte},
+        )
 
     def step(self, s: FakeState, action):
         pos = s.pos + jnp.clip(action[:3], -self.max_delta, self.max_delta)
@@ -58,8 +68,14 @@ class FakeEnv:
         dist = jnp.linalg.norm(pos - s.target)
         success = dist < self.tol
         done = success | (t >= self.episode_length)
-        return s.replace(pos=pos, obs=self._obs(pos, s.target, t, s.info["seed_byte"]),
-                         reward=-dist, success=success, done=done, step_count=t)
+        return s.replace(
+            pos=pos,
+            obs=self._obs(pos, s.target, t, s.info["seed_byte"]),
+            reward=-dist,
+            success=success,
+            done=done,
+            step_count=t,
+        )
 
     def instruction(self, info_host, rng=0) -> str:
         return ["reach the target", "go to the target"][int(rng) % 2]
@@ -74,27 +90,32 @@ class FakeEnv:
 
 def probe_vlm(image, tokens):
     """latent [B,2] = (step encoded in the front image, token sum)."""
-    return jnp.stack([image[:, 0, 0, 0].astype(jnp.float32),
-                      tokens.sum(-1).astype(jnp.float32)], -1)
+    return jnp.stack([image[:, 0, 0, 0].astype(jnp.float32), tokens.sum(-1).astype(jnp.float32)], -1)
 
 
 def probe_policy(frames, mask, latent):
     """action [B,4] = (latent step, newest frame step, #real frames, oldest frame step)."""
-    return jnp.stack([latent[:, 0], frames[:, -1, 0, 0, 0].astype(jnp.float32),
-                      mask.sum(-1).astype(jnp.float32),
-                      frames[:, 0, 0, 0, 0].astype(jnp.float32)], -1)
+    return jnp.stack(
+        [
+            latent[:, 0],
+            frames[:, -1, 0, 0, 0].astype(jnp.float32),
+            mask.sum(-1).astype(jnp.float32),
+            frames[:, 0, 0, 0, 0].astype(jnp.float32),
+        ],
+        -1,
+    )
 
 
 def feedback_vlm(image, tokens):
-    f = image[:, 0, 0].astype(jnp.float32) / 255.0            # [B,3]
-    return jnp.concatenate([f, jnp.sin(f * 3.0)], -1)           # [B,6]
+    f = image[:, 0, 0].astype(jnp.float32) / 255.0  # [B,3]
+    return jnp.concatenate([f, jnp.sin(f * 3.0)], -1)  # [B,6]
 
 
 def feedback_policy(frames, mask, latent):
     """A smooth policy whose action depends on the frames, mask and latent (closes the loop)."""
-    f = frames[:, :, 0, 0].astype(jnp.float32) / 255.0          # [B,T,3]
+    f = frames[:, :, 0, 0].astype(jnp.float32) / 255.0  # [B,T,3]
     f = (f * mask[..., None]).sum(1) / mask.sum(1, keepdims=True)
-    z = jnp.concatenate([f, latent], -1)                        # [B,9]
+    z = jnp.concatenate([f, latent], -1)  # [B,9]
     w = jnp.sin(jnp.arange(z.shape[-1] * 4, dtype=jnp.float32).reshape(z.shape[-1], 4))
     return 0.05 * jnp.tanh(z @ w - 0.3)
 
@@ -103,7 +124,7 @@ def feedback_policy(frames, mask, latent):
 import numpy as np
 import pytest
 
-from hirt_jax.rollout import EXPERT, Schedule, from_policy_fn, make_rollout, null_vlm, rollout
+from hirt_jax.rollout import EXPERT, Schedule, make_rollout, null_vlm, rollout
 
 T_CTX = 3
 B = 4
@@ -150,9 +171,8 @@ def test_latent_changes_exactly_at_scheduled_steps(k, d):
     n = 12
     env = FakeEnv(episode_length=100)
     sch = Schedule.ideal(n, k, d)
-    res = rollout(env, probe_vlm, probe_policy, _keys(range(B)), _tokens(B), sch, T_CTX,
-                  record_actions=True)
-    a = np.asarray(res.actions)                                   # [N,B,4]
+    res = rollout(env, probe_vlm, probe_policy, _keys(range(B)), _tokens(B), sch, T_CTX, record_actions=True)
+    a = np.asarray(res.actions)  # [N,B,4]
     expect = [max(tk for tk in range(0, t + 1, k) if tk == 0 or tk + d <= t) for t in range(n)]
     np.testing.assert_array_equal(a[:, 0, 0], expect)
     np.testing.assert_array_equal(a[:, :, 1], np.arange(n)[:, None].repeat(B, 1))  # newest = o_t
@@ -165,8 +185,7 @@ def test_latent_changes_exactly_at_scheduled_steps(k, d):
 def test_scan_equals_python_loop(k, d):
     env = FakeEnv(episode_length=10, tol=0.12)
     keys, toks = _keys([3, 7, 11, 19]), _tokens(4)
-    res = rollout(env, feedback_vlm, feedback_policy, keys, toks, Schedule.ideal(10, k, d), T_CTX,
-                  record_actions=True)
+    res = rollout(env, feedback_vlm, feedback_policy, keys, toks, Schedule.ideal(10, k, d), T_CTX, record_actions=True)
     succ, steps, acts = reference_loop(env, feedback_vlm, feedback_policy, keys, toks, 10, k, d, T_CTX)
     np.testing.assert_allclose(np.asarray(res.actions), acts, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(res.success), succ)
@@ -188,8 +207,7 @@ def test_envs_in_batch_are_independent():
 
 def test_expert_through_same_path_and_success_stops_counting():
     env = FakeEnv(episode_length=30, tol=0.03)
-    res = rollout(env, null_vlm, EXPERT, _keys(range(6)), _tokens(6),
-                  Schedule.ideal(30, 4), T_CTX, record_frames=2)
+    res = rollout(env, null_vlm, EXPERT, _keys(range(6)), _tokens(6), Schedule.ideal(30, 4), T_CTX, record_frames=2)
     assert bool(res.success.all())
     # target within 0.3 per axis, 0.05 per step -> at most 6 ticks
     assert int(res.steps.max()) <= 7 and int(res.steps.min()) >= 1
@@ -206,8 +224,7 @@ def test_latency_aware_in_turn_schedule():
     np.testing.assert_array_equal(np.flatnonzero(s.release), [0, 3, 6, 7, 10, 11])
     # run it: the applied action is held between releases
     env = FakeEnv(episode_length=100)
-    res = rollout(env, probe_vlm, probe_policy, _keys(range(2)), _tokens(2), s, T_CTX,
-                  record_actions=True)
+    res = rollout(env, probe_vlm, probe_policy, _keys(range(2)), _tokens(2), s, T_CTX, record_actions=True)
     a = np.asarray(res.actions)[:, 0]
     np.testing.assert_array_equal(a[:, 1], [0, 0, 0, 3, 3, 3, 4, 7, 7, 7, 8, 11])  # obs tick
     np.testing.assert_array_equal(a[:, 0], [0, 0, 0, 0, 0, 0, 4, 4, 4, 4, 8, 8])  # latent
@@ -241,12 +258,22 @@ def test_intervals_and_zero_action_share_one_compiled_program():
     # do-nothing baseline run on one compiled program with the results of separate builds.
     env = FakeEnv(episode_length=10, tol=0.12)
     keys, toks = _keys([3, 7, 11, 19]), _tokens(4)
-    run = make_rollout(env, feedback_vlm, feedback_policy, Schedule.ideal(10, 1), T_CTX,
-                       record_actions=True, shard=False)
+    run = make_rollout(
+        env, feedback_vlm, feedback_policy, Schedule.ideal(10, 1), T_CTX, record_actions=True, shard=False
+    )
     for k in (1, 2, 4):
         got = run(keys, toks, Schedule.ideal(10, k))
-        ref = rollout(env, feedback_vlm, feedback_policy, keys, toks, Schedule.ideal(10, k), T_CTX,
-                      record_actions=True, shard=False)
+        ref = rollout(
+            env,
+            feedback_vlm,
+            feedback_policy,
+            keys,
+            toks,
+            Schedule.ideal(10, k),
+            T_CTX,
+            record_actions=True,
+            shard=False,
+        )
         np.testing.assert_allclose(np.asarray(got.actions), np.asarray(ref.actions), rtol=1e-6)
         np.testing.assert_array_equal(np.asarray(got.steps), np.asarray(ref.steps))
         assert int(got.n_vlm) == len(range(0, 10, k))
@@ -258,17 +285,18 @@ def test_intervals_and_zero_action_share_one_compiled_program():
 
 
 def _linear_vlm(w, image, tokens):
-    return image[:, 0, 0].astype(jnp.float32) @ w                # [B,3] @ [3,D] -> [B,D]
+    return image[:, 0, 0].astype(jnp.float32) @ w  # [B,3] @ [3,D] -> [B,D]
 
 
 def _linear_policy(w, frames, mask, latent):
-    return 0.01 * jnp.tanh(latent @ w)                           # [B,D] @ [D,4] -> [B,4]
+    return 0.01 * jnp.tanh(latent @ w)  # [B,D] @ [D,4] -> [B,4]
 
 
 def test_bound_params_are_jit_arguments_not_constants():
     # Weights bound in Partials (VLM and policy) travel as traced arguments: the program
     # holds no copy of them, whereas closed-over weights appear as dense constants.
     from jax.tree_util import Partial
+
     env = FakeEnv(episode_length=4)
     keys, toks = _keys([1, 2, 3, 4]), _tokens(4)
     wv = jax.random.normal(jax.random.PRNGKey(0), (3, 2048))
@@ -283,9 +311,16 @@ def test_bound_params_are_jit_arguments_not_constants():
     pol_closed = hlo_chars(Partial(_linear_vlm, wv), lambda f, m, z: _linear_policy(wp, f, m, z))
     assert vlm_closed > bound + 6144 * 4 and pol_closed > bound + 8192 * 4, (bound, vlm_closed, pol_closed)
     # and the bound rollout computes what the closed-over one does
-    a = make_rollout(env, Partial(_linear_vlm, wv), Partial(_linear_policy, wp), sch, T_CTX,
-                     record_actions=True, shard=False)(keys, toks)
-    b = make_rollout(env, lambda im, tk: _linear_vlm(wv, im, tk),
-                     lambda f, m, z: _linear_policy(wp, f, m, z), sch, T_CTX,
-                     record_actions=True, shard=False)(keys, toks)
+    a = make_rollout(
+        env, Partial(_linear_vlm, wv), Partial(_linear_policy, wp), sch, T_CTX, record_actions=True, shard=False
+    )(keys, toks)
+    b = make_rollout(
+        env,
+        lambda im, tk: _linear_vlm(wv, im, tk),
+        lambda f, m, z: _linear_policy(wp, f, m, z),
+        sch,
+        T_CTX,
+        record_actions=True,
+        shard=False,
+    )(keys, toks)
     np.testing.assert_allclose(np.asarray(a.actions), np.asarray(b.actions), rtol=1e-5, atol=1e-7)

@@ -1,7 +1,6 @@
 """Speed protocol: effective Hz formulas, latency measurement, and that non-due VLM compute
 is a real conditional in the compiled rollout (not a batched select)."""
-import jax
-import jax.numpy as jnp
+
 import pytest
 
 from hirt_jax import rollout as R
@@ -40,7 +39,6 @@ def test_vlm_is_a_real_conditional_in_the_compiled_rollout():
 
 
 def test_vlm_calls_scale_as_one_over_k():
-    env = FakeEnv(episode_length=24)
     for k in (1, 2, 3, 4, 6, 8):
         s = R.Schedule.ideal(24, k)
         assert s.n_vlm_calls == -(-24 // k)

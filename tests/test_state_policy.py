@@ -1,7 +1,7 @@
 """The privileged-state policy (the pipeline's ceiling) through the training and rollout code."""
+
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,8 +13,10 @@ from hirt_jax import train_lib as TL
 
 API = TC.model_api("hirt_jax.models.state_policy")
 # Two tasks whose flattened states put the policy's keys at different offsets.
-LAYOUTS = {"reach/red": [["distractor_pos", 6], ["ee_pos", 3], ["finger_width", 1], ["target_pos", 3]],
-           "press/blue": [["ee_pos", 3], ["finger_width", 1], ["press", 3], ["target_pos", 3]]}
+LAYOUTS = {
+    "reach/red": [["distractor_pos", 6], ["ee_pos", 3], ["finger_width", 1], ["target_pos", 3]],
+    "press/blue": [["ee_pos", 3], ["finger_width", 1], ["press", 3], ["target_pos", 3]],
+}
 
 
 def reach_demos(n_episodes=16, length=10, seed=0):
@@ -27,14 +29,19 @@ def reach_demos(n_episodes=16, length=10, seed=0):
     width = rng.uniform(0, 0.08, (n, 1))
     state = np.zeros((n, 13), np.float32)
     for e, (o, ln) in enumerate(zip(base.ep_offset, base.ep_length)):
-        feats = {"ee_pos": ee[o:o + ln], "finger_width": width[o:o + ln], "target_pos": tgt[o:o + ln],
-                 "distractor_pos": rng.uniform(0, 1, (ln, 6)), "press": rng.uniform(0, 1, (ln, 3))}
-        state[o:o + ln, :13 if base.ep_task[e] == "reach/red" else 10] = np.concatenate(
-            [feats[k] for k, _ in LAYOUTS[base.ep_task[e]]], 1)
+        feats = {
+            "ee_pos": ee[o : o + ln],
+            "finger_width": width[o : o + ln],
+            "target_pos": tgt[o : o + ln],
+            "distractor_pos": rng.uniform(0, 1, (ln, 6)),
+            "press": rng.uniform(0, 1, (ln, 3)),
+        }
+        state[o : o + ln, : 13 if base.ep_task[e] == "reach/red" else 10] = np.concatenate(
+            [feats[k] for k, _ in LAYOUTS[base.ep_task[e]]], 1
+        )
     grip = np.array([t == "press/blue" for t in base.ep_task]).repeat(base.ep_length)[:, None]
     action = np.concatenate([np.clip(tgt - ee, -0.02, 0.02), grip], 1).astype(np.float32)
-    return dataclasses.replace(base, state=state, action=action,
-                               meta={**base.meta, "state_layout": LAYOUTS})
+    return dataclasses.replace(base, state=state, action=action, meta={**base.meta, "state_layout": LAYOUTS})
 
 
 def test_policy_state_cuts_each_tasks_layout():
@@ -45,15 +52,23 @@ def test_policy_state_cuts_each_tasks_layout():
         o = d.ep_offset[e]
         lay = dict((k, n) for k, n in LAYOUTS[d.ep_task[e]])
         start = {k: sum(n for kk, n in LAYOUTS[d.ep_task[e]][:i]) for i, (k, _) in enumerate(LAYOUTS[d.ep_task[e]])}
-        np.testing.assert_array_equal(feats[o, 4:], d.state[o, start["target_pos"]:start["target_pos"] + lay["target_pos"]])
-        np.testing.assert_array_equal(feats[o, :3], d.state[o, start["ee_pos"]:start["ee_pos"] + 3])
+        np.testing.assert_array_equal(
+            feats[o, 4:], d.state[o, start["target_pos"] : start["target_pos"] + lay["target_pos"]]
+        )
+        np.testing.assert_array_equal(feats[o, :3], d.state[o, start["ee_pos"] : start["ee_pos"] + 3])
     with pytest.raises(D.DataError, match="state layout"):
         D.policy_state(dataclasses.replace(d, meta={}))
 
 
 def test_rollout_state_view_matches_the_recorded_features():
-    obs = {"state": {"ee_pos": jnp.ones((2, 3)), "finger_width": jnp.full((2, 1), 0.5),
-                     "target_pos": jnp.arange(6.0).reshape(2, 3), "press": jnp.zeros((2, 3))}}
+    obs = {
+        "state": {
+            "ee_pos": jnp.ones((2, 3)),
+            "finger_width": jnp.full((2, 1), 0.5),
+            "target_pos": jnp.arange(6.0).reshape(2, 3),
+            "press": jnp.zeros((2, 3)),
+        }
+    }
     x = R.policy_image(obs, ("state",))
     np.testing.assert_array_equal(x[1], [1, 1, 1, 0.5, 3, 4, 5])
     with pytest.raises(ValueError, match="cannot be mixed"):
@@ -62,9 +77,19 @@ def test_rollout_state_view_matches_the_recorded_features():
 
 def test_state_policy_learns_the_reach_mapping(tmp_path):
     demos = reach_demos()
-    mcfg, tcfg = TC.make_configs(API, "mlp", "state", steps=300, batch_size=32, lr_policy=3e-3,
-                                 warmup_steps=20, val_fraction=0.25, val_every=300, log_every=50,
-                                 weight_decay=0.0)
+    mcfg, tcfg = TC.make_configs(
+        API,
+        "mlp",
+        "state",
+        steps=300,
+        batch_size=32,
+        lr_policy=3e-3,
+        warmup_steps=20,
+        val_fraction=0.25,
+        val_every=300,
+        log_every=50,
+        weight_decay=0.0,
+    )
     res = TL.train(str(tmp_path / "run"), API, mcfg, tcfg, demos, progress=False)
     setup = res["setup"]
     untrained = TL.validate(setup, TL.init_state(setup)["params"])

@@ -3,6 +3,7 @@
 The expert check is the CI-sized version of `python -m envs_mjx.check_experts`: 4
 episodes per family, physics only (no rendering), each family must succeed on all but at
 most one (the full 200-episode run asks for >= 90%)."""
+
 import numpy as np
 import pytest
 import jax
@@ -15,6 +16,7 @@ MINE = ("button", "pick_place", "dynamic_pick", "dynamic_reach")
 
 def test_registered_and_listed():
     from envs_mjx.tasks import describe
+
     text = describe()
     for f in MINE:
         assert f in FAMILIES and f in text
@@ -26,7 +28,7 @@ def test_colour_pairings_follow_split(split):
     args = parse_task("pick_place")
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
     ids = np.asarray(jax.vmap(lambda k: C.sample_colours(k, args, split, 4))(keys))
-    assert all(len(set(r)) == 4 for r in ids)          # all distinct: a wrong-colour object is present
+    assert all(len(set(r)) == 4 for r in ids)  # all distinct: a wrong-colour object is present
     held = np.array([C.held_out(a, b) for a, b in ids[:, :2]])
     assert held.all() if split == "unseen-combo" else not held.any()
 
@@ -36,7 +38,9 @@ def test_fixed_colours_honoured():
     ids = np.asarray(C.sample_colours(jax.random.PRNGKey(1), args, "seen", 4))
     assert tuple(ids[:2]) == (0, 1)
     args = parse_task("button/blue")
-    ids = np.asarray(jax.vmap(lambda k: C.sample_colours(k, args, "seen", 3))(jax.random.split(jax.random.PRNGKey(2), 16)))
+    ids = np.asarray(
+        jax.vmap(lambda k: C.sample_colours(k, args, "seen", 3))(jax.random.split(jax.random.PRNGKey(2), 16))
+    )
     assert (ids[:, 0] == 2).all()
 
 
@@ -47,10 +51,10 @@ def test_instruction_uses_target_colour():
     assert "yellow" in s and "purple" in s and "red" not in s
 
 
-@pytest.mark.parametrize("task", [pytest.param(t, marks=() if t == "button" else pytest.mark.slow)
-                                  for t in MINE])
+@pytest.mark.parametrize("task", [pytest.param(t, marks=() if t == "button" else pytest.mark.slow) for t in MINE])
 def test_expert_small(task):
     from envs_mjx.check_experts import check_task
+
     r = check_task(task, "seen", episodes=4, batch=4, seed_base=0)
     assert r["success_rate"] >= 0.75, r
     assert r["mean_length"] < FAMILIES[task].episode_length
@@ -59,6 +63,7 @@ def test_expert_small(task):
 def test_dynamic_motion_follows_env_ctrl_dt():
     """Moving targets advance velocity * ctrl_dt per control step at any configured rate."""
     from envs_mjx.env import EnvConfig, make_env
+
     for dt in (0.05, 0.1):
         env = make_env("dynamic_reach", "seen", EnvConfig(ctrl_dt=dt, n_substeps=10, render=False))
         fam = env.family

@@ -3,6 +3,7 @@ colours, instructions and success predicates, all host-side or on small jitted-f
 (no env compile). The expert success rates are measured with
 `python -m envs_mjx.check_experts --tasks push,drawer_open,drawer_close` (a compiled
 rollout costs ~1-2 min per family on CPU, so no expert rollout runs here)."""
+
 import numpy as np
 import pytest
 import jax
@@ -17,6 +18,7 @@ MINE = ("push", "drawer_open", "drawer_close")
 def _model(fam):
     import mujoco
     from envs_mjx import panda
+
     return mujoco.MjModel.from_xml_string(panda.build_scene_xml(fam.scene_xml()))
 
 
@@ -32,6 +34,7 @@ def test_registered_with_templates():
 @pytest.mark.parametrize("split", ["seen", "unseen-combo"])
 def test_sample_layout_and_colours(task, split):
     from envs_mjx import panda
+
     fam = FAMILIES[task]()
     m = _model(fam)
     fam.bind(m)
@@ -41,7 +44,7 @@ def test_sample_layout_and_colours(task, split):
     assert info["qpos_objects"].shape == (32, m.nq - panda.N_ROBOT_QPOS)
     ids = np.asarray(info["colour_ids"])
     assert ids.shape[1] == len(fam.coloured_geoms)
-    assert all(len(set(r)) == len(r) for r in ids)          # wrong-colour object present
+    assert all(len(set(r)) == len(r) for r in ids)  # wrong-colour object present
     held = np.array([C.held_out(a, b) for a, b in ids[:, :2]])
     assert held.all() if split == "unseen-combo" else not held.any()
     q = np.asarray(info["qpos_objects"])
@@ -65,6 +68,7 @@ def test_instructions_name_the_colours():
 @pytest.mark.parametrize("task", ["drawer_open", "drawer_close"])
 def test_drawer_success_predicate(task):
     import mujoco
+
     fam = FAMILIES[task]()
     m = _model(fam)
     fam.bind(m)
@@ -77,6 +81,6 @@ def test_drawer_success_predicate(task):
         return bool(fam.success(type("D", (), {"qpos": jnp.asarray(qpos)})(), info))
 
     if task == "drawer_open":
-        assert succ(0.09, 0.0) and not succ(0.05, 0.0) and not succ(0.0, 0.15)   # wrong drawer: no
+        assert succ(0.09, 0.0) and not succ(0.05, 0.0) and not succ(0.0, 0.15)  # wrong drawer: no
     else:
         assert succ(0.005, 0.12) and not succ(0.03, 0.12) and not succ(0.12, 0.0)

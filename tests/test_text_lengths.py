@@ -1,4 +1,5 @@
 """No instruction of the task suite loses a word to the model's text length."""
+
 import itertools
 
 import pytest

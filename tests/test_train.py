@@ -1,6 +1,7 @@
 """Training: overfitting, frozen weights, host == device path, bf16 + accumulation,
 non-finite stop, 4 devices == 1 device, CLI bad-input errors. Uses the toy model of the
 Models API contract (hirt_jax.testing, model_api("toy")) so everything compiles in seconds."""
+
 import json
 import os
 import subprocess
@@ -17,9 +18,19 @@ from hirt_jax import train_lib as TL
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 API = TC.model_api("toy")
-FEW = D.synthetic_demos(2, 4, 16, seed=2)          # 8 windows
-OVERFIT = dict(steps=150, batch_size=8, lr_policy=1e-2, lr_vlm=3e-3, warmup_steps=10,
-               val_fraction=0.0, val_every=150, log_every=50, clip_norm=10.0, weight_decay=0.0)
+FEW = D.synthetic_demos(2, 4, 16, seed=2)  # 8 windows
+OVERFIT = dict(
+    steps=150,
+    batch_size=8,
+    lr_policy=1e-2,
+    lr_vlm=3e-3,
+    warmup_steps=10,
+    val_fraction=0.0,
+    val_every=150,
+    log_every=50,
+    clip_norm=10.0,
+    weight_decay=0.0,
+)
 
 
 def _leaves(t):
@@ -54,33 +65,63 @@ def test_frozen_base_weights_and_both_lrs(overfit):
 def test_host_loader_equals_device_path(overfit):
     mcfg, tcfg, _, short, d = overfit
     assert short["setup"].on_device
-    host = TL.train(str(d / "host"), API, mcfg, TC.TrainConfig(**{**tcfg.__dict__, "data_on_device": "host"}),
-                    FEW, progress=False, stop_after=5)
+    host = TL.train(
+        str(d / "host"),
+        API,
+        mcfg,
+        TC.TrainConfig(**{**tcfg.__dict__, "data_on_device": "host"}),
+        FEW,
+        progress=False,
+        stop_after=5,
+    )
     assert not host["setup"].on_device
     for a, b in zip(_leaves(host["state"]), _leaves(short["state"])):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
 
 def test_bf16_compute_and_grad_accumulation(tmp_path):
-    mcfg, tcfg = TC.make_configs(API, "toy", "hirt", ["compute_dtype=bfloat16", "grad_accum=2"],
-                                 steps=4, batch_size=4, val_fraction=0.0, val_every=4, log_every=1)
+    mcfg, tcfg = TC.make_configs(
+        API,
+        "toy",
+        "hirt",
+        ["compute_dtype=bfloat16", "grad_accum=2"],
+        steps=4,
+        batch_size=4,
+        val_fraction=0.0,
+        val_every=4,
+        log_every=1,
+    )
     res = TL.train(str(tmp_path / "a"), API, mcfg, tcfg, FEW, progress=False, stop_after=1)
     init = TL.init_state(res["setup"])["params"]
     assert all(x.dtype == np.float32 for x in _leaves(res["params"]))
     assert np.isfinite(res["history"][0][1])
-    for a, b in zip(_leaves(res["params"]), _leaves(init)):   # MultiSteps: no update after 1 of 2
+    for a, b in zip(_leaves(res["params"]), _leaves(init)):  # MultiSteps: no update after 1 of 2
         np.testing.assert_array_equal(a, b)
-    res2 = TL.train(str(tmp_path / "a"), API, mcfg, tcfg, FEW, progress=False, resume=True)  # 2 updates (the first at lr 0: warm-up)
+    res2 = TL.train(
+        str(tmp_path / "a"), API, mcfg, tcfg, FEW, progress=False, resume=True
+    )  # 2 updates (the first at lr 0: warm-up)
     assert not np.array_equal(_leaves(res2["params"])[-1], _leaves(init)[-1])
 
 
 def test_non_finite_loss_stops_and_keeps_last_good(tmp_path):
-    mcfg, tcfg = TC.make_configs(API, "toy", "hirt", steps=40, batch_size=4, lr_policy=1e30,
-                                 lr_vlm=1e30, warmup_steps=0, clip_norm=0.0, val_fraction=0.0,
-                                 val_every=1, log_every=1)
+    mcfg, tcfg = TC.make_configs(
+        API,
+        "toy",
+        "hirt",
+        steps=40,
+        batch_size=4,
+        lr_policy=1e30,
+        lr_vlm=1e30,
+        warmup_steps=0,
+        clip_norm=0.0,
+        val_fraction=0.0,
+        val_every=1,
+        log_every=1,
+    )
     with pytest.raises(TL.NonFiniteLoss, match="non-finite .* last good checkpoint: step"):
         TL.train(str(tmp_path), API, mcfg, tcfg, FEW, progress=False)
     from hirt_jax import checkpoint as C
+
     _, params, _, meta = C.load_policy(str(tmp_path), which="latest")
     assert all(np.isfinite(x).all() for x in _leaves(params))
 
@@ -110,8 +151,13 @@ def test_four_devices_equal_one_device(overfit, tmp_path):
             print("ERR:", e)
     """)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    out = subprocess.run([sys.executable, "-c", script, json.dumps(OVERFIT), str(tmp_path / "run"),
-                          str(tmp_path / "p.npz")], env=env, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", script, json.dumps(OVERFIT), str(tmp_path / "run"), str(tmp_path / "p.npz")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "ERR: train.py: error: batch size 6 is not divisible by the 4 devices" in out.stdout
     got = np.load(tmp_path / "p.npz")
@@ -127,6 +173,7 @@ def test_four_devices_equal_one_device(overfit, tmp_path):
 def write_container(path, demos):
     """A demo directory in the envs_mjx.dataset format (one shard)."""
     import h5py
+
     os.makedirs(path, exist_ok=True)
     h = "0123456789abcdef"
     with h5py.File(os.path.join(path, "shard-00000.h5"), "w") as f:
@@ -137,10 +184,16 @@ def write_container(path, demos):
         f["ep_success"] = np.ones(len(demos.ep_offset), bool)
         for k in ("ep_task", "ep_instruction"):
             f[k] = np.array([s.encode() for s in getattr(demos, k)], dtype=h5py.string_dtype())
-    meta = {"format_version": 1, "config_hash": h, "shards": ["shard-00000.h5"],
-            "image_size": int(demos.wrist.shape[1]), "state_dim": int(demos.state.shape[1]),
-            "n_steps": int(len(demos.action)), "tasks": ["reach/red", "press/blue"],
-            "env_config": {"image_size": int(demos.wrist.shape[1])}}
+    meta = {
+        "format_version": 1,
+        "config_hash": h,
+        "shards": ["shard-00000.h5"],
+        "image_size": int(demos.wrist.shape[1]),
+        "state_dim": int(demos.state.shape[1]),
+        "n_steps": int(len(demos.action)),
+        "tasks": ["reach/red", "press/blue"],
+        "env_config": {"image_size": int(demos.wrist.shape[1])},
+    }
     with open(os.path.join(path, "meta.json"), "w") as f:
         json.dump(meta, f)
 
@@ -148,7 +201,8 @@ def write_container(path, demos):
 @pytest.fixture(scope="module")
 def cli():
     from hirt_jax.cli import train
-    return train.run          # train.py's main, returning the summary it prints
+
+    return train.run  # train.py's main, returning the summary it prints
 
 
 def _err(cli, argv):
@@ -171,12 +225,46 @@ def test_cli_bad_inputs(cli, tmp_path):
     assert "--vlm-weights" in _err(cli, ["--data", data, "--vlm-weights", "x.safetensors"])
     assert "unknown config field" in _err(cli, ["--data", data, "--set", "nope=1"])
     run = str(tmp_path / "run")
-    summary = cli(["--model-api", "toy", "--no-progress", "--eval-episodes", "0", "--data", data,
-                   "--out", run, "--steps", "3", "--batch-size", "4", "--set", "val_every=3"])
+    summary = cli(
+        [
+            "--model-api",
+            "toy",
+            "--no-progress",
+            "--eval-episodes",
+            "0",
+            "--data",
+            data,
+            "--out",
+            run,
+            "--steps",
+            "3",
+            "--batch-size",
+            "4",
+            "--set",
+            "val_every=3",
+        ]
+    )
     assert summary["step"] == 3
     before = sorted(os.listdir(os.path.join(run, "checkpoints")))
-    assert "already holds checkpoints" in _err(cli, ["--data", data, "--out", run, "--steps", "3",
-                                                     "--batch-size", "4", "--set", "val_every=3"])
-    assert "another config" in _err(cli, ["--data", data, "--out", run, "--steps", "3", "--batch-size", "4",
-                                          "--set", "val_every=3", "--set", "latent_dim=8", "--resume"])
+    assert "already holds checkpoints" in _err(
+        cli, ["--data", data, "--out", run, "--steps", "3", "--batch-size", "4", "--set", "val_every=3"]
+    )
+    assert "another config" in _err(
+        cli,
+        [
+            "--data",
+            data,
+            "--out",
+            run,
+            "--steps",
+            "3",
+            "--batch-size",
+            "4",
+            "--set",
+            "val_every=3",
+            "--set",
+            "latent_dim=8",
+            "--resume",
+        ],
+    )
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == before

@@ -5,6 +5,7 @@ No download: a tiny random InstructBlipForConditionalGeneration is built from a 
 and saved with ``save_pretrained``. torch / transformers are test-only (the ``parity`` extra);
 tests that need them skip cleanly when absent.
 """
+
 import json
 import shutil
 from pathlib import Path
@@ -17,12 +18,27 @@ from hirt_jax.weights import tokenizer as tok
 
 # Tiny reference model (see brief): vision 32 wide / 2 layers / patch 8 / image 32;
 # Q-Former 32 wide / 2 layers / cross-attention every 2 / 4 queries; LLaMA 32 / 2 / 4 heads.
-VISION = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
-              image_size=32, patch_size=8)
-QFORMER = dict(vocab_size=120, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
-               intermediate_size=64, cross_attention_frequency=2, max_position_embeddings=64)
-TEXT = dict(vocab_size=300, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-            num_attention_heads=4, num_key_value_heads=4, max_position_embeddings=128)
+VISION = dict(
+    hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, image_size=32, patch_size=8
+)
+QFORMER = dict(
+    vocab_size=120,
+    hidden_size=32,
+    num_hidden_layers=2,
+    num_attention_heads=4,
+    intermediate_size=64,
+    cross_attention_frequency=2,
+    max_position_embeddings=64,
+)
+TEXT = dict(
+    vocab_size=300,
+    hidden_size=32,
+    intermediate_size=64,
+    num_hidden_layers=2,
+    num_attention_heads=4,
+    num_key_value_heads=4,
+    max_position_embeddings=128,
+)
 NUM_QUERY = 4
 IMAGE_TOKEN = 299  # LM placeholder id for the projected query tokens (HF >= 4.46 style)
 
@@ -32,21 +48,28 @@ def _build_reference(seed: int = 0):
     torch = pytest.importorskip("torch")
     transformers = pytest.importorskip("transformers")
     cfg = transformers.InstructBlipConfig(
-        vision_config=VISION, qformer_config=QFORMER,
+        vision_config=VISION,
+        qformer_config=QFORMER,
         text_config=dict(model_type="llama", **TEXT),
-        num_query_tokens=NUM_QUERY, image_token_index=IMAGE_TOKEN)
+        num_query_tokens=NUM_QUERY,
+        image_token_index=IMAGE_TOKEN,
+    )
     torch.manual_seed(seed)
     model = transformers.InstructBlipForConditionalGeneration(cfg).eval()
     gen = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         for name, p in model.named_parameters():
             noise = torch.randn(p.shape, generator=gen)
-            if name.endswith("norm.weight") or name.endswith("LayerNorm.weight") or \
-                    name.endswith("layernorm.weight") or name.endswith(("layer_norm1.weight", "layer_norm2.weight")):
+            if (
+                name.endswith("norm.weight")
+                or name.endswith("LayerNorm.weight")
+                or name.endswith("layernorm.weight")
+                or name.endswith(("layer_norm1.weight", "layer_norm2.weight"))
+            ):
                 p.copy_(1.0 + 0.1 * noise)
             elif name.endswith("qkv.bias"):
                 d = p.shape[0] // 3
-                noise[d:2 * d] = 0.0   # HF keeps the key bias at zero (only q_bias, v_bias exist)
+                noise[d : 2 * d] = 0.0  # HF keeps the key bias at zero (only q_bias, v_bias exist)
                 p.copy_(0.1 * noise)
             else:
                 p.copy_(0.2 * noise)
@@ -71,16 +94,19 @@ def _copy_ckpt(src: Path, dst: Path) -> Path:
 # config + reader
 # ----------------------------------------------------------------------------------------
 
+
 def test_read_hf_config_fills_defaults_and_rejects_unsupported(tmp_path):
-    (tmp_path / "config.json").write_text(json.dumps(
-        {"model_type": "instructblip", "text_config": {"model_type": "llama", "vocab_size": 32001}}))
+    (tmp_path / "config.json").write_text(
+        json.dumps({"model_type": "instructblip", "text_config": {"model_type": "llama", "vocab_size": 32001}})
+    )
     c = ib.read_hf_config(tmp_path)
     assert c.vision["hidden_size"] == 1408 and c.vision["num_hidden_layers"] == 39
     assert c.qformer["hidden_size"] == 768 and c.qformer["layer_norm_eps"] == 1e-12
     assert c.text["hidden_size"] == 4096 and c.text["vocab_size"] == 32001
     assert c.text["num_key_value_heads"] == 32 and c.num_query_tokens == 32
-    (tmp_path / "config.json").write_text(json.dumps(
-        {"model_type": "instructblip", "text_config": {"model_type": "t5"}}))
+    (tmp_path / "config.json").write_text(
+        json.dumps({"model_type": "instructblip", "text_config": {"model_type": "t5"}})
+    )
     with pytest.raises(ib.WeightConversionError, match="t5"):
         ib.read_hf_config(tmp_path)
 
@@ -120,11 +146,11 @@ def _inputs(seed=0):
     rng = np.random.default_rng(seed)
     image = rng.integers(0, 256, (2, VISION["image_size"], VISION["image_size"], 3), dtype=np.uint8)
     lm = rng.integers(QFORMER["vocab_size"], IMAGE_TOKEN, (2, 9)).astype(np.int32)
-    lm[:, 0] = 1                      # BOS, as the LLaMA tokenizer prepends
+    lm[:, 0] = 1  # BOS, as the LLaMA tokenizer prepends
     lm[1, 5:] = 0
     qf = rng.integers(4, QFORMER["vocab_size"], (2, 6)).astype(np.int32)
-    qf[:, 0] = 2                      # [CLS]
-    qf[0, -1] = 3                     # [SEP]
+    qf[:, 0] = 2  # [CLS]
+    qf[0, -1] = 3  # [SEP]
     qf[1, 3], qf[1, 4:] = 3, 0
     return image, lm, qf
 
@@ -141,16 +167,26 @@ def _reference_outputs(model, image, lm_tokens, qformer_tokens):
     lm_mask = (lm_ids != 0).long()
     captured = {}
     hook = model.language_model.model.register_forward_hook(
-        lambda mod, args, out: captured.__setitem__("lm", out.last_hidden_state))
+        lambda mod, args, out: captured.__setitem__("lm", out.last_hidden_state)
+    )
     try:
         with torch.no_grad():
-            out = model(pixel_values=pix, qformer_input_ids=qids, qformer_attention_mask=(qids != 0).long(),
-                        input_ids=lm_ids, attention_mask=lm_mask, return_dict=True)
+            out = model(
+                pixel_values=pix,
+                qformer_input_ids=qids,
+                qformer_attention_mask=(qids != 0).long(),
+                input_ids=lm_ids,
+                attention_mask=lm_mask,
+                return_dict=True,
+            )
     finally:
         hook.remove()
-    return (out.vision_outputs.last_hidden_state.numpy(),
-            out.qformer_outputs.last_hidden_state[:, :NUM_QUERY].numpy(),
-            captured["lm"].numpy(), lm_mask.numpy().astype(bool))
+    return (
+        out.vision_outputs.last_hidden_state.numpy(),
+        out.qformer_outputs.last_hidden_state[:, :NUM_QUERY].numpy(),
+        captured["lm"].numpy(),
+        lm_mask.numpy().astype(bool),
+    )
 
 
 def _rel(a, b):
@@ -170,12 +206,24 @@ def _flax_outputs(overrides, pre, image, tokens, qformer_tokens, lora_rank=0):
     # same tree as init_params(cfg, key)["vlm"].
     params = HiRT(cfg).init(jax.random.PRNGKey(0), image, tokens, qformer_tokens, method=HiRT.encode)["params"]
     vlm = merge_pretrained(params["vlm"], pre)
-    latent, inter = HiRT(cfg).apply({"params": {"vlm": vlm}}, image, tokens, qformer_tokens, method=HiRT.encode,
-                                    capture_intermediates=True, mutable=["intermediates"])
+    latent, inter = HiRT(cfg).apply(
+        {"params": {"vlm": vlm}},
+        image,
+        tokens,
+        qformer_tokens,
+        method=HiRT.encode,
+        capture_intermediates=True,
+        mutable=["intermediates"],
+    )
     it = inter["intermediates"]["vlm"]
     lm_h, lm_valid = it["language_model"]["__call__"][0]
-    return (np.asarray(it["vision_model"]["__call__"][0]), np.asarray(it["qformer"]["__call__"][0]),
-            np.asarray(lm_h), np.asarray(lm_valid), np.asarray(latent))
+    return (
+        np.asarray(it["vision_model"]["__call__"][0]),
+        np.asarray(it["qformer"]["__call__"][0]),
+        np.asarray(lm_h),
+        np.asarray(lm_valid),
+        np.asarray(latent),
+    )
 
 
 def test_parity_with_transformers_reference(reference):
@@ -187,8 +235,7 @@ def test_parity_with_transformers_reference(reference):
     v_ref, q_ref, lm_ref, valid_ref = _reference_outputs(model, image, lm_tokens, qf_tokens)
     v, q, lm, valid, latent = _flax_outputs(overrides, pre, image, lm_tokens, qf_tokens)
     np.testing.assert_array_equal(valid, valid_ref)
-    errs = {"vision": _rel(v, v_ref), "qformer": _rel(q, q_ref),
-            "lm": _rel(lm[valid], lm_ref[valid_ref])}
+    errs = {"vision": _rel(v, v_ref), "qformer": _rel(q, q_ref), "lm": _rel(lm[valid], lm_ref[valid_ref])}
     print("relative errors (f32):", errs)
     assert max(errs.values()) < 1e-4, errs
     assert np.isfinite(latent).all()
@@ -227,8 +274,7 @@ def test_bicubic_resize_matches_instructblip_image_processor():
 
     # InstructBLIP's processor resizes with PIL (BlipImageProcessor's PIL backend)
     cls = getattr(transformers, "BlipImageProcessorPil", None) or transformers.BlipImageProcessor
-    proc = cls(size={"height": 32, "width": 32}, do_rescale=False,
-                                                   do_normalize=False, do_convert_rgb=False)
+    proc = cls(size={"height": 32, "width": 32}, do_rescale=False, do_normalize=False, do_convert_rgb=False)
     rng = np.random.default_rng(0)
     for h, w in [(20, 20), (48, 48), (48, 64), (20, 30)]:
         img = rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8)
@@ -237,12 +283,13 @@ def test_bicubic_resize_matches_instructblip_image_processor():
         d = np.abs(got - ref)
         assert d.max() <= 1 and (d > 0).mean() < 0.01, (h, w, d.max(), (d > 0).mean())
     same = rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
-    assert resize_image_bicubic(same, 32) is same   # already sized: untouched
+    assert resize_image_bicubic(same, 32) is same  # already sized: untouched
 
 
 # ----------------------------------------------------------------------------------------
 # sharding, Orbax, errors
 # ----------------------------------------------------------------------------------------
+
 
 def _assert_trees_equal(a, b):
     import jax
@@ -271,8 +318,7 @@ def test_sharded_checkpoint_and_orbax_roundtrip(reference, tmp_path):
     _, pb = ib.convert_instructblip(ckpt, dtype="bfloat16")
     x = pb["language_model"]["embed_tokens"]["embedding"]
     assert x.dtype.name == "bfloat16"
-    np.testing.assert_allclose(x.astype(np.float32), p1["language_model"]["embed_tokens"]["embedding"],
-                               rtol=1e-2)
+    np.testing.assert_allclose(x.astype(np.float32), p1["language_model"]["embed_tokens"]["embedding"], rtol=1e-2)
 
 
 def test_unknown_missing_and_misshaped_tensors_are_all_reported(reference, tmp_path):
@@ -310,7 +356,7 @@ def test_legacy_q_bias_v_bias_layout(reference, tmp_path):
         b = t.pop(k)
         d = b.shape[0] // 3
         t[k.replace("qkv.bias", "q_bias")] = b[:d]
-        t[k.replace("qkv.bias", "v_bias")] = b[2 * d:]
+        t[k.replace("qkv.bias", "v_bias")] = b[2 * d :]
     t["qformer.embeddings.position_ids"] = np.arange(QFORMER["max_position_embeddings"])[None]
     save_file(t, str(legacy / "model.safetensors"))
     _, p_new = ib.convert_instructblip(ckpt)
@@ -327,6 +373,7 @@ def test_load_vlm_weights_rejects_other_directories(tmp_path):
 # tokenizers
 # ----------------------------------------------------------------------------------------
 
+
 def _write_tokenizers(d: Path):
     """Tiny LLaMA-like (BOS-prefixed) and BERT-like ([CLS] .. [SEP]) tokenizer.json files."""
     from tokenizers import Tokenizer, models, pre_tokenizers, processors
@@ -341,7 +388,8 @@ def _write_tokenizers(d: Path):
     qf = Tokenizer(models.WordPiece(qv, unk_token="[UNK]"))
     qf.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
     qf.post_processor = processors.TemplateProcessing(
-        single="[CLS] $A [SEP]", special_tokens=[("[CLS]", 2), ("[SEP]", 3)])
+        single="[CLS] $A [SEP]", special_tokens=[("[CLS]", 2), ("[SEP]", 3)]
+    )
     (d / "qformer_tokenizer").mkdir()
     qf.save(str(d / "qformer_tokenizer" / "tokenizer.json"))
 
@@ -375,12 +423,23 @@ def test_hub_style_7b_config_reproduces_the_instructblip_7b_preset(tmp_path):
     yields overrides that leave the instructblip-7b preset's VLM unchanged."""
     from hirt_jax.models import get_config
 
-    (tmp_path / "config.json").write_text(json.dumps({
-        "model_type": "instructblip", "num_query_tokens": 32,
-        "qformer_config": {"model_type": "instructblip_qformer", "vocab_size": 30523},
-        "text_config": {"model_type": "llama", "vocab_size": 32001, "torch_dtype": "float16",
-                        "max_sequence_length": 2048, "pad_token_id": 0},
-        "vision_config": {"model_type": "instructblip_vision_model"}}))
+    (tmp_path / "config.json").write_text(
+        json.dumps(
+            {
+                "model_type": "instructblip",
+                "num_query_tokens": 32,
+                "qformer_config": {"model_type": "instructblip_qformer", "vocab_size": 30523},
+                "text_config": {
+                    "model_type": "llama",
+                    "vocab_size": 32001,
+                    "torch_dtype": "float16",
+                    "max_sequence_length": 2048,
+                    "pad_token_id": 0,
+                },
+                "vision_config": {"model_type": "instructblip_vision_model"},
+            }
+        )
+    )
     overrides = ib.vlm_config_from_hf(ib.read_hf_config(tmp_path))
     preset = get_config("instructblip-7b")
     cfg = get_config("instructblip-7b", **overrides)

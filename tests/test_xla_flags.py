@@ -1,6 +1,7 @@
 """Process set-up (envs_mjx/runtime.py): the XLA CPU flag is in force before jax initialises,
 every entry point sets its process up before it imports jax, and the compilation cache keeps
 its size."""
+
 import ast
 import glob
 import os
@@ -19,10 +20,17 @@ with open(os.path.join(ROOT, "pyproject.toml"), "rb") as _f:
 # Every program a user runs: the top-level scripts, `python -m` modules, the modules of the
 # installed commands, the benchmarks.
 ENTRY_POINTS = sorted(
-    {"train.py", "eval.py", "hirt_jax/eval_worker.py", "hirt_jax/weights/__main__.py",
-     "hirt_jax/models/summary.py", "envs_mjx/tasks/__main__.py"}
+    {
+        "train.py",
+        "eval.py",
+        "hirt_jax/eval_worker.py",
+        "hirt_jax/weights/__main__.py",
+        "hirt_jax/models/summary.py",
+        "envs_mjx/tasks/__main__.py",
+    }
     | {t.partition(":")[0].replace(".", "/") + ".py" for t in _SCRIPTS}
-    | {os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "[!_]*.py"))})
+    | {os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "bench", "[!_]*.py"))}
+)
 # Modules whose import may touch XLA (or import what does) before the set-up.
 _AFTER_SETUP = ("jax", "flax", "optax", "orbax", "mujoco", "hirt_jax", "envs_mjx")
 
@@ -44,8 +52,11 @@ def test_flag_is_appended_not_replacing(monkeypatch):
 
 
 def _is_setup_call(node) -> bool:
-    return (isinstance(node, ast.Expr) and isinstance(node.value, ast.Call)
-            and ast.unparse(node.value.func) == "runtime.setup")
+    return (
+        isinstance(node, ast.Expr)
+        and isinstance(node.value, ast.Call)
+        and ast.unparse(node.value.func) == "runtime.setup"
+    )
 
 
 def _imported(node) -> list[str]:
@@ -64,8 +75,12 @@ def test_entry_point_sets_up_before_jax(path):
         body = ast.parse(f.read()).body
     setup = next((i for i, n in enumerate(body) if _is_setup_call(n)), None)
     assert setup is not None, f"{path}: no module-level runtime.setup()"
-    early = [name for n in body[:setup] for name in _imported(n)
-             if name.split(".")[0] in _AFTER_SETUP and name not in ("envs_mjx", "envs_mjx.runtime")]
+    early = [
+        name
+        for n in body[:setup]
+        for name in _imported(n)
+        if name.split(".")[0] in _AFTER_SETUP and name not in ("envs_mjx", "envs_mjx.runtime")
+    ]
     assert not early, f"{path}: imported before runtime.setup(): {early}"
 
 
@@ -73,11 +88,16 @@ def test_cache_is_pruned_oldest_first(tmp_path):
     """The size of the compilation cache is kept without jax's file lock: the least recently
     written entries (and their -atime files) go first."""
     from envs_mjx.runtime import prune
+
     for i, name in enumerate(("jit_a-1", "jit_b-2", "jit_c-3")):
         (tmp_path / f"{name}-cache").write_bytes(b"x" * 100)
         (tmp_path / f"{name}-atime").write_bytes(b"12345678")
         os.utime(tmp_path / f"{name}-cache", ns=(10**18 + i, 10**18 + i))
     assert prune(tmp_path, 250) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "jit_b-2-atime", "jit_b-2-cache", "jit_c-3-atime", "jit_c-3-cache"]
+        "jit_b-2-atime",
+        "jit_b-2-cache",
+        "jit_c-3-atime",
+        "jit_c-3-cache",
+    ]
     assert prune(tmp_path, 1000) == 0

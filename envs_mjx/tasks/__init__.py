@@ -1,7 +1,8 @@
 """Task families. Importing this package registers every family module in it.
 
-    python -m envs_mjx.tasks list      # families, colour args, episode lengths, templates
+python -m envs_mjx.tasks list      # families, colour args, episode lengths, templates
 """
+
 from __future__ import annotations
 
 import importlib
@@ -13,8 +14,17 @@ for _m in pkgutil.iter_modules(__path__):
     if not _m.name.startswith("_") and _m.name not in ("base",):
         importlib.import_module(f"{__name__}.{_m.name}")
 
-__all__ = ["COLOUR_NAMES", "FAMILIES", "SPLITS", "TaskArgs", "TaskFamily", "parse_task", "register",
-           "describe", "resolve_tasks"]
+__all__ = [
+    "COLOUR_NAMES",
+    "FAMILIES",
+    "SPLITS",
+    "TaskArgs",
+    "TaskFamily",
+    "parse_task",
+    "register",
+    "describe",
+    "resolve_tasks",
+]
 
 
 def resolve_tasks(spec: str) -> list[str]:
@@ -32,13 +42,13 @@ def describe() -> str:
     for name in sorted(FAMILIES):
         f = FAMILIES[name]
         ex = f.instruction_templates[0] if f.instruction_templates else ""
-        lines.append(f"{name:12s} colours={f.n_colour_args} episode_length={f.episode_length:4d}  "
-                     f"e.g. {ex!r}")
+        lines.append(f"{name:12s} colours={f.n_colour_args} episode_length={f.episode_length:4d}  e.g. {ex!r}")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     import sys
+
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] != ["list"]:
         print("usage: python -m envs_mjx.tasks list", file=sys.stderr)

@@ -8,6 +8,7 @@ orange/red) never appear in `seen`; `unseen-combo` draws only them; `unseen-scen
 `seen` (its novelty is the table/floor/light scheme, which the env core applies). Colours
 fixed by the task string are honoured in every split.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -68,6 +69,7 @@ def place_xy(key: jax.Array, n: int, lo, hi, min_dist: float, n_cand: int = 32) 
 
 def qpos_adr(m, joint: str) -> int:
     import mujoco
+
     jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
     if jid < 0:
         raise ValueError(f"joint {joint!r} not in the compiled model (scene_xml not added?)")
@@ -76,11 +78,13 @@ def qpos_adr(m, joint: str) -> int:
 
 def dof_adr(m, joint: str) -> int:
     import mujoco
+
     return int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)])
 
 
 def mocap_id(m, body: str) -> int:
     import mujoco
+
     bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
     if bid < 0 or m.body_mocapid[bid] < 0:
         raise ValueError(f"mocap body {body!r} not in the compiled model")
@@ -108,6 +112,7 @@ class ObjectFamily:
 
     def bind(self, m) -> None:
         from envs_mjx import panda
+
         self._q = {j: qpos_adr(m, j) for j in self._joints}
         self._v = {j: dof_adr(m, j) for j in self._joints}
         self._mc = {b: mocap_id(m, b) for b in self._mocaps}
@@ -121,8 +126,10 @@ class ObjectFamily:
     def robot_state(self, data) -> dict:
         """ee_pos float32 [3] (between the finger pads), finger_width float32 [1] (0..0.08 m)."""
         r = self._rob
-        return {"ee_pos": data.site_xpos[r.ee_site].astype(jnp.float32),
-                "finger_width": jnp.sum(data.qpos[r.finger_qpos], keepdims=True).astype(jnp.float32)}
+        return {
+            "ee_pos": data.site_xpos[r.ee_site].astype(jnp.float32),
+            "finger_width": jnp.sum(data.qpos[r.finger_qpos], keepdims=True).astype(jnp.float32),
+        }
 
     def qpos(self, data, joint: str) -> jax.Array:
         return data.qpos[self._q[joint]]
@@ -143,7 +150,7 @@ def pin(fam, data, joints: tuple[str, ...], values: jax.Array):
     return data.replace(qpos=data.qpos.at[qa].set(values), qvel=data.qvel.at[va].set(0.0))
 
 
-BLOCK_HALF = 0.02            # 4 cm cube; the Panda opens to 8 cm
+BLOCK_HALF = 0.02  # 4 cm cube; the Panda opens to 8 cm
 
 
 def block_xml(name: str) -> str:
@@ -175,7 +182,7 @@ def block_pos(fam, data, name: str) -> jax.Array:
 
 # Pick-and-place phase machine (expert state = (phase, timer) int32). Phases:
 APPROACH, DESCEND, CLOSE, CARRY, LOWER, RELEASE = range(6)
-_NO_LEAD = np.zeros(3, np.float32)   # a host constant: importing a task starts no jax backend
+_NO_LEAD = np.zeros(3, np.float32)  # a host constant: importing a task starts no jax backend
 
 
 def pick_place_expert(ee, width, block, goal, es, lead=_NO_LEAD, carry_h=0.10, place_z=None):
@@ -194,16 +201,22 @@ def pick_place_expert(ee, width, block, goal, es, lead=_NO_LEAD, carry_h=0.10, p
 
     nxt = jnp.select(
         [phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == CARRY, phase == LOWER],
-        [jnp.where(near_xy, DESCEND, APPROACH),
-         jnp.where(low, CLOSE, jnp.where(xy_dist(ee, block + lead) > 0.02, APPROACH, DESCEND)),
-         jnp.where(timer >= 3, CARRY, CLOSE),
-         jnp.where(~held, APPROACH, jnp.where(at_goal_xy & (place_z is not None), LOWER, CARRY)),
-         jnp.where(ee[2] < pz + 0.006, RELEASE, LOWER)],
-        RELEASE)
+        [
+            jnp.where(near_xy, DESCEND, APPROACH),
+            jnp.where(low, CLOSE, jnp.where(xy_dist(ee, block + lead) > 0.02, APPROACH, DESCEND)),
+            jnp.where(timer >= 3, CARRY, CLOSE),
+            jnp.where(~held, APPROACH, jnp.where(at_goal_xy & (place_z is not None), LOWER, CARRY)),
+            jnp.where(ee[2] < pz + 0.006, RELEASE, LOWER),
+        ],
+        RELEASE,
+    )
     timer = jnp.where(nxt == phase, timer + 1, 0)
     phase = nxt
-    target = jnp.select([phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == CARRY, phase == LOWER],
-                        [hover, at_block, at_block, above_goal, lower_to], ee + jnp.array([0.0, 0.0, 0.02]))
+    target = jnp.select(
+        [phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == CARRY, phase == LOWER],
+        [hover, at_block, at_block, above_goal, lower_to],
+        ee + jnp.array([0.0, 0.0, 0.02]),
+    )
     # Carry: rise first, then travel, so the block clears the distractors.
     rising = (phase == CARRY) & (ee[2] < above_goal[2] - 0.03) & ~at_goal_xy
     target = jnp.where(rising, ee.at[2].set(above_goal[2]), target)

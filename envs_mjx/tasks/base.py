@@ -15,6 +15,7 @@ Task strings: "family" or "family/colour" or "family/colour/colour" (e.g.
 "pick_place/red/green"); `TaskFamily.parse` turns the colour words into `TaskArgs`
 (integer colour indices into `COLOURS`); missing colours are drawn per episode.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,6 +41,7 @@ SPLITS = ("seen", "unseen-scene", "unseen-combo")
 @dataclasses.dataclass(frozen=True)
 class TaskArgs:
     """Static arguments parsed from a task string (colour ids; -1 = drawn per episode)."""
+
     family: str
     colours: tuple[int, ...] = ()
 
@@ -56,8 +58,8 @@ class TaskFamily:
     """
 
     name: ClassVar[str]
-    n_colour_args: ClassVar[int] = 1          # how many colour words the task string takes
-    episode_length: ClassVar[int] = 100       # control steps
+    n_colour_args: ClassVar[int] = 1  # how many colour words the task string takes
+    episode_length: ClassVar[int] = 100  # control steps
     instruction_templates: ClassVar[tuple[str, ...]] = ()
     # Geom names coloured by `info["colour_ids"]`: entry i (a name, or a tuple of names for a
     # multi-geom object) gets COLOURS[colour_ids[i]]. Empty: the env uses the named geoms of
@@ -125,8 +127,10 @@ def parse_task(task: str) -> TaskArgs:
     parts = task.strip().split("/")
     family = parts[0]
     if family not in FAMILIES:
-        raise ValueError(f"unknown task family {family!r}; known: {', '.join(sorted(FAMILIES))} "
-                         "(run `python -m envs_mjx.tasks list`)")
+        raise ValueError(
+            f"unknown task family {family!r}; known: {', '.join(sorted(FAMILIES))} "
+            "(run `python -m envs_mjx.tasks list`)"
+        )
     n = FAMILIES[family].n_colour_args
     words = parts[1:]
     if len(words) > n:

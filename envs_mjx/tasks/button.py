@@ -5,6 +5,7 @@ held up by a spring. The cap collides with the robot only (contype 0, conaffinit
 each button adds few contact pairs. Success: the target cap is pressed down PRESS_DEPTH.
 Object 0 is always the target; layouts are random, so the index carries no position cue.
 """
+
 from __future__ import annotations
 
 import jax
@@ -15,7 +16,7 @@ from envs_mjx.tasks.base import TaskFamily, register
 
 N_BUTTONS = 3
 CAP_HALF = (0.022, 0.022, 0.01)
-CAP_REST_Z = 0.03            # cap centre at rest (housing top at 0.02)
+CAP_REST_Z = 0.03  # cap centre at rest (housing top at 0.02)
 TRAVEL = 0.015
 PRESS_DEPTH = 0.009
 XY_LO, XY_HI = (0.40, -0.20), (0.62, 0.20)
@@ -65,14 +66,15 @@ class Button(C.ObjectFamily, TaskFamily):
         kc, kp = jax.random.split(key)
         xy = C.place_xy(kp, N_BUTTONS, XY_LO, XY_HI, 0.10)
         qpos = jnp.concatenate([xy, jnp.zeros((N_BUTTONS, 1))], axis=1).reshape(-1)
-        return {"qpos_objects": qpos.astype(jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, N_BUTTONS),
-                "button_xy": xy}
+        return {
+            "qpos_objects": qpos.astype(jnp.float32),
+            "colour_ids": C.sample_colours(kc, args, split, N_BUTTONS),
+            "button_xy": xy,
+        }
 
     def _place(self, data, info):
         for i in range(N_BUTTONS):
-            data = self.set_mocap(data, f"button{i}_base",
-                                  jnp.concatenate([info["button_xy"][i], jnp.zeros(1)]))
+            data = self.set_mocap(data, f"button{i}_base", jnp.concatenate([info["button_xy"][i], jnp.zeros(1)]))
             data = C.pin(self, data, (f"button{i}_x", f"button{i}_y"), info["button_xy"][i])
         return data
 
@@ -92,8 +94,11 @@ class Button(C.ObjectFamily, TaskFamily):
         xy = info["button_xy"]
         press = self._press(data)
         top = jnp.concatenate([xy, (CAP_REST_Z + CAP_HALF[2] - press)[:, None]], axis=1)
-        return {"target_pos": top[0].astype(jnp.float32),
-                "press": press.astype(jnp.float32), "distractor_pos": top[1:].reshape(-1).astype(jnp.float32)}
+        return {
+            "target_pos": top[0].astype(jnp.float32),
+            "press": press.astype(jnp.float32),
+            "distractor_pos": top[1:].reshape(-1).astype(jnp.float32),
+        }
 
     def expert(self, state, expert_state):
         """Closed gripper: hover over the target cap, then push through it."""

@@ -18,6 +18,7 @@ position every step): rise, go above the hook point (open: in the gap between th
 the front plate; close: in front of the bar), lower to bar height, pull / push along the
 slide axis while holding the fingertip on the bar's line; re-approach if it slips off.
 """
+
 from __future__ import annotations
 
 import jax
@@ -27,20 +28,20 @@ from envs_mjx.tasks import _common as C
 from envs_mjx.tasks.base import TaskFamily, register
 
 N_DRAWERS = 2
-SLOT_DY = 0.085              # drawer centres at cabinet y +- SLOT_DY
+SLOT_DY = 0.085  # drawer centres at cabinet y +- SLOT_DY
 PLATE = (0.008, 0.075, 0.035)  # front plate half sizes; centre z = PLATE[2] + 0.005
-HANDLE_DX = -0.05            # handle bar centre x relative to the front plate centre
+HANDLE_DX = -0.05  # handle bar centre x relative to the front plate centre
 HANDLE_Z = 0.035
 BAR = (0.006, 0.045, 0.006)  # handle bar half sizes
 TRAVEL = 0.20
 OPEN_Q, CLOSE_Q = 0.08, 0.01
 CAB_X_LO, CAB_X_HI = 0.56, 0.64  # front plate x (closed)
 CAB_Y_LO, CAB_Y_HI = -0.08, 0.08
-HOOK_Z = HANDLE_Z            # ee height while hooking (pads span ee +- 0.011)
+HOOK_Z = HANDLE_Z  # ee height while hooking (pads span ee +- 0.011)
 HOVER_Z = HANDLE_Z + 0.07
-SPEED = 0.012                # m per control step along the slide
-TIP = 0.008                  # closed fingertip half-extent along x
-BEHIND_BAR = BAR[0] + TIP + 0.010   # ee x - bar x for the hook point (gap centre)
+SPEED = 0.012  # m per control step along the slide
+TIP = 0.008  # closed fingertip half-extent along x
+BEHIND_BAR = BAR[0] + TIP + 0.010  # ee x - bar x for the hook point (gap centre)
 FRONT_OF_BAR = -(BAR[0] + TIP + 0.020)
 
 
@@ -81,15 +82,21 @@ def drawer_expert(ee, handle, direction, offset, es):
     low = ee[2] < HOOK_Z + 0.012
     near_xy = C.xy_dist(ee, hook) < 0.006
     # Engaged: fingertip on the bar's line, on the working side of the bar.
-    side = jnp.where(direction < 0, (dx > BAR[0] + 0.002) & (dx < BEHIND_BAR + 0.012),
-                     (dx < -BAR[0] - 0.002) & (dx > FRONT_OF_BAR - 0.02))
+    side = jnp.where(
+        direction < 0,
+        (dx > BAR[0] + 0.002) & (dx < BEHIND_BAR + 0.012),
+        (dx < -BAR[0] - 0.002) & (dx > FRONT_OF_BAR - 0.02),
+    )
     engaged = side & (jnp.abs(dy) < 0.02) & low
 
     nxt = jnp.select(
         [phase == APPROACH, phase == DESCEND],
-        [jnp.where(near_xy, DESCEND, APPROACH),
-         jnp.where(C.xy_dist(ee, hook) > 0.015, APPROACH, jnp.where(low, MOVE, DESCEND))],
-        jnp.where(engaged, MOVE, APPROACH))
+        [
+            jnp.where(near_xy, DESCEND, APPROACH),
+            jnp.where(C.xy_dist(ee, hook) > 0.015, APPROACH, jnp.where(low, MOVE, DESCEND)),
+        ],
+        jnp.where(engaged, MOVE, APPROACH),
+    )
     timer = jnp.where(nxt == phase, timer + 1, 0)
     phase = nxt
 
@@ -99,8 +106,7 @@ def drawer_expert(ee, handle, direction, offset, es):
     target = jnp.select([phase == APPROACH, phase == DESCEND], [hover, hook], moved)
     rising = (phase == APPROACH) & (ee[2] < HOVER_Z - 0.03) & ~near_xy
     # Rising next to the bar: back off from it along x first (never lift it / sweep it).
-    target = jnp.where(rising, jnp.stack([ee[0] + 0.01 * jnp.sign(dx), ee[1], jnp.asarray(HOVER_Z, ee.dtype)]),
-                       target)
+    target = jnp.where(rising, jnp.stack([ee[0] + 0.01 * jnp.sign(dx), ee[1], jnp.asarray(HOVER_Z, ee.dtype)]), target)
     action = jnp.concatenate([C.move_to(ee, target, 0.02), jnp.ones(1)]).astype(jnp.float32)
     return action, (phase, timer)
 
@@ -131,15 +137,22 @@ class _Drawer(C.ObjectFamily, TaskFamily):
         drawer_xy float32 [2, 2] (closed front plate centre per drawer), cabinet_xy [2]."""
         self._ensure(mj_model)
         kc, kx, ky, ks, kq = jax.random.split(key, 5)
-        cab = jnp.stack([jax.random.uniform(kx, (), minval=CAB_X_LO, maxval=CAB_X_HI),
-                         jax.random.uniform(ky, (), minval=CAB_Y_LO, maxval=CAB_Y_HI)])
-        side = jnp.where(jax.random.bernoulli(ks), 1.0, -1.0)      # target drawer left / right
+        cab = jnp.stack(
+            [
+                jax.random.uniform(kx, (), minval=CAB_X_LO, maxval=CAB_X_HI),
+                jax.random.uniform(ky, (), minval=CAB_Y_LO, maxval=CAB_Y_HI),
+            ]
+        )
+        side = jnp.where(jax.random.bernoulli(ks), 1.0, -1.0)  # target drawer left / right
         xy = jnp.stack([cab + jnp.stack([0.0, side * SLOT_DY]), cab - jnp.stack([0.0, side * SLOT_DY])])
         q = self._initial_q(kq)
         qpos = jnp.concatenate([xy, q[:, None]], axis=1).reshape(-1)
-        return {"qpos_objects": qpos.astype(jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, N_DRAWERS),
-                "drawer_xy": xy.astype(jnp.float32), "cabinet_xy": cab.astype(jnp.float32)}
+        return {
+            "qpos_objects": qpos.astype(jnp.float32),
+            "colour_ids": C.sample_colours(kc, args, split, N_DRAWERS),
+            "drawer_xy": xy.astype(jnp.float32),
+            "cabinet_xy": cab.astype(jnp.float32),
+        }
 
     def _place(self, data, info):
         for i in range(N_DRAWERS):
@@ -158,15 +171,20 @@ class _Drawer(C.ObjectFamily, TaskFamily):
 
     def _handle(self, data, i) -> jax.Array:
         x = self.qpos(data, f"drawer{i}_x") - self.qpos(data, f"drawer{i}_slide") + HANDLE_DX
-        return jnp.stack([x, self.qpos(data, f"drawer{i}_y"), jnp.asarray(HANDLE_Z, data.qpos.dtype)]).astype(jnp.float32)
+        return jnp.stack([x, self.qpos(data, f"drawer{i}_y"), jnp.asarray(HANDLE_Z, data.qpos.dtype)]).astype(
+            jnp.float32
+        )
 
     def success(self, data, info) -> jax.Array:
         q = self._slide(data)[0]
         return q > OPEN_Q if self.opening else q < CLOSE_Q
 
     def privileged_state(self, data, info) -> dict:
-        return {"handle_pos": self._handle(data, 0), "drawer_q": self._slide(data),
-                "distractor_handle_pos": self._handle(data, 1)}
+        return {
+            "handle_pos": self._handle(data, 0),
+            "drawer_q": self._slide(data),
+            "distractor_handle_pos": self._handle(data, 1),
+        }
 
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))

@@ -10,6 +10,7 @@ Speed is drawn per episode from `speed_range` (m/s, default 1-5 cm/s), direction
 configure. Positions are start + velocity * t * ctrl_dt (the env's EnvConfig.ctrl_dt), so
 speeds are in m/s at any control rate. Objects move kinematically, so the motion is exactly constant speed.
 """
+
 from __future__ import annotations
 
 import jax
@@ -39,7 +40,8 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
 
     def scene_xml(self) -> str:
         return C.block_xml("block0") + C.marker_xml(
-            "block1", "box", f"{C.BLOCK_HALF} {C.BLOCK_HALF} {C.BLOCK_HALF}", C.BLOCK_HALF)
+            "block1", "box", f"{C.BLOCK_HALF} {C.BLOCK_HALF} {C.BLOCK_HALF}", C.BLOCK_HALF
+        )
 
     def sample(self, key, args, split, mj_model) -> dict:
         """info: qpos_objects [3], colour_ids int32 [2], start_xy [2, 2], vel [2] (m/s)."""
@@ -51,9 +53,12 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
         x = x.at[1].set(jnp.where(x[0] < 0.5, x[0] + 0.10, x[0] - 0.10))
         y0 = -sign * 0.08
         start = jnp.stack([jnp.stack([x[0], y0]), jnp.stack([x[1], y0 - sign * 0.06])])
-        return {"qpos_objects": jnp.concatenate([start[0], jnp.zeros(1)]).astype(jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, 2), "start_xy": start,
-                "vel": jnp.stack([0.0, sign * speed]).astype(jnp.float32)}
+        return {
+            "qpos_objects": jnp.concatenate([start[0], jnp.zeros(1)]).astype(jnp.float32),
+            "colour_ids": C.sample_colours(kc, args, split, 2),
+            "start_xy": start,
+            "vel": jnp.stack([0.0, sign * speed]).astype(jnp.float32),
+        }
 
     def _distractor(self, data, info, t):
         p = info["start_xy"][1] + info["vel"] * t * self.ctrl_dt
@@ -72,8 +77,11 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
         return self.qpos(data, "block0_z") > LIFT
 
     def privileged_state(self, data, info) -> dict:
-        return {"block_pos": C.block_pos(self, data, "block0"), "block_vel": info["vel"],
-                "distractor_pos": jnp.concatenate([data.mocap_pos[self._mc["block1"]][:2]]).astype(jnp.float32)}
+        return {
+            "block_pos": C.block_pos(self, data, "block0"),
+            "block_vel": info["vel"],
+            "distractor_pos": jnp.concatenate([data.mocap_pos[self._mc["block1"]][:2]]).astype(jnp.float32),
+        }
 
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
@@ -118,9 +126,12 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
         mid = C.place_xy(kp, N_TARGETS, (0.42, -0.16), (0.60, 0.16), 0.10)
         z = jax.random.uniform(kz, (N_TARGETS, 1), minval=0.06, maxval=0.22)
         start = jnp.concatenate([mid, z], 1) - vel * span / 2
-        return {"qpos_objects": jnp.zeros((0,), jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, N_TARGETS),
-                "start": start.astype(jnp.float32), "vel": vel.astype(jnp.float32)}
+        return {
+            "qpos_objects": jnp.zeros((0,), jnp.float32),
+            "colour_ids": C.sample_colours(kc, args, split, N_TARGETS),
+            "start": start.astype(jnp.float32),
+            "vel": vel.astype(jnp.float32),
+        }
 
     def _balls(self, info, t):
         return info["start"] + info["vel"] * t * self.ctrl_dt

@@ -7,6 +7,7 @@ target plate and a distractor plate (visual-only mocap discs). Colour ids:
 `unseen-combo` holds out. Success: the block rests on the target plate (centre within
 PLATE_R) and the gripper has let go.
 """
+
 from __future__ import annotations
 
 import jax
@@ -35,18 +36,23 @@ class PickPlace(C.ObjectFamily, TaskFamily):
     _mocaps = ("block1", "plate0", "plate1")
 
     def scene_xml(self) -> str:
-        return (C.block_xml("block0")
-                + C.marker_xml("block1", "box", f"{C.BLOCK_HALF} {C.BLOCK_HALF} {C.BLOCK_HALF}", C.BLOCK_HALF)
-                + C.marker_xml("plate0", "cylinder", f"{PLATE_R} 0.002", 0.002)
-                + C.marker_xml("plate1", "cylinder", f"{PLATE_R} 0.002", 0.002))
+        return (
+            C.block_xml("block0")
+            + C.marker_xml("block1", "box", f"{C.BLOCK_HALF} {C.BLOCK_HALF} {C.BLOCK_HALF}", C.BLOCK_HALF)
+            + C.marker_xml("plate0", "cylinder", f"{PLATE_R} 0.002", 0.002)
+            + C.marker_xml("plate1", "cylinder", f"{PLATE_R} 0.002", 0.002)
+        )
 
     def sample(self, key, args, split, mj_model) -> dict:
         """info: qpos_objects [3], colour_ids int32 [4], xy float32 [4, 2] (block0, plate0, block1, plate1)."""
         self._ensure(mj_model)
         kc, kp = jax.random.split(key)
         xy = C.place_xy(kp, 4, XY_LO, XY_HI, 0.11)
-        return {"qpos_objects": jnp.concatenate([xy[0], jnp.zeros(1)]).astype(jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, 4), "xy": xy}
+        return {
+            "qpos_objects": jnp.concatenate([xy[0], jnp.zeros(1)]).astype(jnp.float32),
+            "colour_ids": C.sample_colours(kc, args, split, 4),
+            "xy": xy,
+        }
 
     def reset_data(self, data, info):
         xy = info["xy"]
@@ -61,13 +67,21 @@ class PickPlace(C.ObjectFamily, TaskFamily):
 
     def privileged_state(self, data, info) -> dict:
         xy = info["xy"]
-        return {"block_pos": C.block_pos(self, data, "block0"),
-                "plate_pos": jnp.concatenate([xy[1], jnp.zeros(1)]).astype(jnp.float32),
-                "distractor_xy": jnp.concatenate([xy[2], xy[3]]).astype(jnp.float32)}
+        return {
+            "block_pos": C.block_pos(self, data, "block0"),
+            "plate_pos": jnp.concatenate([xy[1], jnp.zeros(1)]).astype(jnp.float32),
+            "distractor_xy": jnp.concatenate([xy[2], xy[3]]).astype(jnp.float32),
+        }
 
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
     def expert(self, state, expert_state):
-        return C.pick_place_expert(state["ee_pos"], state["finger_width"], state["block_pos"],
-                                   state["plate_pos"], expert_state, place_z=C.BLOCK_HALF + 0.012)
+        return C.pick_place_expert(
+            state["ee_pos"],
+            state["finger_width"],
+            state["block_pos"],
+            state["plate_pos"],
+            expert_state,
+            place_z=C.BLOCK_HALF + 0.012,
+        )

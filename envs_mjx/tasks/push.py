@@ -14,6 +14,7 @@ line, lower to block height, push along the block->goal line with a lateral corr
 that keeps the fingertip on the line through the block centre; re-approach when the
 fingertip falls off that line.
 """
+
 from __future__ import annotations
 
 import jax
@@ -22,13 +23,13 @@ import jax.numpy as jnp
 from envs_mjx.tasks import _common as C
 from envs_mjx.tasks.base import TaskFamily, register
 
-GOAL_R = 0.04                # success radius (m); the drawn disc is GOAL_DRAW_R
+GOAL_R = 0.04  # success radius (m); the drawn disc is GOAL_DRAW_R
 GOAL_DRAW_R = 0.045
 XY_LO, XY_HI = (0.40, -0.18), (0.62, 0.18)
-BEHIND = 0.05                # pre-push fingertip distance behind the block centre
-PUSH_Z = C.BLOCK_HALF        # ee height while pushing (pads' lower edge 0.011 below)
+BEHIND = 0.05  # pre-push fingertip distance behind the block centre
+PUSH_Z = C.BLOCK_HALF  # ee height while pushing (pads' lower edge 0.011 below)
 HOVER_Z = 0.09
-PUSH_SPEED = 0.012           # m per control step
+PUSH_SPEED = 0.012  # m per control step
 
 
 def push_block_xml(name: str) -> str:
@@ -51,8 +52,8 @@ def push_expert(ee, block, goal, es):
     """Scripted push of `block` [3] to `goal` [3] with a closed gripper -> (action [4], es)."""
     phase, timer = es
     d = goal[:2] - block[:2]
-    u = d / jnp.maximum(jnp.linalg.norm(d), 1e-6)                 # push direction
-    pre = block[:2] - BEHIND * u                                  # fingertip start point
+    u = d / jnp.maximum(jnp.linalg.norm(d), 1e-6)  # push direction
+    pre = block[:2] - BEHIND * u  # fingertip start point
     e = ee[:2] - block[:2]
     along = e @ u
     perp = e - along * u
@@ -63,9 +64,12 @@ def push_expert(ee, block, goal, es):
 
     nxt = jnp.select(
         [phase == APPROACH, phase == DESCEND],
-        [jnp.where(near_pre, DESCEND, APPROACH),
-         jnp.where(jnp.linalg.norm(ee[:2] - pre) > 0.02, APPROACH, jnp.where(low, PUSH, DESCEND))],
-        jnp.where(on_line & low, PUSH, APPROACH))
+        [
+            jnp.where(near_pre, DESCEND, APPROACH),
+            jnp.where(jnp.linalg.norm(ee[:2] - pre) > 0.02, APPROACH, jnp.where(low, PUSH, DESCEND)),
+        ],
+        jnp.where(on_line & low, PUSH, APPROACH),
+    )
     timer = jnp.where(nxt == phase, timer + 1, 0)
     phase = nxt
 
@@ -100,18 +104,19 @@ class Push(C.ObjectFamily, TaskFamily):
 
     def scene_xml(self) -> str:
         h = C.BLOCK_HALF
-        return (push_block_xml("block0")
-                + C.marker_xml("block1", "box", f"{h} {h} {h}", h)
-                + C.marker_xml("goal0", "cylinder", f"{GOAL_DRAW_R} 0.001", 0.001)
-                + C.marker_xml("goal1", "cylinder", f"{GOAL_DRAW_R} 0.001", 0.001))
+        return (
+            push_block_xml("block0")
+            + C.marker_xml("block1", "box", f"{h} {h} {h}", h)
+            + C.marker_xml("goal0", "cylinder", f"{GOAL_DRAW_R} 0.001", 0.001)
+            + C.marker_xml("goal1", "cylinder", f"{GOAL_DRAW_R} 0.001", 0.001)
+        )
 
     def sample(self, key, args, split, mj_model) -> dict:
         """info: qpos_objects [2], colour_ids int32 [4], xy float32 [4, 2] (block0, goal0, block1, goal1)."""
         self._ensure(mj_model)
         kc, kp = jax.random.split(key)
         xy = C.place_xy(kp, 4, XY_LO, XY_HI, 0.11)
-        return {"qpos_objects": xy[0].astype(jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, 4), "xy": xy}
+        return {"qpos_objects": xy[0].astype(jnp.float32), "colour_ids": C.sample_colours(kc, args, split, 4), "xy": xy}
 
     def reset_data(self, data, info):
         xy, h = info["xy"], C.BLOCK_HALF
@@ -120,17 +125,20 @@ class Push(C.ObjectFamily, TaskFamily):
         return self.set_mocap(data, "goal1", jnp.concatenate([xy[3], jnp.full(1, 0.001)]))
 
     def _block(self, data) -> jax.Array:
-        return jnp.stack([self.qpos(data, "block0_x"), self.qpos(data, "block0_y"),
-                          jnp.asarray(C.BLOCK_HALF, data.qpos.dtype)]).astype(jnp.float32)
+        return jnp.stack(
+            [self.qpos(data, "block0_x"), self.qpos(data, "block0_y"), jnp.asarray(C.BLOCK_HALF, data.qpos.dtype)]
+        ).astype(jnp.float32)
 
     def success(self, data, info) -> jax.Array:
         return C.xy_dist(self._block(data), info["xy"][1]) < GOAL_R
 
     def privileged_state(self, data, info) -> dict:
         xy = info["xy"]
-        return {"block_pos": self._block(data),
-                "goal_pos": jnp.concatenate([xy[1], jnp.zeros(1)]).astype(jnp.float32),
-                "distractor_xy": jnp.concatenate([xy[2], xy[3]]).astype(jnp.float32)}
+        return {
+            "block_pos": self._block(data),
+            "goal_pos": jnp.concatenate([xy[1], jnp.zeros(1)]).astype(jnp.float32),
+            "distractor_xy": jnp.concatenate([xy[2], xy[3]]).astype(jnp.float32),
+        }
 
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))

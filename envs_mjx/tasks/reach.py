@@ -5,6 +5,7 @@ placed per episode. Success: the end effector (between the finger pads) within
 SUCCESS_RADIUS of the target disc's centre point lifted by TARGET_Z. Object 0 is always the
 target; layouts are random, so the index carries no position cue.
 """
+
 from __future__ import annotations
 
 import jax
@@ -16,7 +17,7 @@ from envs_mjx.tasks.base import TaskFamily, register
 N_TARGETS = 3
 DISC_RADIUS = 0.04
 DISC_HALF_H = 0.004
-TARGET_Z = 0.03             # the point to reach: this far above the disc centre
+TARGET_Z = 0.03  # the point to reach: this far above the disc centre
 SUCCESS_RADIUS = 0.03
 XY_LO, XY_HI = (0.38, -0.22), (0.66, 0.22)
 MIN_DIST = 0.11
@@ -42,20 +43,24 @@ class Reach(C.ObjectFamily, TaskFamily):
             f'<body name="reach_target{i}" mocap="true" pos="{0.4 + 0.1 * i} 0.3 {DISC_HALF_H}">'
             f'<geom name="reach_disc{i}" type="cylinder" size="{DISC_RADIUS} {DISC_HALF_H}" '
             f'rgba="{C.NEUTRAL_RGBA}" contype="0" conaffinity="0"/></body>'
-            for i in range(N_TARGETS))
+            for i in range(N_TARGETS)
+        )
 
     def sample(self, key, args, split, mj_model) -> dict:
         """info: qpos_objects [0], colour_ids int32 [3], target_xy float32 [3, 2]."""
         self._ensure(mj_model)
         kc, kp = jax.random.split(key)
-        return {"qpos_objects": jnp.zeros((0,), jnp.float32),
-                "colour_ids": C.sample_colours(kc, args, split, N_TARGETS),
-                "target_xy": C.place_xy(kp, N_TARGETS, XY_LO, XY_HI, MIN_DIST)}
+        return {
+            "qpos_objects": jnp.zeros((0,), jnp.float32),
+            "colour_ids": C.sample_colours(kc, args, split, N_TARGETS),
+            "target_xy": C.place_xy(kp, N_TARGETS, XY_LO, XY_HI, MIN_DIST),
+        }
 
     def reset_data(self, data, info):
         for i in range(N_TARGETS):
-            data = self.set_mocap(data, f"reach_target{i}",
-                                  jnp.concatenate([info["target_xy"][i], jnp.full((1,), DISC_HALF_H)]))
+            data = self.set_mocap(
+                data, f"reach_target{i}", jnp.concatenate([info["target_xy"][i], jnp.full((1,), DISC_HALF_H)])
+            )
         return data
 
     def _goals(self, info) -> jax.Array:

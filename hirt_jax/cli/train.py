@@ -17,6 +17,7 @@ keep_last, aug_shift, aug_jitter, data_on_device, image_size, ...) or a model co
 parsed as JSON where possible. The recipe's model overrides apply only to its own model
 (--preset / --model-api left out or equal to the recipe's).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,50 +27,86 @@ import sys
 import time
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 from hirt_jax import recipes as RC
 
 T_START = time.perf_counter()
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="train.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--recipe", default="cpu",
-                   help=f"training recipe: {', '.join(RC.RECIPES)} (default cpu, the 2-core CPU main job)")
+    p = argparse.ArgumentParser(
+        prog="train.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--recipe",
+        default="cpu",
+        help=f"training recipe: {', '.join(RC.RECIPES)} (default cpu, the 2-core CPU main job)",
+    )
     p.add_argument("--preset", default=None, help="model preset: tiny | base | instructblip-7b (default: the recipe's)")
-    p.add_argument("--variant", default=None,
-                   help="hirt | hirt-ic | hirt-cd | hirt-as | vanilla-vla | rt1 (default: the recipe's)")
-    p.add_argument("--data", default=None,
-                   help="demo directory (default demos/<recipe>, recorded there if missing)")
-    p.add_argument("--tasks", default=None,
-                   help="comma-separated tasks to record when the default data is missing (default: the recipe's)")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="episodes per task to record when the default data is missing (default: the recipe's)")
+    p.add_argument(
+        "--variant", default=None, help="hirt | hirt-ic | hirt-cd | hirt-as | vanilla-vla | rt1 (default: the recipe's)"
+    )
+    p.add_argument("--data", default=None, help="demo directory (default demos/<recipe>, recorded there if missing)")
+    p.add_argument(
+        "--tasks",
+        default=None,
+        help="comma-separated tasks to record when the default data is missing (default: the recipe's)",
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes per task to record when the default data is missing (default: the recipe's)",
+    )
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
-    p.add_argument("--batch-size", type=int, default=None,
-                   help="global batch size, a multiple of the device count (default: the recipe's)")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="global batch size, a multiple of the device count (default: the recipe's)",
+    )
     p.add_argument("--out", default=None, help="run directory (default runs/<recipe>-<variant>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--seed", type=int, default=0, help="seed of init, sampling and augmentation (default 0)")
-    p.add_argument("--vlm-weights", default=None,
-                   help="pretrained VLM: a HF InstructBLIP checkpoint dir or one converted with "
-                        "`python -m hirt_jax.weights`; its config sets the VLM dimensions, LoRA on top")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config field (repeatable)")
-    p.add_argument("--eval-episodes", type=int, default=None,
-                   help="episodes per task of the final evaluation (0 = skip; default: the recipe's)")
-    p.add_argument("--eval-intervals", default=None,
-                   help="comma-separated VLM refresh intervals of the final evaluation (default: the recipe's)")
-    p.add_argument("--no-baseline", action="store_true",
-                   help="skip the do-nothing baseline of the final evaluation")
-    p.add_argument("--no-progress", action="store_true",
-                   help="no progress (a bar on a terminal, a line every 30 s otherwise)")
+    p.add_argument(
+        "--vlm-weights",
+        default=None,
+        help="pretrained VLM: a HF InstructBLIP checkpoint dir or one converted with "
+        "`python -m hirt_jax.weights`; its config sets the VLM dimensions, LoRA on top",
+    )
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field (repeatable)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="episodes per task of the final evaluation (0 = skip; default: the recipe's)",
+    )
+    p.add_argument(
+        "--eval-intervals",
+        default=None,
+        help="comma-separated VLM refresh intervals of the final evaluation (default: the recipe's)",
+    )
+    p.add_argument("--no-baseline", action="store_true", help="skip the do-nothing baseline of the final evaluation")
+    p.add_argument(
+        "--no-progress", action="store_true", help="no progress (a bar on a terminal, a line every 30 s otherwise)"
+    )
     from envs_mjx.console import add_verbosity_args
-    add_verbosity_args(p)   # -q / -v
-    p.add_argument("--model-api", default=None,
-                   help="Models API: hirt_jax.models, hirt_jax.models.state_policy or 'toy' (a tiny "
-                        "stand-in for pipeline tests); default: the recipe's")
+
+    add_verbosity_args(p)  # -q / -v
+    p.add_argument(
+        "--model-api",
+        default=None,
+        help="Models API: hirt_jax.models, hirt_jax.models.state_policy or 'toy' (a tiny "
+        "stand-in for pipeline tests); default: the recipe's",
+    )
     return with_recipe(p.parse_args(argv))
 
 
@@ -85,11 +122,17 @@ def with_recipe(args: argparse.Namespace) -> argparse.Namespace:
     except ValueError as e:
         _fail(f"--recipe: {e}")
     own_model = args.model_api in (None, r.model_api) and args.preset in (None, r.preset)
-    for flag, value in (("model_api", r.model_api), ("preset", r.preset), ("variant", r.variant),
-                        ("tasks", ",".join(r.tasks)), ("episodes", r.episodes_per_task),
-                        ("steps", r.steps), ("batch_size", r.batch_size),
-                        ("eval_episodes", r.eval_episodes),
-                        ("eval_intervals", ",".join(map(str, r.eval_intervals)))):
+    for flag, value in (
+        ("model_api", r.model_api),
+        ("preset", r.preset),
+        ("variant", r.variant),
+        ("tasks", ",".join(r.tasks)),
+        ("episodes", r.episodes_per_task),
+        ("steps", r.steps),
+        ("batch_size", r.batch_size),
+        ("eval_episodes", r.eval_episodes),
+        ("eval_intervals", ",".join(map(str, r.eval_intervals))),
+    ):
         if getattr(args, flag) is None:
             setattr(args, flag, value)
     args.recipe_sets = [*(r.model_sets if own_model else ()), *r.train_sets]
@@ -102,8 +145,7 @@ def check_args(args) -> tuple[int, ...]:
     Returns the VLM intervals of the final evaluation (() when it is skipped)."""
     from envs_mjx._paths import dir_problem
 
-    for flag, v in (("--steps", args.steps), ("--batch-size", args.batch_size),
-                    ("--episodes", args.episodes)):
+    for flag, v in (("--steps", args.steps), ("--batch-size", args.batch_size), ("--episodes", args.episodes)):
         if v is not None and v < 1:
             _fail(f"{flag} {v}: want an integer >= 1")
     if args.eval_episodes < 0:
@@ -127,8 +169,9 @@ def check_args(args) -> tuple[int, ...]:
         _fail(f"final evaluation (--eval-intervals / --eval-episodes): {e}")
 
 
-def ensure_demos(path: str, default: bool, recipe: RC.Recipe, tasks: list[str], episodes: int,
-                 log=print, progress: bool = True) -> None:
+def ensure_demos(
+    path: str, default: bool, recipe: RC.Recipe, tasks: list[str], episodes: int, log=print, progress: bool = True
+) -> None:
     """Record the recipe's demos (at its image size and DART noise) when they are missing;
     only for the default data dir."""
     if not default:
@@ -147,13 +190,25 @@ def ensure_demos(path: str, default: bool, recipe: RC.Recipe, tasks: list[str], 
         from envs_mjx.env import EnvConfig
     except ImportError as e:
         _fail(f"demos {path!r} are missing and envs_mjx.recording is unavailable ({e})")
-    log(f"recording the {recipe.name} recipe's demos into {path} ({', '.join(tasks)}; {episodes} "
-        f"episodes each, {recipe.image_size} px) ...", flush=True)
+    log(
+        f"recording the {recipe.name} recipe's demos into {path} ({', '.join(tasks)}; {episodes} "
+        f"episodes each, {recipe.image_size} px) ...",
+        flush=True,
+    )
     t0 = time.perf_counter()
     cfg = EnvConfig(image_size=recipe.image_size)
     try:
-        recording.record(tasks, episodes, "seen", path, batch=min(recipe.record_batch, episodes), cfg=cfg,
-                         progress=progress, log=log, action_noise=recipe.action_noise)
+        recording.record(
+            tasks,
+            episodes,
+            "seen",
+            path,
+            batch=min(recipe.record_batch, episodes),
+            cfg=cfg,
+            progress=progress,
+            log=log,
+            action_noise=recipe.action_noise,
+        )
     except (ValueError, dataset.DatasetError) as e:
         _fail(f"recording the default demos failed: {str(e).splitlines()[0]}")
     log(f"recorded in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -178,34 +233,48 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True,
     """Short closed-loop evaluation of the run's best checkpoint on its training tasks, on
     evaluation seeds (disjoint from the demo seeds), and of the do-nothing baseline on the
     same episodes. Writes run_dir/eval/results.{json,csv} and main_job.json (the comparison)."""
-    from hirt_jax import evaluate   # importable: checked by check_args
+    from hirt_jax import evaluate  # importable: checked by check_args
 
     out = os.path.join(run_dir, "eval")
     t0 = time.perf_counter()
     try:
         # One compiled rollout per task serves every interval and the do-nothing baseline
         # (schedule arrays and the zero-action flag are traced arguments).
-        records = evaluate.evaluate(run_dir, intervals=intervals, episodes=episodes, out_dir=out,
-                                    speed_calls=20, with_baseline=baseline, log=log)
-        t_pol = time.perf_counter() - t0 - sum(r["wall_s"] for r in records
-                                               if r["variant"] == "do-nothing")
+        records = evaluate.evaluate(
+            run_dir,
+            intervals=intervals,
+            episodes=episodes,
+            out_dir=out,
+            speed_calls=20,
+            with_baseline=baseline,
+            log=log,
+        )
+        t_pol = time.perf_counter() - t0 - sum(r["wall_s"] for r in records if r["variant"] == "do-nothing")
         evaluate.write_outputs(records, out, plot=False)
     except Exception as e:  # noqa: BLE001  (training results are saved; main reports and exits != 0)
-        raise EvalFailed(f"final evaluation failed ({e.__class__.__name__}: "
-                         f"{str(e).splitlines()[0] if str(e) else ''}); the checkpoints in {run_dir} "
-                         f"are kept: evaluate them with `python eval.py --ckpt {run_dir}`") from e
+        raise EvalFailed(
+            f"final evaluation failed ({e.__class__.__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''}); the checkpoints in {run_dir} "
+            f"are kept: evaluate them with `python eval.py --ckpt {run_dir}`"
+        ) from e
     print(evaluate.format_table(records))
     avg = evaluate.average_records(records)
-    cmp_ = {"policy": {f"k={r['interval']}": round(r["rate"], 3) for r in avg if r["variant"] != "do-nothing"},
-            "do_nothing": next((round(r["rate"], 3) for r in avg if r["variant"] == "do-nothing"), None),
-            "episodes_per_task": episodes, "tasks": sorted({r["task"] for r in records}),
-            "eval_seed_first": records[0]["seed_first"] if records else None,
-            "eval_policy_s": round(t_pol, 1), "eval_total_s": round(time.perf_counter() - t0, 1)}
+    cmp_ = {
+        "policy": {f"k={r['interval']}": round(r["rate"], 3) for r in avg if r["variant"] != "do-nothing"},
+        "do_nothing": next((round(r["rate"], 3) for r in avg if r["variant"] == "do-nothing"), None),
+        "episodes_per_task": episodes,
+        "tasks": sorted({r["task"] for r in records}),
+        "eval_seed_first": records[0]["seed_first"] if records else None,
+        "eval_policy_s": round(t_pol, 1),
+        "eval_total_s": round(time.perf_counter() - t0, 1),
+    }
     with open(os.path.join(out, "main_job.json"), "w") as f:
         json.dump(cmp_, f, indent=1)
-    print("success (average over tasks): policy " +
-          ", ".join(f"{k} {v:.2f}" for k, v in cmp_["policy"].items()) +
-          (f" | do-nothing {cmp_['do_nothing']:.2f}" if cmp_["do_nothing"] is not None else ""))
+    print(
+        "success (average over tasks): policy "
+        + ", ".join(f"{k} {v:.2f}" for k, v in cmp_["policy"].items())
+        + (f" | do-nothing {cmp_['do_nothing']:.2f}" if cmp_["do_nothing"] is not None else "")
+    )
     return {"records": records, "comparison": cmp_}
 
 
@@ -220,11 +289,13 @@ def run(argv=None) -> dict:
     args = parse_args(argv)
     intervals = check_args(args)
     from envs_mjx.console import apply_verbosity
-    say = apply_verbosity(args)   # print, or nothing under --quiet
-    runtime.enable_compilation_cache()   # HIRT_JAX_CACHE_DIR=off disables it
+
+    say = apply_verbosity(args)  # print, or nothing under --quiet
+    runtime.enable_compilation_cache()  # HIRT_JAX_CACHE_DIR=off disables it
     vlm_sets = []
     if args.vlm_weights is not None:
         from hirt_jax.weights import instructblip as W
+
         try:
             overrides, _ = W.read_vlm_config(args.vlm_weights)
         except (OSError, ValueError, W.WeightConversionError) as e:
@@ -236,8 +307,9 @@ def run(argv=None) -> dict:
     from hirt_jax import train_lib as TL
 
     import jax
+
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
-        jax.distributed.initialize()   # reads JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
+        jax.distributed.initialize()  # reads JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
 
     kw = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size}
     try:
@@ -254,32 +326,49 @@ def run(argv=None) -> dict:
     if tcfg.batch_size % jax.device_count():
         _fail(f"batch size {tcfg.batch_size} is not divisible by the {jax.device_count()} devices")
     run_dir = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")
-    if not args.resume and os.path.isdir(os.path.join(run_dir, "checkpoints")) and \
-            os.listdir(os.path.join(run_dir, "checkpoints")):
+    if (
+        not args.resume
+        and os.path.isdir(os.path.join(run_dir, "checkpoints"))
+        and os.listdir(os.path.join(run_dir, "checkpoints"))
+    ):
         _fail(f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
     data = args.data or args.recipe_obj.data_dir
     tasks = [t for t in args.tasks.split(",") if t]
     t_rec = time.perf_counter()
     progress = not (args.no_progress or args.quiet)
-    ensure_demos(data, args.data is None, args.recipe_obj, tasks, args.episodes, log=say,
-                 progress=progress)
+    ensure_demos(data, args.data is None, args.recipe_obj, tasks, args.episodes, log=say, progress=progress)
     t_rec = time.perf_counter() - t_rec
     demos = load_demos(data)
 
     t0 = time.perf_counter()
     try:
-        res = TL.train(run_dir, api, mcfg, tcfg, demos, resume=args.resume,
-                       meta_extra={"data": os.path.abspath(data), "recipe": args.recipe}, progress=progress, log=say)
+        res = TL.train(
+            run_dir,
+            api,
+            mcfg,
+            tcfg,
+            demos,
+            resume=args.resume,
+            meta_extra={"data": os.path.abspath(data), "recipe": args.recipe},
+            progress=progress,
+            log=say,
+        )
     except (TC.TrainError, D.DataError, C.CheckpointError) as e:
         _fail(str(e))
     dt = time.perf_counter() - t0
     hist = res["history"]
-    summary = {"run_dir": run_dir, "step": res["step"],
-               "first_loss": hist[0][1] if hist else None, "final_loss": hist[-1][1] if hist else None,
-               "val_loss": res["val_loss"], "best_val_loss": res["best_val_loss"], "train_s": round(dt, 1),
-               "record_s": round(t_rec, 1),
-               **{k: round(v, 2) for k, v in res.get("timing", {}).items()},
-               "data_on_device": res["setup"].on_device}
+    summary = {
+        "run_dir": run_dir,
+        "step": res["step"],
+        "first_loss": hist[0][1] if hist else None,
+        "final_loss": hist[-1][1] if hist else None,
+        "val_loss": res["val_loss"],
+        "best_val_loss": res["best_val_loss"],
+        "train_s": round(dt, 1),
+        "record_s": round(t_rec, 1),
+        **{k: round(v, 2) for k, v in res.get("timing", {}).items()},
+        "data_on_device": res["setup"].on_device,
+    }
     print(json.dumps(summary))
     eval_error = None
     if args.eval_episodes > 0:
@@ -291,8 +380,11 @@ def run(argv=None) -> dict:
     summary["total_s"] = round(time.perf_counter() - T_START, 1)
     with open(os.path.join(run_dir, "main_job_summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
-    print(json.dumps({k: summary[k] for k in ("record_s", "init_s", "first_step_s", "train_s", "total_s")
-                      if k in summary}))
+    print(
+        json.dumps(
+            {k: summary[k] for k in ("record_s", "init_s", "first_step_s", "train_s", "total_s") if k in summary}
+        )
+    )
     if eval_error:
         _fail(eval_error)
     return summary

@@ -2,13 +2,53 @@
 
 See docs/MODELS.md and docs/ARCHITECTURE.md ("Models").
 """
-from hirt_jax.models.config import (PRESETS, VARIANTS, HiRTConfig, LMConfig, LoRAConfig, MAPConfig,
-                                    PolicyConfig, QFormerConfig, TextEncoderConfig, ViTConfig, get_config,
-                                    parse_sets)
-from hirt_jax.models.hirt import (HiRT, count_params, init_params, policy_action, policy_action_aux,
-                                  random_params, trainable_mask, vlm_latent)
+
+from hirt_jax.models.config import (
+    PRESETS,
+    VARIANTS,
+    HiRTConfig,
+    LMConfig,
+    LoRAConfig,
+    MAPConfig,
+    PolicyConfig,
+    QFormerConfig,
+    TextEncoderConfig,
+    ViTConfig,
+    get_config,
+    parse_sets,
+)
+from hirt_jax.models.hirt import (
+    HiRT,
+    count_params,
+    init_params,
+    policy_action,
+    policy_action_aux,
+    random_params,
+    trainable_mask,
+    vlm_latent,
+)
 from hirt_jax.models.map_head import MAPHead
 
-__all__ = ["PRESETS", "VARIANTS", "HiRTConfig", "LMConfig", "LoRAConfig", "MAPConfig", "PolicyConfig",
-           "QFormerConfig", "TextEncoderConfig", "ViTConfig", "get_config", "parse_sets", "HiRT", "count_params",
-           "init_params", "policy_action", "policy_action_aux", "random_params", "trainable_mask", "vlm_latent", "MAPHead"]
+__all__ = [
+    "PRESETS",
+    "VARIANTS",
+    "HiRTConfig",
+    "LMConfig",
+    "LoRAConfig",
+    "MAPConfig",
+    "PolicyConfig",
+    "QFormerConfig",
+    "TextEncoderConfig",
+    "ViTConfig",
+    "get_config",
+    "parse_sets",
+    "HiRT",
+    "count_params",
+    "init_params",
+    "policy_action",
+    "policy_action_aux",
+    "random_params",
+    "trainable_mask",
+    "vlm_latent",
+    "MAPHead",
+]

@@ -8,6 +8,7 @@ Overrides (``get_config(preset, variant, **overrides)``):
   * a whole sub-config as a dict: ``lora={"rank": 8, "alpha": 16}``.
 Unknown names and bad values raise ``ValueError`` naming the valid choices.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,14 +24,24 @@ PRESETS = ("tiny", "base", "instructblip-7b")
 DTYPES = ("float32", "bfloat16", "float16")
 # Numeric fields that may be 0 (off / none); every other int must be >= 1 and every other
 # float finite and > 0.
-MAY_BE_ZERO = ("lora.rank", "lora.alpha", "policy.head_channels", "policy.num_layers",
-               "policy.se_ratio", "vit.depth", "qformer.num_layers", "lm.depth", "text_encoder.depth")
+MAY_BE_ZERO = (
+    "lora.rank",
+    "lora.alpha",
+    "policy.head_channels",
+    "policy.num_layers",
+    "policy.se_ratio",
+    "vit.depth",
+    "qformer.num_layers",
+    "lm.depth",
+    "text_encoder.depth",
+)
 
 
 @dataclass(frozen=True)
 class ViTConfig:
     """EVA-CLIP-style pre-LN ViT (InstructBLIP ``vision_model``)."""
-    image_size: int = 64        # the VLM resizes its input image to this
+
+    image_size: int = 64  # the VLM resizes its input image to this
     patch_size: int = 8
     width: int = 64
     depth: int = 2
@@ -42,6 +53,7 @@ class ViTConfig:
 @dataclass(frozen=True)
 class QFormerConfig:
     """BERT-style Q-Former (InstructBLIP ``qformer`` + ``query_tokens``)."""
+
     width: int = 64
     num_layers: int = 2
     num_heads: int = 2
@@ -56,6 +68,7 @@ class QFormerConfig:
 @dataclass(frozen=True)
 class LMConfig:
     """LLaMA/Vicuna-style decoder (RMSNorm, rotary, SwiGLU); no lm_head (unused)."""
+
     width: int = 128
     depth: int = 2
     num_heads: int = 4
@@ -68,7 +81,8 @@ class LMConfig:
 @dataclass(frozen=True)
 class LoRAConfig:
     """LoRA on attention + MLP projections of ViT, Q-Former and LM."""
-    rank: int = 4            # 0 disables LoRA (no lora_* leaves are created)
+
+    rank: int = 4  # 0 disables LoRA (no lora_* leaves are created)
     alpha: float = 8.0
     freeze_base: bool = True  # trainable_mask: base VLM weights frozen
 
@@ -82,6 +96,7 @@ class MAPConfig:
 @dataclass(frozen=True)
 class TextEncoderConfig:
     """Small instruction encoder used by the ``rt1`` variant instead of the VLM."""
+
     width: int = 64
     depth: int = 1
     num_heads: int = 2
@@ -95,20 +110,21 @@ Stage = tuple[int, int, int, int, int]
 @dataclass(frozen=True)
 class PolicyConfig:
     """Fast latent-conditioned policy: FiLM EfficientNet + transformer + MAP head."""
+
     stem_channels: int = 8
     stages: tuple[Stage, ...] = ((1, 3, 1, 8, 1), (4, 3, 2, 16, 1), (4, 3, 2, 24, 1), (4, 3, 2, 32, 1))
-    head_channels: int = 64       # final 1x1 conv; 0 = none
+    head_channels: int = 64  # final 1x1 conv; 0 = none
     se_ratio: float = 0.25
-    gn_groups: int = 8            # GroupNorm groups (gcd with channels is used)
+    gn_groups: int = 8  # GroupNorm groups (gcd with channels is used)
     token_dim: int = 64
-    num_layers: int = 1           # transformer layers (0 = none)
+    num_layers: int = 1  # transformer layers (0 = none)
     num_heads: int = 2
     mlp_dim: int = 128
     map_heads: int = 2
     map_mlp_dim: int = 128
-    head_hidden: int = 128        # action MLP hidden width
-    context_len: int = 6          # T frames
-    use_front: bool = False       # frames carry [wrist, front] stacked on the channel axis
+    head_hidden: int = 128  # action MLP hidden width
+    context_len: int = 6  # T frames
+    use_front: bool = False  # frames carry [wrist, front] stacked on the channel axis
     max_spatial_tokens: int = 64  # size of the learned spatial position table
     # A linear head on the pooled feature that predicts the target's position (training
     # only: the loss term is train_lib's aux_target_weight; the rollout never reads it).
@@ -178,6 +194,7 @@ class HiRTConfig:
     def validate(self) -> "HiRTConfig":
         def err(msg):
             raise ValueError(f"HiRTConfig({self.preset}/{self.variant}): {msg}")
+
         if self.variant not in VARIANTS:
             err(f"unknown variant {self.variant!r}; choose one of {VARIANTS}")
         for name in ("compute_dtype", "param_dtype"):
@@ -192,11 +209,15 @@ class HiRTConfig:
         v, q, l, p = self.vit, self.qformer, self.lm, self.policy
         if v.image_size % v.patch_size:
             err(f"vit.image_size {v.image_size} not divisible by patch_size {v.patch_size}")
-        for nm, w, h in (("vit", v.width, v.num_heads), ("qformer", q.width, q.num_heads),
-                         ("lm", l.width, l.num_heads), ("policy", p.token_dim, p.num_heads),
-                         ("policy(map)", p.token_dim, p.map_heads),
-                         ("vlm_map", l.width, self.vlm_map.num_heads),
-                         ("text_encoder", self.text_encoder.width, self.text_encoder.num_heads)):
+        for nm, w, h in (
+            ("vit", v.width, v.num_heads),
+            ("qformer", q.width, q.num_heads),
+            ("lm", l.width, l.num_heads),
+            ("policy", p.token_dim, p.num_heads),
+            ("policy(map)", p.token_dim, p.map_heads),
+            ("vlm_map", l.width, self.vlm_map.num_heads),
+            ("text_encoder", self.text_encoder.width, self.text_encoder.num_heads),
+        ):
             if h <= 0 or w % h:
                 err(f"{nm}: width {w} not divisible by num_heads {h}")
         if (l.width // l.num_heads) % 2:
@@ -240,8 +261,15 @@ def _tiny() -> HiRTConfig:
     return HiRTConfig(
         preset="tiny",
         vit=ViTConfig(width=128, num_heads=4, mlp_dim=512),
-        policy=PolicyConfig(stages=((1, 3, 2, 8, 1), (3, 3, 2, 16, 1), (3, 3, 2, 24, 1), (3, 3, 1, 32, 1)),
-                            head_channels=32, token_dim=32, mlp_dim=64, map_mlp_dim=64, head_hidden=64))
+        policy=PolicyConfig(
+            stages=((1, 3, 2, 8, 1), (3, 3, 2, 16, 1), (3, 3, 2, 24, 1), (3, 3, 1, 32, 1)),
+            head_channels=32,
+            token_dim=32,
+            mlp_dim=64,
+            map_mlp_dim=64,
+            head_hidden=64,
+        ),
+    )
 
 
 def _base() -> HiRTConfig:
@@ -250,39 +278,74 @@ def _base() -> HiRTConfig:
     return HiRTConfig(
         preset="base",
         vit=ViTConfig(image_size=224, patch_size=16, width=768, depth=12, num_heads=12, mlp_dim=3072),
-        qformer=QFormerConfig(width=768, num_layers=12, num_heads=12, mlp_dim=3072, num_queries=32,
-                              cross_attention_frequency=2, max_position=512),
+        qformer=QFormerConfig(
+            width=768,
+            num_layers=12,
+            num_heads=12,
+            mlp_dim=3072,
+            num_queries=32,
+            cross_attention_frequency=2,
+            max_position=512,
+        ),
         lm=LMConfig(width=1024, depth=12, num_heads=16, mlp_dim=2816),
         lora=LoRAConfig(rank=16, alpha=32.0),
         vlm_map=MAPConfig(num_heads=16, mlp_dim=4096),
         text_encoder=TextEncoderConfig(width=256, depth=2, num_heads=4, mlp_dim=1024),
         policy=_b3_policy(),
-        latent_dim=512, max_text_len=64)
+        latent_dim=512,
+        max_text_len=64,
+    )
 
 
 def _b3_policy() -> PolicyConfig:
     # EfficientNet-B3 (width 1.2, depth 1.4): stem 40, head 1536.
     return PolicyConfig(
         stem_channels=40,
-        stages=((1, 3, 1, 24, 2), (6, 3, 2, 32, 3), (6, 5, 2, 48, 3), (6, 3, 2, 96, 5),
-                (6, 5, 1, 136, 5), (6, 5, 2, 232, 6), (6, 3, 1, 384, 2)),
-        head_channels=1536, gn_groups=8, token_dim=512, num_layers=4, num_heads=8,
-        mlp_dim=2048, map_heads=8, map_mlp_dim=1024, head_hidden=512, context_len=6,
-        max_spatial_tokens=64)
+        stages=(
+            (1, 3, 1, 24, 2),
+            (6, 3, 2, 32, 3),
+            (6, 5, 2, 48, 3),
+            (6, 3, 2, 96, 5),
+            (6, 5, 1, 136, 5),
+            (6, 5, 2, 232, 6),
+            (6, 3, 1, 384, 2),
+        ),
+        head_channels=1536,
+        gn_groups=8,
+        token_dim=512,
+        num_layers=4,
+        num_heads=8,
+        mlp_dim=2048,
+        map_heads=8,
+        map_mlp_dim=1024,
+        head_hidden=512,
+        context_len=6,
+        max_spatial_tokens=64,
+    )
 
 
 def _instructblip_7b() -> HiRTConfig:
     return HiRTConfig(
         preset="instructblip-7b",
         vit=ViTConfig(image_size=224, patch_size=14, width=1408, depth=39, num_heads=16, mlp_dim=6144),
-        qformer=QFormerConfig(width=768, num_layers=12, num_heads=12, mlp_dim=3072, num_queries=32,
-                              cross_attention_frequency=2, vocab_size=30523, max_position=512),
+        qformer=QFormerConfig(
+            width=768,
+            num_layers=12,
+            num_heads=12,
+            mlp_dim=3072,
+            num_queries=32,
+            cross_attention_frequency=2,
+            vocab_size=30523,
+            max_position=512,
+        ),
         lm=LMConfig(width=4096, depth=32, num_heads=32, mlp_dim=11008, vocab_size=32001),
         lora=LoRAConfig(rank=16, alpha=32.0),
         vlm_map=MAPConfig(num_heads=32, mlp_dim=4096),
         text_encoder=TextEncoderConfig(width=256, depth=2, num_heads=4, mlp_dim=1024),
         policy=_b3_policy(),
-        latent_dim=512, max_text_len=64)
+        latent_dim=512,
+        max_text_len=64,
+    )
 
 
 _PRESETS = {"tiny": _tiny, "base": _base, "instructblip-7b": _instructblip_7b}
@@ -384,8 +447,10 @@ def get_config(preset: str = "tiny", variant: str = "hirt", **overrides) -> HiRT
     top = [f.name for f in dataclasses.fields(cfg)]
     for sec in nested:
         if sec not in top or not dataclasses.is_dataclass(getattr(cfg, sec)):
-            raise ValueError(f"unknown config section {sec!r} in override; sections: "
-                             f"{[n for n in top if dataclasses.is_dataclass(getattr(cfg, n))]}")
+            raise ValueError(
+                f"unknown config section {sec!r} in override; sections: "
+                f"{[n for n in top if dataclasses.is_dataclass(getattr(cfg, n))]}"
+            )
     cfg = _replace(cfg, flat)
     for sec, upd in nested.items():
         cfg = dataclasses.replace(cfg, **{sec: _replace(getattr(cfg, sec), upd, prefix=sec + ".")})

@@ -3,6 +3,7 @@
 Every MBConv block is followed by FiLM: H <- (1 + gamma(z)) * H + beta(z), with gamma/beta
 zero-initialised Dense layers of the conditioning vector z, so FiLM is the identity at init.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,6 +25,7 @@ def _gn(c: int, groups: int, name: str, kw) -> nn.GroupNorm:
 
 class FiLM(nn.Module):
     """(h [B, H, W, C], z [B, Dz]) -> (1 + gamma(z)) * h + beta(z)."""
+
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
 
@@ -38,6 +40,7 @@ class FiLM(nn.Module):
 
 class MBConv(nn.Module):
     """x [B, H, W, Cin] -> [B, H/stride, W/stride, Cout]: expand 1x1, depthwise kxk, SE, project 1x1."""
+
     expand: int
     kernel: int
     stride: int
@@ -56,8 +59,16 @@ class MBConv(nn.Module):
         if self.expand != 1:
             h = nn.Conv(ce, (1, 1), use_bias=False, name="expand_conv", **kw)(h)
             h = nn.swish(_gn(ce, self.gn_groups, "expand_gn", kw)(h))
-        h = nn.Conv(ce, (self.kernel, self.kernel), (self.stride, self.stride), padding="SAME",
-                    feature_group_count=ce, use_bias=False, name="dw_conv", **kw)(h)
+        h = nn.Conv(
+            ce,
+            (self.kernel, self.kernel),
+            (self.stride, self.stride),
+            padding="SAME",
+            feature_group_count=ce,
+            use_bias=False,
+            name="dw_conv",
+            **kw,
+        )(h)
         h = nn.swish(_gn(ce, self.gn_groups, "dw_gn", kw)(h))
         if self.se_ratio > 0:
             s = jnp.mean(h, axis=(1, 2), keepdims=True)
@@ -76,6 +87,7 @@ class FiLMEfficientNet(nn.Module):
 
     s = 2 * prod(stage strides); C_out = head_channels (or the last stage's width if 0).
     """
+
     cfg: PolicyConfig
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
@@ -90,7 +102,7 @@ class FiLMEfficientNet(nn.Module):
         x = nn.swish(_gn(c.stem_channels, c.gn_groups, "stem_gn", kw)(x))
         z = z.astype(self.dtype)
         i = 0
-        for (e, k, s, co, r) in c.stages:
+        for e, k, s, co, r in c.stages:
             for j in range(r):
                 x = MBConv(e, k, s if j == 0 else 1, co, c.se_ratio, c.gn_groups, name=f"block_{i}", **kw)(x)
                 x = FiLM(name=f"film_{i}", **kw)(x, z)

@@ -14,6 +14,7 @@
 touches only its own subtree, so ``params["vlm"]`` alone suffices for vlm_latent and
 ``params["policy"]`` alone for policy_action (pass ``{"policy": ...}``).
 """
+
 from __future__ import annotations
 
 import functools
@@ -36,6 +37,7 @@ Params = Any
 
 class HiRT(nn.Module):
     """Whole model; ``__call__(image, tokens, frames, frame_mask) -> (dxyz, grip_logit)``."""
+
     cfg: HiRTConfig
 
     def setup(self):
@@ -59,9 +61,12 @@ def _dummy_inputs(cfg: HiRTConfig):
     # The policy's params do not depend on its image size; the smallest image its CNN maps to
     # one token keeps init valid for every image size the spatial table holds.
     s, p = cfg.vit.image_size, 2 * math.prod(st[2] for st in cfg.policy.stages)
-    return (jnp.zeros((1, s, s, 3), jnp.uint8), jnp.ones((1, cfg.max_text_len), jnp.int32),
-            jnp.zeros((1, cfg.context_len, p, p, 3 * cfg.num_views), jnp.uint8),
-            jnp.ones((1, cfg.context_len), bool))
+    return (
+        jnp.zeros((1, s, s, 3), jnp.uint8),
+        jnp.ones((1, cfg.max_text_len), jnp.int32),
+        jnp.zeros((1, cfg.context_len, p, p, 3 * cfg.num_views), jnp.uint8),
+        jnp.ones((1, cfg.context_len), bool),
+    )
 
 
 def init_params(cfg: HiRTConfig, key: jax.Array) -> Params:
@@ -71,7 +76,7 @@ def init_params(cfg: HiRTConfig, key: jax.Array) -> Params:
     2-core CPU that cuts its compile time several-fold for the same random draws."""
     init = jax.jit(HiRT(cfg).init)
     args = (key, *_dummy_inputs(cfg))
-    if isinstance(key, jax.core.Tracer):      # under eval_shape / an outer jit
+    if isinstance(key, jax.core.Tracer):  # under eval_shape / an outer jit
         variables = init(*args)
     else:
         variables = init.lower(*args).compile(compiler_options=_FAST_COMPILE)(*args)
@@ -91,13 +96,13 @@ def random_params(cfg: HiRTConfig, seed: int = 0) -> Params:
     abstract = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
     rng = np.random.default_rng(seed)
     pool = rng.standard_normal(1 << 20, dtype=np.float32)
-    pool2 = np.concatenate([pool, pool])   # pool2[o:o + pool.size]: the pool rotated by o, a view
+    pool2 = np.concatenate([pool, pool])  # pool2[o:o + pool.size]: the pool rotated by o, a view
 
     def fill(path, leaf):
         shape = tuple(leaf.shape)
         if len(shape) >= 2:
             o, n = int(rng.integers(pool.size)), math.prod(shape)
-            run = pool2[o:o + min(n, pool.size)] / np.float32(math.sqrt(math.prod(shape[:-1])))
+            run = pool2[o : o + min(n, pool.size)] / np.float32(math.sqrt(math.prod(shape[:-1])))
             x = np.resize(run, shape)
         else:
             x = np.full(shape, 1.0 if getattr(path[-1], "key", None) == "scale" else 0.0, np.float32)
@@ -109,35 +114,35 @@ def random_params(cfg: HiRTConfig, seed: int = 0) -> Params:
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
-def vlm_latent(cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array,
-               qformer_tokens: jax.Array | None = None) -> jax.Array:
+def vlm_latent(
+    cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array, qformer_tokens: jax.Array | None = None
+) -> jax.Array:
     """image uint8 [B,H,W,3] (resized bicubically to cfg.vit.image_size), tokens int32 [B,L]
     (LM ids, 0 = pad), qformer_tokens int32 [B,Lq] (Q-Former ids, 0 = pad; None = reuse
     ``tokens``, the byte-level default) -> latent f32 [B, cfg.latent_dim].
     With real InstructBLIP weights pass both streams of ``hirt_jax.weights.load_tokenizer``:
     ``vlm_latent(cfg, p, img, ids["lm"], ids["qformer"])``.
     rt1: a text encoder over ``tokens``; the image and ``qformer_tokens`` are ignored."""
-    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, qformer_tokens,
-                           method=HiRT.encode)
+    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, qformer_tokens, method=HiRT.encode)
 
 
-def policy_action(cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array,
-                  latent: jax.Array) -> tuple[jax.Array, jax.Array]:
+def policy_action(
+    cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """frames uint8 [B,T,H,W,3V] (T <= cfg.context_len; V = 2 with use_front: [wrist, front]
     on channels), frame_mask bool [B,T] (False = padded frame), latent [B, latent_dim]
     -> (dxyz f32 [B,3], grip_logit f32 [B]) in normalised action units.
     vanilla-vla: frames and frame_mask are ignored."""
-    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent,
-                           method=HiRT.act)
+    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent, method=HiRT.act)
 
 
-def policy_action_aux(cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array,
-                      latent: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def policy_action_aux(
+    cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """policy_action plus the auxiliary target head (``policy.aux_target``): -> (dxyz f32 [B,3],
     grip_logit f32 [B], target f32 [B,3] in the trainer's normalised target units). Training
     only; ValueError when the config has no aux head."""
-    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent,
-                           True, method=HiRT.act)
+    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent, True, method=HiRT.act)
 
 
 def trainable_mask(cfg: HiRTConfig, params: Params) -> Params:

@@ -5,6 +5,7 @@ LoRA params live in separate leaves ``lora_a [in, r]`` / ``lora_b [r, out]`` nex
 base ``kernel [in, out]`` / ``bias [out]``, so base weights map 1:1 from a checkpoint and
 the freeze mask is a name test. ``lora_b`` is zero-initialised: at init y = x W + b.
 """
+
 from __future__ import annotations
 
 from typing import Any, Optional
@@ -30,6 +31,7 @@ class LoRADense(nn.Module):
 
     y = x @ kernel + bias + (alpha / r) * (x @ lora_a) @ lora_b.
     """
+
     features: int
     use_bias: bool = True
     lora_rank: int = 0
@@ -57,6 +59,7 @@ class LoRADense(nn.Module):
 
 class RMSNorm(nn.Module):
     """LLaMA RMSNorm over the last axis (stats in f32). Param ``scale [D]`` (HF ``weight``)."""
+
     eps: float = 1e-6
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
@@ -66,7 +69,7 @@ class RMSNorm(nn.Module):
         scale = self.param("scale", nn.initializers.ones, (x.shape[-1],), self.param_dtype)
         xf = x.astype(jnp.float32)
         xf = xf * jax.lax.rsqrt(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) + self.eps)
-        return (xf.astype(self.dtype) * scale.astype(self.dtype))
+        return xf.astype(self.dtype) * scale.astype(self.dtype)
 
 
 def attention(q, k, v, mask: Optional[jax.Array] = None):
@@ -98,8 +101,8 @@ def rotary(x, positions, theta: float = 10000.0):
     """HF-LLaMA rotary embedding (rotate_half convention). x [B, N, H, Dh], positions [N]."""
     dh = x.shape[-1]
     inv = 1.0 / (theta ** (jnp.arange(0, dh, 2, dtype=jnp.float32) / dh))
-    ang = positions.astype(jnp.float32)[:, None] * inv[None, :]          # [N, Dh/2]
-    emb = jnp.concatenate([ang, ang], axis=-1)                           # [N, Dh]
+    ang = positions.astype(jnp.float32)[:, None] * inv[None, :]  # [N, Dh/2]
+    emb = jnp.concatenate([ang, ang], axis=-1)  # [N, Dh]
     cos, sin = jnp.cos(emb)[None, :, None, :], jnp.sin(emb)[None, :, None, :]
     x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
     rot = jnp.concatenate([-x2, x1], axis=-1)
@@ -112,6 +115,7 @@ class MHA(nn.Module):
     x_q [B, Q, Dq], x_kv [B, K, Dkv] -> [B, Q, width]. Names q/k/v/o are set by the caller
     via ``names`` so that each model mirrors its checkpoint's naming.
     """
+
     width: int
     num_heads: int
     names: tuple[str, str, str, str] = ("query", "key", "value", "out")
@@ -124,8 +128,9 @@ class MHA(nn.Module):
 
     @nn.compact
     def __call__(self, x_q, x_kv, mask=None, rope_positions=None, rope_theta=10000.0):
-        dense = lambda name: LoRADense(self.width, self.use_bias, self.lora_rank, self.lora_alpha,
-                                       self.dtype, self.param_dtype, name=name)
+        dense = lambda name: LoRADense(
+            self.width, self.use_bias, self.lora_rank, self.lora_alpha, self.dtype, self.param_dtype, name=name
+        )
         h, dh = self.num_heads, self.width // self.num_heads
         q = dense(self.names[0])(x_q).reshape(*x_q.shape[:2], h, dh)
         k = dense(self.names[1])(x_kv).reshape(*x_kv.shape[:2], h, dh)

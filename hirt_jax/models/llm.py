@@ -7,6 +7,7 @@ language_model/norm
 (RMSNorm, rotary position embeddings, SwiGLU, no biases; lm_head is not built: HiRT reads
 the last hidden states, paper eqs. 1-3.)
 """
+
 from __future__ import annotations
 
 import jax
@@ -41,9 +42,16 @@ class LlamaLayer(nn.Module):
         c, r = self.cfg, self.lora
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         h = RMSNorm(c.rms_eps, name="input_layernorm", **kw)(x)
-        h = MHA(c.width, c.num_heads, names=("q_proj", "k_proj", "v_proj", "o_proj"), use_bias=False,
-                lora_rank=r.rank, lora_alpha=r.alpha, name="self_attn", **kw)(
-                    h, h, mask, rope_positions=positions, rope_theta=c.rope_theta)
+        h = MHA(
+            c.width,
+            c.num_heads,
+            names=("q_proj", "k_proj", "v_proj", "o_proj"),
+            use_bias=False,
+            lora_rank=r.rank,
+            lora_alpha=r.alpha,
+            name="self_attn",
+            **kw,
+        )(h, h, mask, rope_positions=positions, rope_theta=c.rope_theta)
         x = x + h
         return x + LlamaMLP(c, r, name="mlp", **kw)(RMSNorm(c.rms_eps, name="post_attention_layernorm", **kw)(x))
 
@@ -53,6 +61,7 @@ class LlamaModel(nn.Module):
 
     Causal attention over [prefix, tokens]; text padding (token 0) is masked as keys.
     """
+
     cfg: LMConfig
     lora: LoRAConfig
     dtype: Dtype = jnp.float32

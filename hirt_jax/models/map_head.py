@@ -1,6 +1,7 @@
 """MAP: multi-head attention pooling (Lee et al. 2019; big_vision style), used by both the
 VLM (pooling the LM's last hidden states into the latent) and the fast policy (action head).
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -17,6 +18,7 @@ class MAPHead(nn.Module):
 
     out = a + MLP(LN(a)), a = MHA(probe, x, mask). Masked tokens cannot change the output.
     """
+
     num_heads: int
     mlp_dim: int
     num_probes: int = 1
@@ -29,7 +31,9 @@ class MAPHead(nn.Module):
         probe = self.param("probe", nn.initializers.xavier_uniform(), (1, self.num_probes, d), self.param_dtype)
         probe = jnp.broadcast_to(probe.astype(self.dtype), (b, self.num_probes, d))
         m = None if mask is None else key_mask(mask.astype(bool))
-        a = MHA(d, self.num_heads, dtype=self.dtype, param_dtype=self.param_dtype, name="attn")(probe, x.astype(self.dtype), m)
+        a = MHA(d, self.num_heads, dtype=self.dtype, param_dtype=self.param_dtype, name="attn")(
+            probe, x.astype(self.dtype), m
+        )
         y = nn.LayerNorm(dtype=self.dtype, param_dtype=self.param_dtype, name="layernorm")(a)
         y = nn.Dense(self.mlp_dim, dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_fc1")(y)
         y = nn.Dense(d, dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_fc2")(gelu(y))

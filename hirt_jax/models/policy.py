@@ -10,6 +10,7 @@ normalised by train_lib's dataset statistics (roughly zero-mean unit-variance), 
 bound would either clip valid targets or be arbitrary; the env clips the de-normalised
 action to max_delta anyway.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -23,6 +24,7 @@ from hirt_jax.models.map_head import MAPHead
 
 class PolicyLayer(nn.Module):
     """Pre-LN transformer layer: x [B, N, D], mask [B, N], cond [B, M, D] or None -> [B, N, D]."""
+
     num_heads: int
     mlp_dim: int
     dtype: object = jnp.float32
@@ -66,6 +68,7 @@ def _heads(x, cfg, kw, with_aux):
 class FastPolicy(nn.Module):
     """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, 3], [B]) f32
     (+ the aux target prediction [B, 3] with `with_aux`)."""
+
     cfg: HiRTConfig
 
     @nn.compact
@@ -81,17 +84,19 @@ class FastPolicy(nn.Module):
         z = latent.astype(kw["dtype"])
         imgs = frames.reshape(b, t, hh, ww, v, 3).transpose(0, 1, 4, 2, 3, 5).reshape(b * t * v, hh, ww, 3)
         zr = jnp.repeat(z, t * v, axis=0)
-        fmap = FiLMEfficientNet(p, name="cnn", **kw)(imgs, zr)                    # [B*T*V, h, w, C]
+        fmap = FiLMEfficientNet(p, name="cnn", **kw)(imgs, zr)  # [B*T*V, h, w, C]
         s = fmap.shape[1] * fmap.shape[2]
         if s * v > p.max_spatial_tokens:
             raise ValueError(f"policy: {s * v} tokens per frame > max_spatial_tokens {p.max_spatial_tokens}")
         d = p.token_dim
         x = nn.Dense(d, name="token_proj", **kw)(fmap.reshape(b, t, v * s, fmap.shape[-1]))  # [B, T, V*S, D]
         temb = self.param("temporal_embedding", nn.initializers.normal(0.02), (p.context_len, d), kw["param_dtype"])
-        semb = self.param("spatial_embedding", nn.initializers.normal(0.02), (p.max_spatial_tokens, d), kw["param_dtype"])
+        semb = self.param(
+            "spatial_embedding", nn.initializers.normal(0.02), (p.max_spatial_tokens, d), kw["param_dtype"]
+        )
         x = x + temb[:t][None, :, None].astype(x.dtype) + semb[: v * s][None, None].astype(x.dtype)
         x = x.reshape(b, t * v * s, d)
-        mask = jnp.repeat(frame_mask.astype(bool), v * s, axis=1)                 # [B, T*V*S]
+        mask = jnp.repeat(frame_mask.astype(bool), v * s, axis=1)  # [B, T*V*S]
         cond = nn.Dense(d, name="cond_proj", **kw)(z)[:, None] if c.use_cross_attn else None
         for i in range(p.num_layers):
             x = PolicyLayer(p.num_heads, p.mlp_dim, name=f"layers_{i}", **kw)(x, mask, cond)
@@ -101,12 +106,13 @@ class FastPolicy(nn.Module):
             prefix = nn.Dense(d, name="prefix_proj", **kw)(z)[:, None]
             x = jnp.concatenate([prefix, x], axis=1)
             mask = jnp.concatenate([jnp.ones((b, 1), bool), mask], axis=1)
-        pooled = MAPHead(p.map_heads, p.map_mlp_dim, name="map", **kw)(x, mask)   # [B, D]
+        pooled = MAPHead(p.map_heads, p.map_mlp_dim, name="map", **kw)(x, mask)  # [B, D]
         return _heads(pooled, c, kw, with_aux)
 
 
 class LatentActionHead(nn.Module):
     """vanilla-vla: (frames, frame_mask ignored; latent [B, Dz]) -> ([B, 3], [B]) f32."""
+
     cfg: HiRTConfig
 
     @nn.compact

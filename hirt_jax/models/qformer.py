@@ -7,6 +7,7 @@ qformer/encoder/layer_{i}/{intermediate_query/dense, output_query/{dense, LayerN
 qformer/encoder/layer_{i}/{intermediate/dense, output/{dense, LayerNorm}}              (text tokens)
 ``query_tokens`` lives one level up, in the VLM (as in HF).
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -18,6 +19,7 @@ from hirt_jax.models.layers import MHA, Dtype, LoRADense, gelu, key_mask
 
 class BertAttention(nn.Module):
     """Post-LN BERT attention block: LN(x + dense(MHA(x, kv)))."""
+
     cfg: QFormerConfig
     lora: LoRAConfig
     dtype: Dtype = jnp.float32
@@ -27,13 +29,22 @@ class BertAttention(nn.Module):
     def __call__(self, x, kv, mask=None):
         c, r = self.cfg, self.lora
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        a = MHA(c.width, c.num_heads, names=("query", "key", "value", "-"), out_proj=False,
-                lora_rank=r.rank, lora_alpha=r.alpha, name="attention", **kw)(x, kv, mask)
+        a = MHA(
+            c.width,
+            c.num_heads,
+            names=("query", "key", "value", "-"),
+            out_proj=False,
+            lora_rank=r.rank,
+            lora_alpha=r.alpha,
+            name="attention",
+            **kw,
+        )(x, kv, mask)
         return BertOutput(c, r, name="output", **kw)(a, x)
 
 
 class BertOutput(nn.Module):
     """LN(residual + dense(h)) -> [B, N, width]."""
+
     cfg: QFormerConfig
     lora: LoRAConfig
     dtype: Dtype = jnp.float32
@@ -41,10 +52,12 @@ class BertOutput(nn.Module):
 
     @nn.compact
     def __call__(self, h, residual):
-        y = LoRADense(self.cfg.width, True, self.lora.rank, self.lora.alpha, self.dtype,
-                      self.param_dtype, name="dense")(h)
-        return nn.LayerNorm(epsilon=self.cfg.layer_norm_eps, dtype=self.dtype,
-                            param_dtype=self.param_dtype, name="LayerNorm")(y + residual)
+        y = LoRADense(
+            self.cfg.width, True, self.lora.rank, self.lora.alpha, self.dtype, self.param_dtype, name="dense"
+        )(h)
+        return nn.LayerNorm(
+            epsilon=self.cfg.layer_norm_eps, dtype=self.dtype, param_dtype=self.param_dtype, name="LayerNorm"
+        )(y + residual)
 
 
 class BertIntermediate(nn.Module):
@@ -55,8 +68,11 @@ class BertIntermediate(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return gelu(LoRADense(self.cfg.mlp_dim, True, self.lora.rank, self.lora.alpha, self.dtype,
-                              self.param_dtype, name="dense")(x))
+        return gelu(
+            LoRADense(
+                self.cfg.mlp_dim, True, self.lora.rank, self.lora.alpha, self.dtype, self.param_dtype, name="dense"
+            )(x)
+        )
 
 
 class QFormerLayer(nn.Module):
@@ -91,8 +107,14 @@ class QFormerEncoder(nn.Module):
     @nn.compact
     def __call__(self, x, self_mask, image_tokens, num_queries):
         for i in range(self.cfg.num_layers):
-            x = QFormerLayer(self.cfg, self.lora, i % self.cfg.cross_attention_frequency == 0,
-                             self.dtype, self.param_dtype, name=f"layer_{i}")(x, self_mask, image_tokens, num_queries)
+            x = QFormerLayer(
+                self.cfg,
+                self.lora,
+                i % self.cfg.cross_attention_frequency == 0,
+                self.dtype,
+                self.param_dtype,
+                name=f"layer_{i}",
+            )(x, self_mask, image_tokens, num_queries)
         return x
 
 
@@ -121,6 +143,7 @@ class QFormer(nn.Module):
     Queries and instruction tokens attend jointly (text padding masked); queries alone
     cross-attend to the image every ``cross_attention_frequency`` layers.
     """
+
     cfg: QFormerConfig
     lora: LoRAConfig
     dtype: Dtype = jnp.float32
@@ -133,5 +156,6 @@ class QFormer(nn.Module):
         x = QFormerEmbeddings(self.cfg, name="embeddings", **kw)(tokens, query_embeds)
         mask = jnp.concatenate([jnp.ones((b, nq), bool), tokens != 0], axis=1)
         x = QFormerEncoder(self.cfg, self.lora, name="encoder", **kw)(
-            x, key_mask(mask), image_tokens.astype(self.dtype), nq)
+            x, key_mask(mask), image_tokens.astype(self.dtype), nq
+        )
         return x[:, :nq]

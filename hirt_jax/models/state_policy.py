@@ -12,6 +12,7 @@ implements the Models API of docs/ARCHITECTURE.md, so `train_lib.train` trains i
 The instruction embedding (mean of learned byte embeddings) lets one model serve several
 task families; the target itself comes from the state, so no grounding is learned here.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,8 +24,8 @@ import jax.numpy as jnp
 
 from hirt_jax import text as _text
 
-STATE_DIM = 7        # ee_pos 3 + finger_width 1 + target_pos 3
-STATE_SCALE = 10.0   # metres -> decimetres: inputs of order 1
+STATE_DIM = 7  # ee_pos 3 + finger_width 1 + target_pos 3
+STATE_SCALE = 10.0  # metres -> decimetres: inputs of order 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +66,7 @@ class _Instruction(nn.Module):
     latent_dim: int
 
     @nn.compact
-    def __call__(self, tokens):                       # int32 [B, L] -> f32 [B, latent_dim]
+    def __call__(self, tokens):  # int32 [B, L] -> f32 [B, latent_dim]
         emb = nn.Embed(_text.VOCAB_SIZE, 32, name="embed")(tokens)
         m = (tokens != _text.PAD_ID)[..., None].astype(emb.dtype)
         pooled = (emb * m).sum(1) / jnp.maximum(m.sum(1), 1.0)
@@ -77,7 +78,7 @@ class _MLP(nn.Module):
     depth: int
 
     @nn.compact
-    def __call__(self, state, latent):                # f32 [B, F], [B, Dz] -> [B, 4]
+    def __call__(self, state, latent):  # f32 [B, F], [B, Dz] -> [B, 4]
         x = jnp.concatenate([state * STATE_SCALE, latent], -1)
         for i in range(self.depth):
             x = nn.gelu(nn.Dense(self.hidden, name=f"fc{i}")(x))
@@ -88,25 +89,25 @@ def init_params(cfg: StatePolicyConfig, key: jax.Array) -> dict:
     k1, k2 = jax.random.split(key)
     tokens = jnp.ones((1, cfg.max_text_len), jnp.int32)
     vlm = _Instruction(cfg.latent_dim).init(k1, tokens)["params"]
-    pol = _MLP(cfg.hidden, cfg.depth).init(k2, jnp.zeros((1, STATE_DIM)),
-                                            jnp.zeros((1, cfg.latent_dim)))["params"]
+    pol = _MLP(cfg.hidden, cfg.depth).init(k2, jnp.zeros((1, STATE_DIM)), jnp.zeros((1, cfg.latent_dim)))["params"]
     return {"vlm": vlm, "policy": pol}
 
 
-def vlm_latent(cfg: StatePolicyConfig, params: Any, image: jax.Array, tokens: jax.Array,
-               qformer_tokens: jax.Array | None = None) -> jax.Array:
+def vlm_latent(
+    cfg: StatePolicyConfig, params: Any, image: jax.Array, tokens: jax.Array, qformer_tokens: jax.Array | None = None
+) -> jax.Array:
     """image ignored; tokens int32 [B, L] -> f32 [B, latent_dim]."""
     del image, qformer_tokens
     return _Instruction(cfg.latent_dim).apply({"params": params["vlm"]}, tokens)
 
 
-def policy_action(cfg: StatePolicyConfig, params: Any, frames: jax.Array, frame_mask: jax.Array,
-                  latent: jax.Array) -> tuple[jax.Array, jax.Array]:
+def policy_action(
+    cfg: StatePolicyConfig, params: Any, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """frames f32 [B, T, STATE_DIM] (the newest step last), frame_mask ignored (the newest
     step is always valid) -> (dxyz f32 [B, 3] normalised, grip logit f32 [B])."""
     del frame_mask
-    out = _MLP(cfg.hidden, cfg.depth).apply({"params": params["policy"]},
-                                            frames[:, -1].astype(jnp.float32), latent)
+    out = _MLP(cfg.hidden, cfg.depth).apply({"params": params["policy"]}, frames[:, -1].astype(jnp.float32), latent)
     return out[:, :3], out[:, 3]
 
 

@@ -6,13 +6,15 @@ Params are built abstractly (jax.eval_shape), so instructblip-7b needs no memory
 FLOPs come from XLA's cost analysis of the lowered jitted functions
 (``jax.jit(f).lower(...).cost_analysis()["flops"]``), batch 1 by default.
 """
+
 from __future__ import annotations
 
 import argparse
 import functools
 
 from envs_mjx import runtime
-runtime.setup()   # before jax: XLA flags, third-party noise filters
+
+runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax
 import jax.numpy as jnp
 from flax import traverse_util
@@ -68,8 +70,10 @@ def _fmt(n: float) -> str:
 def summarize(preset: str, variant: str = "hirt", batch: int = 1, image: int = 64, flops: bool = True) -> str:
     cfg = get_config(preset, variant)
     params = abstract_params(cfg)
-    lines = [f"preset={preset} variant={variant} compute_dtype={cfg.compute_dtype}",
-             f"{'module':<34}{'params':>14}{'trainable':>14}"]
+    lines = [
+        f"preset={preset} variant={variant} compute_dtype={cfg.compute_dtype}",
+        f"{'module':<34}{'params':>14}{'trainable':>14}",
+    ]
     tot = {"vlm": [0, 0], "policy": [0, 0]}
     for name, n, t in module_counts(cfg, params):
         lines.append(f"{name:<34}{n:>14,}{t:>14,}")
@@ -79,8 +83,10 @@ def summarize(preset: str, variant: str = "hirt", batch: int = 1, image: int = 6
         lines.append(f"{'TOTAL ' + k:<34}{n:>14,}{t:>14,}   ({_fmt(n)})")
     if flops:
         fv, fp = flops_per_call(cfg, params, batch, image)
-        lines.append(f"FLOPs per call (batch {batch}): vlm_latent {_fmt(fv or 0)}  "
-                     f"policy_action {_fmt(fp or 0)} (T={cfg.context_len}, {image}x{image})")
+        lines.append(
+            f"FLOPs per call (batch {batch}): vlm_latent {_fmt(fv or 0)}  "
+            f"policy_action {_fmt(fp or 0)} (T={cfg.context_len}, {image}x{image})"
+        )
     return "\n".join(lines)
 
 

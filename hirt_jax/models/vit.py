@@ -5,6 +5,7 @@ vision_model/encoder/layers_{i}/{layer_norm1, self_attn/{qkv, q_bias, v_bias, pr
                                  layer_norm2, mlp/{fc1, fc2}}
 vision_model/post_layernorm
 """
+
 from __future__ import annotations
 
 import jax
@@ -37,8 +38,15 @@ class VisionEmbeddings(nn.Module):
         """x f32 [B, S, S, 3] -> [B, 1 + (S/p)^2, D]."""
         c = self.cfg
         p = c.patch_size
-        x = nn.Conv(c.width, (p, p), (p, p), padding="VALID", dtype=self.dtype,
-                    param_dtype=self.param_dtype, name="patch_embedding")(x.astype(self.dtype))
+        x = nn.Conv(
+            c.width,
+            (p, p),
+            (p, p),
+            padding="VALID",
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="patch_embedding",
+        )(x.astype(self.dtype))
         b = x.shape[0]
         x = x.reshape(b, -1, c.width)
         n = x.shape[1] + 1
@@ -112,6 +120,7 @@ class VisionEncoder(nn.Module):
 
 class VisionTransformer(nn.Module):
     """image uint8 [B, H, W, 3] -> tokens [B, 1 + N_patches, D_vit] (after post_layernorm)."""
+
     cfg: ViTConfig
     lora: LoRAConfig
     dtype: Dtype = jnp.float32

@@ -10,6 +10,7 @@ language model and ``qformer_tokens`` (BERT ids) the instruction-aware Q-Former;
 ``qformer_tokens`` is None the same array feeds both (the byte-level default). Id 0 is padding
 in both streams (masked as attention keys).
 """
+
 from __future__ import annotations
 
 import jax
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from hirt_jax.models.config import HiRTConfig
-from hirt_jax.models.layers import MHA, Dtype, gelu, key_mask, to_dtype
+from hirt_jax.models.layers import MHA, gelu, key_mask, to_dtype
 from hirt_jax.models.llm import LlamaModel
 from hirt_jax.models.map_head import MAPHead
 from hirt_jax.models.qformer import QFormer
@@ -47,6 +48,7 @@ class VLMLatent(nn.Module):
     ``tokens`` are the LM ids; ``qformer_tokens`` the Q-Former ids (None: reuse ``tokens``).
     The image is resized bicubically to ``cfg.vit.image_size`` (InstructBLIP's processor).
     """
+
     cfg: HiRTConfig
 
     @nn.compact
@@ -57,13 +59,14 @@ class VLMLatent(nn.Module):
         if qformer_tokens.shape[0] != tokens.shape[0]:
             raise ValueError(f"qformer_tokens batch {qformer_tokens.shape[0]} != tokens batch {tokens.shape[0]}")
         image = resize_image_bicubic(image, c.vit.image_size)
-        img = VisionTransformer(c.vit, c.lora, name="vision_model", **kw)(image)          # [B, N, D_vit]
-        q = self.param("query_tokens", nn.initializers.normal(0.02),
-                       (1, c.qformer.num_queries, c.qformer.width), kw["param_dtype"])
+        img = VisionTransformer(c.vit, c.lora, name="vision_model", **kw)(image)  # [B, N, D_vit]
+        q = self.param(
+            "query_tokens", nn.initializers.normal(0.02), (1, c.qformer.num_queries, c.qformer.width), kw["param_dtype"]
+        )
         q = jnp.broadcast_to(q, (image.shape[0],) + q.shape[1:])
-        qo = QFormer(c.qformer, c.lora, name="qformer", **kw)(img, qformer_tokens, q)        # [B, Q, W_qf]
-        prefix = nn.Dense(c.lm.width, name="language_projection", **kw)(qo)                  # [B, Q, W_lm]
-        h, valid = LlamaModel(c.lm, c.lora, name="language_model", **kw)(prefix, tokens)    # [B, Q+L, W_lm]
+        qo = QFormer(c.qformer, c.lora, name="qformer", **kw)(img, qformer_tokens, q)  # [B, Q, W_qf]
+        prefix = nn.Dense(c.lm.width, name="language_projection", **kw)(qo)  # [B, Q, W_lm]
+        h, valid = LlamaModel(c.lm, c.lora, name="language_model", **kw)(prefix, tokens)  # [B, Q+L, W_lm]
         pooled = MAPHead(c.vlm_map.num_heads, c.vlm_map.mlp_dim, name="map", **kw)(h, valid)  # [B, W_lm]
         return nn.Dense(c.latent_dim, name="latent_proj", **kw)(pooled)
 
@@ -73,26 +76,30 @@ class TextEncoder(nn.Module):
 
     Embedding + learned positions + pre-LN bidirectional transformer (pad-masked) + MAP.
     """
+
     cfg: HiRTConfig
 
     @nn.compact
     def __call__(self, image, tokens, qformer_tokens=None):
-        del image, qformer_tokens   # one text stream: the LM ids
+        del image, qformer_tokens  # one text stream: the LM ids
         c, t = self.cfg, self.cfg.text_encoder
         kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
         L = tokens.shape[1]
         x = nn.Embed(c.lm.vocab_size, t.width, name="embed_tokens", **kw)(tokens)
         if L > c.max_text_len:
             raise ValueError(f"rt1 text encoder: {L} tokens > max_text_len {c.max_text_len}")
-        pos = self.param("position_embedding", nn.initializers.normal(0.02), (c.max_text_len, t.width),
-                         kw["param_dtype"])
+        pos = self.param(
+            "position_embedding", nn.initializers.normal(0.02), (c.max_text_len, t.width), kw["param_dtype"]
+        )
         x = (x + pos[:L][None].astype(x.dtype)).astype(kw["dtype"])
         valid = tokens != 0
         for i in range(t.depth):
             h = nn.LayerNorm(name=f"layers_{i}_ln1", **kw)(x)
             x = x + MHA(t.width, t.num_heads, name=f"layers_{i}_attn", **kw)(h, h, key_mask(valid))
             h = nn.LayerNorm(name=f"layers_{i}_ln2", **kw)(x)
-            h = nn.Dense(t.width, name=f"layers_{i}_fc2", **kw)(gelu(nn.Dense(t.mlp_dim, name=f"layers_{i}_fc1", **kw)(h)))
+            h = nn.Dense(t.width, name=f"layers_{i}_fc2", **kw)(
+                gelu(nn.Dense(t.mlp_dim, name=f"layers_{i}_fc1", **kw)(h))
+            )
             x = x + h
         x = nn.LayerNorm(name="norm", **kw)(x)
         pooled = MAPHead(t.num_heads, t.mlp_dim, name="map", **kw)(x, valid)

@@ -4,6 +4,7 @@
 InstructBLIP checkpoint directory or an Orbax checkpoint written by
 ``convert_instructblip(..., save_to=...)``. See docs/PRETRAINED.md.
 """
+
 from hirt_jax.weights.instructblip import (  # noqa: F401
     WeightConversionError,
     convert_instructblip,

@@ -16,6 +16,7 @@ Every checkpoint tensor is accounted for: it is either converted or skipped *by 
 its logits). Unknown, missing or mis-shaped tensors raise :class:`WeightConversionError`
 listing all of them.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,7 +24,7 @@ import json
 import os
 import struct
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -50,19 +51,43 @@ class WeightConversionError(ValueError):
 # Defaults of transformers' config classes (5.x), applied to fields a config.json omits
 # (older hub configs are sparse: e.g. the Vicuna text_config lists only a few fields).
 _VISION_DEFAULTS = dict(
-    hidden_size=1408, intermediate_size=6144, num_hidden_layers=39, num_attention_heads=16,
-    image_size=224, patch_size=14, hidden_act="gelu", layer_norm_eps=1e-6, qkv_bias=True,
+    hidden_size=1408,
+    intermediate_size=6144,
+    num_hidden_layers=39,
+    num_attention_heads=16,
+    image_size=224,
+    patch_size=14,
+    hidden_act="gelu",
+    layer_norm_eps=1e-6,
+    qkv_bias=True,
 )
 _QFORMER_DEFAULTS = dict(
-    vocab_size=30522, hidden_size=768, num_hidden_layers=12, num_attention_heads=12,
-    intermediate_size=3072, hidden_act="gelu", max_position_embeddings=512,
-    layer_norm_eps=1e-12, pad_token_id=0, cross_attention_frequency=2,
+    vocab_size=30522,
+    hidden_size=768,
+    num_hidden_layers=12,
+    num_attention_heads=12,
+    intermediate_size=3072,
+    hidden_act="gelu",
+    max_position_embeddings=512,
+    layer_norm_eps=1e-12,
+    pad_token_id=0,
+    cross_attention_frequency=2,
 )
 _LLAMA_DEFAULTS = dict(
-    vocab_size=32000, hidden_size=4096, intermediate_size=11008, num_hidden_layers=32,
-    num_attention_heads=32, num_key_value_heads=None, head_dim=None, hidden_act="silu",
-    max_position_embeddings=2048, rms_norm_eps=1e-6, rope_theta=10000.0,
-    attention_bias=False, mlp_bias=False, tie_word_embeddings=False,
+    vocab_size=32000,
+    hidden_size=4096,
+    intermediate_size=11008,
+    num_hidden_layers=32,
+    num_attention_heads=32,
+    num_key_value_heads=None,
+    head_dim=None,
+    hidden_act="silu",
+    max_position_embeddings=2048,
+    rms_norm_eps=1e-6,
+    rope_theta=10000.0,
+    attention_bias=False,
+    mlp_bias=False,
+    tie_word_embeddings=False,
 )
 
 
@@ -93,14 +118,14 @@ def read_hf_config(path: str | os.PathLike) -> HFInstructBlipConfig:
         raise WeightConversionError(f"no InstructBLIP config.json at {p}")
     raw = json.loads(p.read_text())
     if raw.get("model_type") != "instructblip":
-        raise WeightConversionError(
-            f"{p}: model_type is {raw.get('model_type')!r}, expected 'instructblip'")
+        raise WeightConversionError(f"{p}: model_type is {raw.get('model_type')!r}, expected 'instructblip'")
     text_raw = raw.get("text_config") or {}
     text_type = text_raw.get("model_type", "opt")
     if text_type != "llama":
         raise WeightConversionError(
             f"{p}: text_config.model_type {text_type!r} is not supported; only LLaMA/Vicuna "
-            "language models (e.g. Salesforce/instructblip-vicuna-7b) map onto the hirt_jax LM")
+            "language models (e.g. Salesforce/instructblip-vicuna-7b) map onto the hirt_jax LM"
+        )
     vision = _fill(raw.get("vision_config"), _VISION_DEFAULTS)
     qformer = _fill(raw.get("qformer_config"), _QFORMER_DEFAULTS)
     text = _fill(text_raw, _LLAMA_DEFAULTS)
@@ -116,11 +141,9 @@ def read_hf_config(path: str | os.PathLike) -> HFInstructBlipConfig:
         text["num_key_value_heads"] = text["num_attention_heads"]
     if text["head_dim"] is None:
         text["head_dim"] = text["hidden_size"] // text["num_attention_heads"]
-    for name, sec, act in (("vision", vision, "gelu"), ("qformer", qformer, "gelu"),
-                           ("text", text, "silu")):
+    for name, sec, act in (("vision", vision, "gelu"), ("qformer", qformer, "gelu"), ("text", text, "silu")):
         if sec["hidden_act"] != act:
-            raise WeightConversionError(
-                f"{p}: {name} hidden_act {sec['hidden_act']!r} unsupported (expected {act!r})")
+            raise WeightConversionError(f"{p}: {name} hidden_act {sec['hidden_act']!r} unsupported (expected {act!r})")
     if text["attention_bias"] or text["mlp_bias"]:
         raise WeightConversionError(f"{p}: LLaMA attention_bias / mlp_bias are not supported")
     if not vision["qkv_bias"]:
@@ -132,7 +155,9 @@ def read_hf_config(path: str | os.PathLike) -> HFInstructBlipConfig:
                     raise WeightConversionError(f"{p}: non-square vision {k} {sec[k]}")
                 sec[k] = int(sec[k][0])
     return HFInstructBlipConfig(
-        vision=vision, qformer=qformer, text=text,
+        vision=vision,
+        qformer=qformer,
+        text=text,
         num_query_tokens=int(raw.get("num_query_tokens", 32)),
         image_token_index=raw.get("image_token_index"),
     )
@@ -141,6 +166,7 @@ def read_hf_config(path: str | os.PathLike) -> HFInstructBlipConfig:
 # --------------------------------------------------------------------------------------
 # safetensors streaming
 # --------------------------------------------------------------------------------------
+
 
 def checkpoint_files(ckpt_dir: str | os.PathLike) -> list[Path]:
     """The safetensors files of a checkpoint directory, in shard order."""
@@ -151,8 +177,7 @@ def checkpoint_files(ckpt_dir: str | os.PathLike) -> list[Path]:
         names = sorted(set(weight_map.values()))
         missing = [n for n in names if not (d / n).is_file()]
         if missing:
-            raise WeightConversionError(
-                f"{d}: shards listed in model.safetensors.index.json are missing: {missing}")
+            raise WeightConversionError(f"{d}: shards listed in model.safetensors.index.json are missing: {missing}")
         return [d / n for n in names]
     single = d / "model.safetensors"
     if single.is_file():
@@ -161,8 +186,12 @@ def checkpoint_files(ckpt_dir: str | os.PathLike) -> list[Path]:
     if found:
         return found
     bins = sorted(d.glob("*.bin"))
-    hint = (" (found PyTorch .bin files: re-save them as safetensors, e.g. with "
-            "`model.save_pretrained(dir, safe_serialization=True)`)" if bins else "")
+    hint = (
+        " (found PyTorch .bin files: re-save them as safetensors, e.g. with "
+        "`model.save_pretrained(dir, safe_serialization=True)`)"
+        if bins
+        else ""
+    )
     raise WeightConversionError(f"{d}: no *.safetensors weights{hint}")
 
 
@@ -184,8 +213,7 @@ def iter_tensors(files: list[Path]) -> Iterator[tuple[str, np.ndarray]]:
         with safe_open(str(path), framework="np") as f:
             for name in f.keys():
                 if name in seen:
-                    raise WeightConversionError(
-                        f"tensor {name!r} appears in both {seen[name].name} and {path.name}")
+                    raise WeightConversionError(f"tensor {name!r} appears in both {seen[name].name} and {path.name}")
                 seen[name] = path
                 info = header[name]
                 if info["dtype"] == "BF16":
@@ -193,8 +221,9 @@ def iter_tensors(files: list[Path]) -> Iterator[tuple[str, np.ndarray]]:
 
                     b, e = info["data_offsets"]
                     shape = tuple(info["shape"])
-                    arr = np.fromfile(path, dtype=np.uint16, count=(e - b) // 2,
-                                      offset=data_start + b).view(ml_dtypes.bfloat16)
+                    arr = np.fromfile(path, dtype=np.uint16, count=(e - b) // 2, offset=data_start + b).view(
+                        ml_dtypes.bfloat16
+                    )
                     yield name, arr.reshape(shape)
                 else:
                     yield name, f.get_tensor(name)
@@ -214,6 +243,7 @@ def tensor_shapes(files: list[Path]) -> dict[str, tuple[int, ...]]:
 # config.json -> hirt_jax config overrides
 # --------------------------------------------------------------------------------------
 
+
 def vlm_config_from_hf(hf: HFInstructBlipConfig) -> dict[str, Any]:
     """``get_config`` overrides (``section__field``) that make our VLM match the checkpoint.
 
@@ -223,8 +253,10 @@ def vlm_config_from_hf(hf: HFInstructBlipConfig) -> dict[str, Any]:
     v, q, t = hf.vision, hf.qformer, hf.text
     problems = []
     if t["num_key_value_heads"] != t["num_attention_heads"]:
-        problems.append(f"text num_key_value_heads {t['num_key_value_heads']} != num_attention_heads "
-                        f"{t['num_attention_heads']} (grouped-query attention is not implemented)")
+        problems.append(
+            f"text num_key_value_heads {t['num_key_value_heads']} != num_attention_heads "
+            f"{t['num_attention_heads']} (grouped-query attention is not implemented)"
+        )
     if t["head_dim"] * t["num_attention_heads"] != t["hidden_size"]:
         problems.append(f"text head_dim {t['head_dim']} * heads != hidden_size {t['hidden_size']}")
     if t.get("tie_word_embeddings"):
@@ -232,19 +264,28 @@ def vlm_config_from_hf(hf: HFInstructBlipConfig) -> dict[str, Any]:
     if problems:
         raise WeightConversionError("unsupported InstructBLIP config: " + "; ".join(problems))
     return {
-        "vit__image_size": int(v["image_size"]), "vit__patch_size": int(v["patch_size"]),
-        "vit__width": int(v["hidden_size"]), "vit__depth": int(v["num_hidden_layers"]),
-        "vit__num_heads": int(v["num_attention_heads"]), "vit__mlp_dim": int(v["intermediate_size"]),
+        "vit__image_size": int(v["image_size"]),
+        "vit__patch_size": int(v["patch_size"]),
+        "vit__width": int(v["hidden_size"]),
+        "vit__depth": int(v["num_hidden_layers"]),
+        "vit__num_heads": int(v["num_attention_heads"]),
+        "vit__mlp_dim": int(v["intermediate_size"]),
         "vit__layer_norm_eps": float(v["layer_norm_eps"]),
-        "qformer__width": int(q["hidden_size"]), "qformer__num_layers": int(q["num_hidden_layers"]),
-        "qformer__num_heads": int(q["num_attention_heads"]), "qformer__mlp_dim": int(q["intermediate_size"]),
+        "qformer__width": int(q["hidden_size"]),
+        "qformer__num_layers": int(q["num_hidden_layers"]),
+        "qformer__num_heads": int(q["num_attention_heads"]),
+        "qformer__mlp_dim": int(q["intermediate_size"]),
         "qformer__num_queries": int(hf.num_query_tokens),
         "qformer__cross_attention_frequency": int(q["cross_attention_frequency"]),
-        "qformer__vocab_size": int(q["vocab_size"]), "qformer__max_position": int(q["max_position_embeddings"]),
+        "qformer__vocab_size": int(q["vocab_size"]),
+        "qformer__max_position": int(q["max_position_embeddings"]),
         "qformer__layer_norm_eps": float(q["layer_norm_eps"]),
-        "lm__width": int(t["hidden_size"]), "lm__depth": int(t["num_hidden_layers"]),
-        "lm__num_heads": int(t["num_attention_heads"]), "lm__mlp_dim": int(t["intermediate_size"]),
-        "lm__vocab_size": int(t["vocab_size"]), "lm__rms_eps": float(t["rms_norm_eps"]),
+        "lm__width": int(t["hidden_size"]),
+        "lm__depth": int(t["num_hidden_layers"]),
+        "lm__num_heads": int(t["num_attention_heads"]),
+        "lm__mlp_dim": int(t["intermediate_size"]),
+        "lm__vocab_size": int(t["vocab_size"]),
+        "lm__rms_eps": float(t["rms_norm_eps"]),
         "lm__rope_theta": float(t["rope_theta"]),
     }
 
@@ -324,8 +365,10 @@ def plan_tensor(name: str, shape: tuple[int, ...], target: dict[tuple[str, ...],
         # bias (middle third) is dropped: it adds q.b_k, constant over keys for each query, which
         # the softmax cancels exactly, so dropping it never changes the output.
         d = shape[0] // 3
-        return [(parent[:-1] + ("q_bias",), lambda x, d=d: x[:d]),
-                (parent[:-1] + ("v_bias",), lambda x, d=d: x[2 * d:])]
+        return [
+            (parent[:-1] + ("q_bias",), lambda x, d=d: x[:d]),
+            (parent[:-1] + ("v_bias",), lambda x, d=d: x[2 * d :]),
+        ]
     if path in target:
         return [(path, None)]
     return None
@@ -342,8 +385,9 @@ def _target_shapes(cfg) -> dict[tuple[str, ...], tuple[int, ...]]:
 
     abstract = jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
     flat = traverse_util.flatten_dict(abstract["vlm"])
-    return {k: tuple(v.shape) for k, v in flat.items()
-            if k[0] in PRETRAINED_SUBTREES and k[-1] not in ("lora_a", "lora_b")}
+    return {
+        k: tuple(v.shape) for k, v in flat.items() if k[0] in PRETRAINED_SUBTREES and k[-1] not in ("lora_a", "lora_b")
+    }
 
 
 def _fmt(items, limit: int = 40) -> str:
@@ -357,6 +401,7 @@ def _fmt(items, limit: int = 40) -> str:
 # conversion
 # --------------------------------------------------------------------------------------
 
+
 def _np_dtype(dtype):
     if dtype in ("bfloat16", "bf16"):
         import ml_dtypes
@@ -365,9 +410,13 @@ def _np_dtype(dtype):
     return np.dtype(dtype)
 
 
-def convert_instructblip(ckpt_dir: str | os.PathLike, *, dtype: str = "float32",
-                         save_to: str | os.PathLike | None = None,
-                         preset: str = "tiny") -> tuple[dict, dict]:
+def convert_instructblip(
+    ckpt_dir: str | os.PathLike,
+    *,
+    dtype: str = "float32",
+    save_to: str | os.PathLike | None = None,
+    preset: str = "tiny",
+) -> tuple[dict, dict]:
     """Converts a HF InstructBLIP-Vicuna checkpoint directory.
 
     Args:
@@ -415,8 +464,9 @@ def convert_instructblip(ckpt_dir: str | os.PathLike, *, dtype: str = "float32",
             view = np.broadcast_to(np.zeros((), np.bool_), shape)  # shape only, no memory
             got = tuple(view.shape if fn is None else fn(view).shape)
             if got != target[path]:
-                misshaped.append(f"{name} {list(shape)} -> {'/'.join(path)}: expected "
-                                 f"{list(target[path])}, got {list(got)}")
+                misshaped.append(
+                    f"{name} {list(shape)} -> {'/'.join(path)}: expected {list(target[path])}, got {list(got)}"
+                )
             if path in filled:
                 unknown.append(f"{name} (duplicates {filled[path]} for {'/'.join(path)})")
             filled[path] = name
@@ -462,13 +512,19 @@ def merge_pretrained(vlm_params, pretrained) -> dict:
     base = traverse_util.flatten_dict(vlm_params)
     new = traverse_util.flatten_dict(pretrained)
     extra = sorted("/".join(k) for k in new if k not in base)
-    bad = sorted(f"{'/'.join(k)}: model {list(base[k].shape)}, weights {list(np.shape(v))}"
-                 for k, v in new.items() if k in base and tuple(base[k].shape) != tuple(np.shape(v)))
-    uncovered = sorted("/".join(k) for k in base if k not in new and k[0] in PRETRAINED_SUBTREES
-                       and k[-1] not in ("lora_a", "lora_b"))
+    bad = sorted(
+        f"{'/'.join(k)}: model {list(base[k].shape)}, weights {list(np.shape(v))}"
+        for k, v in new.items()
+        if k in base and tuple(base[k].shape) != tuple(np.shape(v))
+    )
+    uncovered = sorted(
+        "/".join(k) for k in base if k not in new and k[0] in PRETRAINED_SUBTREES and k[-1] not in ("lora_a", "lora_b")
+    )
     if extra or bad or uncovered:
-        msg = ["pretrained VLM weights do not fit the model (build the config with the "
-               "overrides load_vlm_weights returned):"]
+        msg = [
+            "pretrained VLM weights do not fit the model (build the config with the "
+            "overrides load_vlm_weights returned):"
+        ]
         if extra:
             msg.append("not in the model:" + _fmt(extra))
         if bad:
@@ -486,6 +542,7 @@ def merge_pretrained(vlm_params, pretrained) -> dict:
 # Orbax
 # --------------------------------------------------------------------------------------
 
+
 def save_orbax(path: str | os.PathLike, overrides: dict, params: dict, source: str = "") -> Path:
     """Writes ``path/params`` (Orbax PyTree checkpoint) and ``path/hirt_vlm_weights.json``."""
     import orbax.checkpoint as ocp
@@ -494,8 +551,7 @@ def save_orbax(path: str | os.PathLike, overrides: dict, params: dict, source: s
     path.mkdir(parents=True, exist_ok=True)
     ckptr = ocp.PyTreeCheckpointer()
     ckptr.save(path / "params", params, force=True)
-    meta = {"format": _META_FORMAT, "kind": "hirt_jax.vlm_pretrained", "source": source,
-            "overrides": overrides}
+    meta = {"format": _META_FORMAT, "kind": "hirt_jax.vlm_pretrained", "source": source, "overrides": overrides}
     (path / _META_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True))
     return path
 
@@ -526,7 +582,8 @@ def read_vlm_config(path: str | os.PathLike) -> tuple[dict, None]:
         return vlm_config_from_hf(read_hf_config(p)), None
     raise WeightConversionError(
         f"{p}: neither a Hugging Face InstructBLIP checkpoint (config.json + *.safetensors) nor an "
-        f"Orbax checkpoint written by hirt_jax.weights.convert_instructblip (with {_META_FILE})")
+        f"Orbax checkpoint written by hirt_jax.weights.convert_instructblip (with {_META_FILE})"
+    )
 
 
 def load_vlm_weights(path: str | os.PathLike, dtype: str = "float32") -> tuple[dict, dict]:
@@ -547,4 +604,5 @@ def load_vlm_weights(path: str | os.PathLike, dtype: str = "float32") -> tuple[d
         return convert_instructblip(p, dtype=dtype)
     raise WeightConversionError(
         f"{p}: neither a Hugging Face InstructBLIP checkpoint (config.json + *.safetensors) nor an "
-        f"Orbax checkpoint written by hirt_jax.weights.convert_instructblip (with {_META_FILE})")
+        f"Orbax checkpoint written by hirt_jax.weights.convert_instructblip (with {_META_FILE})"
+    )

@@ -15,6 +15,7 @@ Every output follows the project convention: int32 ``[B, L]``, right-padded with
 ``mask = tokens != 0``. For Vicuna id 0 is ``<unk>`` (never emitted: byte fallback) and for
 BERT id 0 is ``[PAD]``; a tokenizer that emits a real id 0 is refused rather than masked.
 """
+
 from __future__ import annotations
 
 import os
@@ -52,11 +53,13 @@ class _HFTokenizer:
             if len(ids) > max_len:
                 raise _text.TextTooLong(
                     f"instruction {texts[i]!r} needs {len(ids)} {self.source} tokens but the text "
-                    f"length is {max_len} (set max_text_len >= {len(ids)})")
+                    f"length is {max_len} (set max_text_len >= {len(ids)})"
+                )
             if (ids == PAD_ID).any() and not self._zero_is_pad_like:
                 raise ValueError(
                     f"{self.source}: token id 0 ({self._tk.id_to_token(0)!r}) appears in "
-                    f"{texts[i]!r}; it would be masked as padding (mask = tokens != 0)")
+                    f"{texts[i]!r}; it would be masked as padding (mask = tokens != 0)"
+                )
             out[i, : len(ids)] = ids
         return out
 
@@ -114,7 +117,10 @@ def load_tokenizer(ckpt_dir: str | os.PathLike | None = None) -> InstructionToke
         qf = _load_bert_vocab(q / "vocab.txt")
     missing = [n for n, t in (("tokenizer.json", lm), ("qformer_tokenizer/tokenizer.json", qf)) if t is None]
     if missing:
-        warnings.warn(f"{d}: no {', '.join(missing)}; using the byte-level tokenizer "
-                      "(hirt_jax.text) for that stream — its ids do not match the checkpoint's "
-                      "pretrained embeddings", stacklevel=2)
+        warnings.warn(
+            f"{d}: no {', '.join(missing)}; using the byte-level tokenizer "
+            "(hirt_jax.text) for that stream — its ids do not match the checkpoint's "
+            "pretrained embeddings",
+            stacklevel=2,
+        )
     return InstructionTokenizer(lm, qf)

@@ -301,7 +301,7 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
         tokenize=api.tokenize,
         tasks=tuple(meta.get("tasks") or ()),
         env_config=dict(meta.get("env_config") or {}),
-        vlm_every_step=bool(getattr(cfg, "vlm_every_step", False)),
+        vlm_every_step=bool(cfg.vlm_every_step),
         views=_policy_views(cfg),
         meta={**meta, "ckpt": os.path.abspath(ckpt_path)},
     )

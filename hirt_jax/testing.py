@@ -32,6 +32,7 @@ class ToyConfig:
     max_text_len: int = 32
     compute_dtype: str = "float32"
     policy_inputs = ("wrist",)  # the wrist camera only
+    aux_target = False  # no auxiliary target head
     vlm_every_step = False  # the VLM runs every k-th step (as HiRT's, but vanilla-vla's)
 
     def __post_init__(self):

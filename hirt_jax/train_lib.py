@@ -278,9 +278,7 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
             )
         arrays["state"] = D.policy_state(demos)
     if tcfg.aux_target_weight > 0:
-        if getattr(api, "policy_action_aux", None) is None or not getattr(
-            getattr(mcfg, "policy", None), "aux_target", False
-        ):
+        if api.policy_action_aux is None or not mcfg.aux_target:
             raise TrainError(
                 "aux_target_weight > 0 needs a model with an auxiliary target head (--set policy.aux_target=true)"
             )

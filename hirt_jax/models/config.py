@@ -183,6 +183,11 @@ class HiRTConfig:
         return self.variant in ("hirt", "hirt-ic", "hirt-as")
 
     @property
+    def aux_target(self) -> bool:
+        """True when the policy has the auxiliary target head (`policy.aux_target`)."""
+        return self.policy.aux_target
+
+    @property
     def num_views(self) -> int:
         return 2 if self.policy.use_front else 1
 

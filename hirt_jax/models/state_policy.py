@@ -40,6 +40,7 @@ class StatePolicyConfig:
     compute_dtype: str = "float32"
 
     async_sampling = True
+    aux_target = False
     vlm_every_step = False
     policy_inputs = ("state",)
 

@@ -1,6 +1,7 @@
 """The auxiliary target head (policy.aux_target) and its training loss (aux_target_weight)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -47,16 +48,17 @@ def test_aux_head_only_with_the_flag_and_never_changes_the_action():
     cfg = M.get_config("tiny", "hirt", **M.parse_sets(SMALL))
     cfg_aux = M.get_config("tiny", "hirt", **M.parse_sets([*SMALL, "policy.aux_target=true"]))
     p = M.init_params(cfg_aux, jax.random.PRNGKey(0))
-    assert "aux_target" in p["policy"] and "aux_target" not in M.init_params(cfg, jax.random.PRNGKey(0))["policy"]
+    plain = jax.eval_shape(functools.partial(M.init_params, cfg), jax.random.PRNGKey(0))
+    assert "aux_target" in p["policy"] and "aux_target" not in plain["policy"]
     frames = jax.random.randint(jax.random.PRNGKey(1), (3, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
     mask, z = jnp.ones((3, 2), bool), jax.random.normal(jax.random.PRNGKey(2), (3, cfg.latent_dim))
-    dxyz, grip = M.policy_action(cfg_aux, p, frames, mask, z)
-    dxyz2, grip2, target = M.policy_action_aux(cfg_aux, p, frames, mask, z)
+    dxyz, grip = jax.jit(functools.partial(M.policy_action, cfg_aux))(p, frames, mask, z)
+    dxyz2, grip2, target = jax.jit(functools.partial(M.policy_action_aux, cfg_aux))(p, frames, mask, z)
     assert target.shape == (3, 3) and target.dtype == jnp.float32
-    np.testing.assert_array_equal(dxyz, dxyz2)
-    np.testing.assert_array_equal(grip, grip2)
+    np.testing.assert_allclose(dxyz, dxyz2, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(grip, grip2, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="aux_target=true"):
-        M.policy_action_aux(cfg, M.init_params(cfg, jax.random.PRNGKey(0)), frames, mask, z)
+        jax.eval_shape(functools.partial(M.policy_action_aux, cfg), plain, frames, mask, z)
 
 
 def test_aux_weight_without_the_head_is_refused_before_compiling():

@@ -324,3 +324,22 @@ def test_bound_params_are_jit_arguments_not_constants():
         shard=False,
     )(keys, toks)
     np.testing.assert_allclose(np.asarray(a.actions), np.asarray(b.actions), rtol=1e-5, atol=1e-7)
+
+
+class NoStateEnv(FakeEnv):
+    """An env whose observations hold cameras only (no privileged state)."""
+
+    def _obs(self, pos, target, t, seed_byte):
+        obs = super()._obs(pos, target, t, seed_byte)
+        return {"front": obs["front"], "wrist": obs["wrist"]}
+
+
+def test_envs_without_privileged_state_roll_out_without_closest_approaches():
+    env = NoStateEnv(episode_length=6)
+    res = rollout(env, probe_vlm, probe_policy, _keys(range(2)), _tokens(2), Schedule.ideal(6, 2), T_CTX)
+    ref = rollout(
+        FakeEnv(episode_length=6), probe_vlm, probe_policy, _keys(range(2)), _tokens(2), Schedule.ideal(6, 2), T_CTX
+    )
+    assert res.near_target is None and res.near_distractor is None
+    np.testing.assert_array_equal(res.steps, ref.steps)
+    np.testing.assert_array_equal(res.success, ref.success)

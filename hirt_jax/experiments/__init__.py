@@ -1,0 +1,1 @@
+"""Experiments built on training and evaluation: `python -m hirt_jax.experiments.<name>`."""

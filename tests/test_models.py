@@ -230,6 +230,19 @@ def test_film_identity_at_init():
     np.testing.assert_allclose(cnn.apply(pc, imgs, z), cnn.apply(pc, imgs, 3 * z), atol=1e-6)
 
 
+def test_stem_stride_sets_the_feature_map_size():
+    cfg, _ = _model("hirt")
+    z = jnp.zeros((1, 16))
+    imgs = jnp.zeros((1, 32, 32, 3), jnp.uint8)
+    for stem, side in ((2, 32 // (2 * 8)), (1, 32 // 8)):
+        pc = dataclasses.replace(
+            cfg.policy, stem_stride=stem, stages=((1, 3, 2, 8, 1), (2, 3, 2, 8, 1), (2, 3, 2, 8, 1))
+        )
+        cnn = FiLMEfficientNet(pc)
+        shape = jax.eval_shape(lambda: cnn.init_with_output(jax.random.PRNGKey(0), imgs, z)[0]).shape
+        assert shape[1:3] == (side, side)
+
+
 def test_lora_at_init_equals_base():
     cfg, params = _model("hirt")
     cfg0 = dataclasses.replace(cfg, lora=dataclasses.replace(cfg.lora, rank=0))

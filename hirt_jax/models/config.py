@@ -112,6 +112,7 @@ class PolicyConfig:
     """Fast latent-conditioned policy: FiLM EfficientNet + transformer + MAP head."""
 
     stem_channels: int = 8
+    stem_stride: int = 2  # the first conv's stride (1 keeps objects of a few pixels whole)
     stages: tuple[Stage, ...] = ((1, 3, 1, 8, 1), (4, 3, 2, 16, 1), (4, 3, 2, 24, 1), (4, 3, 2, 32, 1))
     head_channels: int = 64  # final 1x1 conv; 0 = none
     se_ratio: float = 0.25

@@ -85,7 +85,7 @@ class MBConv(nn.Module):
 class FiLMEfficientNet(nn.Module):
     """(images uint8 [N, H, W, 3], z [N, Dz]) -> feature map [N, H/s, W/s, C_out]
 
-    s = 2 * prod(stage strides); C_out = head_channels (or the last stage's width if 0).
+    s = stem_stride * prod(stage strides); C_out = head_channels (or the last stage's width if 0).
     """
 
     cfg: PolicyConfig
@@ -98,7 +98,8 @@ class FiLMEfficientNet(nn.Module):
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         x = images.astype(jnp.float32) / 255.0
         x = ((x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)).astype(self.dtype)
-        x = nn.Conv(c.stem_channels, (3, 3), (2, 2), padding="SAME", use_bias=False, name="stem_conv", **kw)(x)
+        s = (c.stem_stride, c.stem_stride)
+        x = nn.Conv(c.stem_channels, (3, 3), s, padding="SAME", use_bias=False, name="stem_conv", **kw)(x)
         x = nn.swish(_gn(c.stem_channels, c.gn_groups, "stem_gn", kw)(x))
         z = z.astype(self.dtype)
         i = 0

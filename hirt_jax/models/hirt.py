@@ -60,7 +60,7 @@ class HiRT(nn.Module):
 def _dummy_inputs(cfg: HiRTConfig):
     # The policy's params do not depend on its image size; the smallest image its CNN maps to
     # one token keeps init valid for every image size the spatial table holds.
-    s, p = cfg.vit.image_size, 2 * math.prod(st[2] for st in cfg.policy.stages)
+    s, p = cfg.vit.image_size, cfg.policy.stem_stride * math.prod(st[2] for st in cfg.policy.stages)
     return (
         jnp.zeros((1, s, s, 3), jnp.uint8),
         jnp.ones((1, cfg.max_text_len), jnp.int32),

@@ -70,7 +70,9 @@ def curve(run_dir: str, episodes: int, batch_size: int = 64, log=print) -> list[
     return points
 
 
-def plot(points: list[dict], path: str, title: str) -> None:
+def plot(points: list[dict], path: str, title: str, val_losses: dict[int, float] | None = None) -> None:
+    """Two panels: every validation loss of the run (`val_losses`, else the points'), and the
+    points' pooled success with its 95 % Wilson interval."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,7 +80,11 @@ def plot(points: list[dict], path: str, title: str) -> None:
 
     steps = [p["step"] for p in points]
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
-    vs = [(p["step"], p["val_loss"]) for p in points if p["val_loss"] is not None]
+    vs = (
+        sorted(val_losses.items())
+        if val_losses
+        else [(p["step"], p["val_loss"]) for p in points if p["val_loss"] is not None]
+    )
     a.plot([s for s, _ in vs], [v for _, v in vs], "o-")
     a.set_xlabel("training step")
     a.set_ylabel("validation loss (BC)")
@@ -110,9 +116,11 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     os.makedirs(args.out, exist_ok=True)
+    losses = validation_losses(args.run)
     with open(os.path.join(args.out, "learning_curve.json"), "w") as f:
-        json.dump({"run": os.path.abspath(args.run), "points": points}, f, indent=1)
-    plot(points, os.path.join(args.out, "learning_curve.png"), args.title or os.path.basename(args.run.rstrip("/")))
+        json.dump({"run": os.path.abspath(args.run), "points": points, "val_losses": losses}, f, indent=1)
+    title = args.title or os.path.basename(args.run.rstrip("/"))
+    plot(points, os.path.join(args.out, "learning_curve.png"), title, losses)
     print(f"{'step':>6} {'val loss':>9} {'success':>9} {'95% CI':>14}")
     for q in points:
         v = f"{q['val_loss']:.3f}" if q["val_loss"] is not None else "-"

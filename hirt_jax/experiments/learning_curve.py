@@ -46,14 +46,14 @@ def pooled(records: list[dict]) -> dict:
     return {"successes": s, "episodes": n, "rate": s / n if n else 0.0, "ci95": [lo, hi]}
 
 
-def curve(run_dir: str, episodes: int, batch_size: int = 64, log=print) -> list[dict]:
+def curve(run_dir: str, episodes: int, val_losses: dict[int, float], batch_size: int = 64, log=print) -> list[dict]:
     """One point per kept checkpoint, oldest first: {step, val_loss, successes, episodes,
-    rate, ci95, per_task}. Raises E.EvalError on a bad run directory."""
+    rate, ci95, per_task}; val_losses: {step: loss} (`validation_losses`). Raises E.EvalError
+    on a bad run directory."""
     ckdir = os.path.join(run_dir, "checkpoints")
     steps = checkpoint.committed_steps(ckdir)
     if not steps:
         raise E.EvalError(f"no checkpoints under {ckdir!r}")
-    losses = validation_losses(run_dir)
     points = []
     for step in steps:
         recs = E.evaluate(
@@ -66,7 +66,7 @@ def curve(run_dir: str, episodes: int, batch_size: int = 64, log=print) -> list[
             log=log,
         )
         per_task = {r["task"]: [int(r["successes"]), int(r["episodes"])] for r in recs}
-        points.append({"step": step, "val_loss": losses.get(step), **pooled(recs), "per_task": per_task})
+        points.append({"step": step, "val_loss": val_losses.get(step), **pooled(recs), "per_task": per_task})
     return points
 
 
@@ -111,12 +111,12 @@ def main(argv=None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     try:
-        points = curve(args.run, args.episodes, args.batch_size, log=lambda *_: None)
+        losses = validation_losses(args.run)
+        points = curve(args.run, args.episodes, losses, args.batch_size, log=lambda *_: None)
     except E.EvalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     os.makedirs(args.out, exist_ok=True)
-    losses = validation_losses(args.run)
     with open(os.path.join(args.out, "learning_curve.json"), "w") as f:
         json.dump({"run": os.path.abspath(args.run), "points": points, "val_losses": losses}, f, indent=1)
     title = args.title or os.path.basename(args.run.rstrip("/"))

@@ -62,6 +62,7 @@ T=${TREC:-90} run -m envs_mjx.record --tasks ${RTASKS:-reach} --episodes-per-tas
 }
 part_models() {
 run bench/train_throughput.py --preset base --batch-size 256 --steps 20
+run bench/train_throughput.py --preset base --batch-size 256 --steps 20 --paths device --set compute_dtype=bfloat16
 run bench/vlm_interval_cost.py --vlm model --preset base --batch 256
 }
 ALL="parity render env env16k speed sweep record models"   # env4096 / latency: subsets of env / speed

@@ -2,11 +2,14 @@
 
   device: the dataset lives on the device; windows are gathered inside the jitted step
   host:   numpy gather on the host in a prefetch thread, batches put on the device(s)
-For each path: the data path alone (sampling + gather, no model) and the full train step.
-Prints one JSON object and a table.
+For each path: the data path alone (sampling + gather, no model) and the full train step,
+with the step's FLOPs from XLA's cost analysis and the model FLOP utilisation (MFU) against
+the card's dense bfloat16 peak (known cards, or --peak-tflops). Prints one JSON object and a
+table.
 
   python bench/train_throughput.py                       # tiny HiRT, batch 16, 64 px
   python bench/train_throughput.py --model toy --steps 50
+  python bench/train_throughput.py --preset base --set compute_dtype=bfloat16 --batch-size 64
 """
 
 from __future__ import annotations
@@ -27,6 +30,15 @@ import jax.numpy as jnp  # noqa: E402
 from hirt_jax import data as D  # noqa: E402
 from hirt_jax import train_config as TC  # noqa: E402
 from hirt_jax import train_lib as TL  # noqa: E402
+from hirt_jax.models.summary import _flops  # noqa: E402
+
+# Dense bfloat16 tensor-core peaks (TFLOP/s) by device kind, from the vendors' data sheets.
+BF16_PEAK_TFLOPS = (("H100 PCIe", 756.0), ("H100", 989.4), ("H200", 989.4), ("A100", 312.0))
+
+
+def bf16_peak_tflops(device_kind: str) -> float | None:
+    """The card's dense bfloat16 peak in TFLOP/s, or None for a device not in the table."""
+    return next((v for k, v in BF16_PEAK_TFLOPS if k in device_kind), None)
 
 
 def _time(fn, n: int, warmup: int = 2) -> float:
@@ -51,6 +63,7 @@ def bench(
     length: int,
     sets=(),
     paths=("device", "host"),
+    peak_tflops: float | None = None,
 ) -> dict:
     api = TC.model_api(model)
     demos = D.synthetic_demos(episodes, length, image_size)
@@ -64,6 +77,8 @@ def bench(
         "platform": jax.devices()[0].platform,
     }
     res["sets"] = list(sets)
+    peak = peak_tflops or bf16_peak_tflops(jax.devices()[0].device_kind)
+    res["peak_tflops_bf16"] = peak
     for path in paths:
         mcfg, tcfg = TC.make_configs(
             api, preset, variant, list(sets), steps=10_000, batch_size=batch, val_fraction=0.0, data_on_device=path
@@ -91,6 +106,8 @@ def bench(
         res[f"{path}_data_samples_per_s"] = round(steps * batch / dt, 1)
         # full train step
         state = TL.init_state(s)
+        data = s.arrays_dev if path == "device" else _first_batch(s)
+        flops = _flops(jax.jit(s.step_fn).lower(state, data, jnp.int32(0)))
         if path == "device":
 
             def one(i):
@@ -114,7 +131,19 @@ def bench(
                 loader.close()
         res[f"{path}_train_samples_per_s"] = round(steps * batch / dt, 1)
         res[f"{path}_train_step_ms"] = round(1000 * dt / steps, 2)
+        res[f"{path}_step_gflop"] = None if flops is None else round(flops / 1e9, 3)
+        tflops_s = None if flops is None else flops * steps / dt / 1e12
+        res[f"{path}_tflops_per_s"] = None if tflops_s is None else round(tflops_s, 3)
+        res[f"{path}_mfu"] = None if tflops_s is None or not peak else round(tflops_s / peak, 4)
     return res
+
+
+def _first_batch(s):
+    loader = TL.host_loader(s, 0)
+    try:
+        return next(loader)[1]
+    finally:
+        loader.close()
 
 
 def main(argv=None):
@@ -136,16 +165,32 @@ def main(argv=None):
         help="config override as in train.py (repeatable)",
     )
     p.add_argument("--paths", nargs="+", choices=("device", "host"), default=["device", "host"])
+    p.add_argument(
+        "--peak-tflops", type=float, default=None, help="the device's peak TFLOP/s for MFU (default: known GPUs)"
+    )
     a = p.parse_args(argv)
     r = bench(
-        a.model, a.preset, a.variant, a.batch_size, a.steps, a.image_size, a.episodes, a.length, a.sets, tuple(a.paths)
+        a.model,
+        a.preset,
+        a.variant,
+        a.batch_size,
+        a.steps,
+        a.image_size,
+        a.episodes,
+        a.length,
+        a.sets,
+        tuple(a.paths),
+        a.peak_tflops,
     )
     print(json.dumps(r))
-    print(f"\n{'path':8} {'data only (samples/s)':>22} {'train step (samples/s)':>23} {'step ms':>9}")
+    hdr = f"{'data only (samples/s)':>22} {'train step (samples/s)':>23} {'step ms':>9} {'GFLOP/step':>11} {'MFU':>7}"
+    print(f"\n{'path':8} {hdr}")
     for path in a.paths:
+        gf, mfu = r[path + "_step_gflop"], r[path + "_mfu"]
         print(
             f"{path:8} {r[path + '_data_samples_per_s']:>22.1f} {r[path + '_train_samples_per_s']:>23.1f} "
-            f"{r[path + '_train_step_ms']:>9.2f}"
+            f"{r[path + '_train_step_ms']:>9.2f} {'-' if gf is None else f'{gf:.2f}':>11} "
+            f"{'-' if mfu is None else f'{100 * mfu:.1f}%':>7}"
         )
     print(f"({r['model']}, batch {r['batch_size']}, {r['image_size']} px, {r['devices']})")
 

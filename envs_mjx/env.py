@@ -32,7 +32,7 @@ from mujoco import mjx
 
 from envs_mjx import controller as ctl
 from envs_mjx import panda
-from envs_mjx.tasks import COLOUR_NAMES, FAMILIES, SPLITS, TaskFamily, parse_task
+from envs_mjx.tasks import COLOUR_NAMES, FAMILIES, INSTRUCTION_SETS, SPLITS, TaskFamily, parse_task
 from envs_mjx.tasks.base import COLOURS
 
 # Scene colours (table, floor, backdrop) per split. `unseen-scene` draws from palettes that
@@ -65,8 +65,13 @@ class EnvConfig:
     shadows: bool = False
     solver_iterations: int = 4
     ls_iterations: int = 6
+    instructions: str = "train"  # which templates `instruction` draws (tasks.base.INSTRUCTION_SETS)
 
     def __post_init__(self):
+        if self.instructions not in INSTRUCTION_SETS:
+            raise ValueError(
+                f"EnvConfig.instructions={self.instructions!r} must be one of {', '.join(INSTRUCTION_SETS)}"
+            )
         if not (isinstance(self.image_size, int) and 8 <= self.image_size <= 1024):
             raise ValueError(f"EnvConfig.image_size={self.image_size!r} must be an int in [8, 1024]")
         if not (isinstance(self.n_substeps, int) and self.n_substeps >= 1):
@@ -314,11 +319,12 @@ class Env:
 
     def instruction(self, info_host: dict, rng: Any = 0) -> str:
         """Plain-text instruction for one episode. info_host: State.info (or its "task" dict)
-        as numpy for ONE env; rng: numpy Generator or int seed (picks the template)."""
+        as numpy for ONE env; rng: numpy Generator or int seed (picks the template of the
+        instruction set EnvConfig.instructions)."""
         tinfo = info_host.get("task", info_host)
         if not isinstance(rng, np.random.Generator):
             rng = np.random.default_rng(int(np.asarray(rng).reshape(-1)[0]) if np.ndim(rng) else int(rng))
-        return self.family.instruction(jax.tree_util.tree_map(np.asarray, tinfo), rng)
+        return self.family.instruction(jax.tree_util.tree_map(np.asarray, tinfo), rng, self.cfg.instructions)
 
     @property
     def expert(self) -> Callable:

@@ -43,6 +43,13 @@ def main(argv=None) -> int:
         default=0.0,
         help="DART noise: std (m) added to the executed expert Δxyz; labels stay clean (default 0)",
     )
+    p.add_argument(
+        "--instructions",
+        default="train",
+        choices=("train", "colour"),
+        help="instruction set: 'train' (the families' templates, default) or 'colour' (the bare goal colour "
+        "words: the target given); held-out paraphrases are never recorded",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_verbosity_args(p)
     a = p.parse_args(argv)
@@ -65,7 +72,7 @@ def main(argv=None) -> int:
             a.out,
             a.batch,
             a.seed_base,
-            EnvConfig(image_size=a.image_size),
+            EnvConfig(image_size=a.image_size, instructions=a.instructions),
             progress=not (a.no_progress or a.quiet),
             action_noise=a.action_noise,
             log=None if a.quiet else print,

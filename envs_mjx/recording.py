@@ -123,6 +123,8 @@ def record(
     cfg = cfg or EnvConfig()
     if not cfg.render:
         raise ValueError("record needs EnvConfig(render=True): demos store camera frames")
+    if cfg.instructions == "heldout":
+        raise ValueError("demos never use the held-out paraphrases (EnvConfig.instructions='heldout'); record 'train'")
     if episodes_per_task < 1 or batch < 1:
         raise ValueError("--episodes-per-task and --batch must be >= 1")
     if not 0.0 <= action_noise <= cfg.max_delta:

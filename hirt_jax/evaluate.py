@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
-from envs_mjx.tasks import SPLITS
+from envs_mjx.tasks import INSTRUCTION_SETS, SPLITS
 from hirt_jax import rollout as R
 from hirt_jax import speed
 from hirt_jax.text import TextTooLong, tokenize as _tokenize
@@ -131,12 +131,15 @@ def check_args(
     compile_workers: int | None = None,
     processes: int | None = None,
     out_dir: str | None = None,
+    instructions: str | None = None,
 ) -> tuple[int, ...]:
     """Refuse bad evaluation inputs before any work (EvalError, one line naming the input);
     returns the intervals as `check_intervals` does. `evaluate` and the CLIs call it first."""
     from envs_mjx._paths import dir_problem
 
     intervals = check_intervals(intervals)
+    if instructions is not None and instructions not in INSTRUCTION_SETS:
+        raise EvalError(f"unknown instruction set {instructions!r}; choose one of {', '.join(INSTRUCTION_SETS)}")
     if split not in SPLITS:
         raise EvalError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
     if latency_mode not in R.LATENCY_MODES:
@@ -197,6 +200,7 @@ class EvalSettings:
     speed_calls: int = 100
     with_baseline: bool = False
     compile_workers: int | None = None
+    instructions: str | None = None
 
     @classmethod
     def checked(cls, *, processes: int | None = None, with_baseline: bool = False, **kw) -> "EvalSettings":
@@ -224,6 +228,7 @@ class EvalSettings:
             speed_calls=int(self.speed_calls),
             with_baseline=bool(self.with_baseline),
             compile_workers=None if self.compile_workers is None else int(self.compile_workers),
+            instructions=self.instructions,
         )
 
 
@@ -512,7 +517,12 @@ def prepare(
     factory_path = None if env_factory is None else _import_path(env_factory)
     n_proc = _n_processes(processes, len(tasks), agent is None, env_factory, factory_path)
     if env_factory is None:
-        env_factory = _default_env_factory(resolved.env_config)
+        env_cfg = dict(resolved.env_config)
+        if settings.instructions is not None:
+            env_cfg["instructions"] = settings.instructions
+        env_factory = _default_env_factory(env_cfg)
+    elif settings.instructions is not None:
+        raise EvalError("instructions= applies to the default envs; build them into your env_factory instead")
     intervals = effective_intervals(
         resolved, settings.intervals, settings.latency_mode, source.baseline is not None, log
     )
@@ -978,6 +988,7 @@ def setting_record(
         "ckpt_step": None if zero else agent.meta.get("step"),
         "task": tp.task,
         "split": st.split,
+        "instructions": getattr(getattr(tp.env, "cfg", None), "instructions", None),
         "interval": int(setting.interval),
         "latency": int(setting.schedule.vlm_delay),
         "latency_mode": setting.latency_mode,
@@ -1079,6 +1090,7 @@ def evaluate(
     agent: "Agent | None" = None,
     random_weights: dict | None = None,
     processes: int | None = None,
+    instructions: str | None = None,
 ) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
@@ -1123,6 +1135,8 @@ def evaluate(
         Default: min(tasks, CPU count // 2, 8) when the agent and envs can be rebuilt in a
         child process (a checkpoint, the expert, the baseline or random_weights; default envs
         or a module-level env_factory) and the GPU is not preallocated, else 1.
+    instructions: the instruction set the envs draw from (`envs_mjx.tasks.base.INSTRUCTION_SETS`:
+        "train", "heldout" paraphrases, "colour" words); None: the checkpoint's (its demos').
     """
     settings = EvalSettings.checked(
         intervals=intervals,
@@ -1141,6 +1155,7 @@ def evaluate(
         with_baseline=with_baseline,
         compile_workers=compile_workers,
         processes=processes,
+        instructions=instructions,
     )
     source = AgentSource(ckpt_path, which, expert, baseline, random_weights)
     job = prepare(settings, source, tasks, agent=agent, env_factory=env_factory, processes=processes, log=log)

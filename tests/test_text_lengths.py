@@ -5,15 +5,17 @@ import itertools
 import pytest
 
 from envs_mjx.tasks import COLOUR_NAMES, FAMILIES
+from envs_mjx.tasks.base import INSTRUCTION_SETS
 from hirt_jax import text
 from hirt_jax.models import get_config
 
 
 def all_instructions():
-    """Every template of every family, filled with every colour word in every slot."""
+    """Every template of every instruction set of every family, filled with every colour word
+    in every slot."""
     out = set()
     for fam in FAMILIES.values():
-        for t in fam.instruction_templates:
+        for t in itertools.chain.from_iterable(fam().templates(w) for w in INSTRUCTION_SETS):
             slots = sorted({f"c{i}" for i in range(4) if f"{{c{i}}}" in t})
             for words in itertools.product(COLOUR_NAMES, repeat=len(slots)):
                 out.add(t.format(**dict(zip(slots, words))))

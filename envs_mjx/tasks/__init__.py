@@ -8,7 +8,16 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from envs_mjx.tasks.base import COLOUR_NAMES, FAMILIES, SPLITS, TaskArgs, TaskFamily, parse_task, register
+from envs_mjx.tasks.base import (
+    COLOUR_NAMES,
+    FAMILIES,
+    INSTRUCTION_SETS,
+    SPLITS,
+    TaskArgs,
+    TaskFamily,
+    parse_task,
+    register,
+)
 
 for _m in pkgutil.iter_modules(__path__):
     if not _m.name.startswith("_") and _m.name not in ("base",):
@@ -17,6 +26,7 @@ for _m in pkgutil.iter_modules(__path__):
 __all__ = [
     "COLOUR_NAMES",
     "FAMILIES",
+    "INSTRUCTION_SETS",
     "SPLITS",
     "TaskArgs",
     "TaskFamily",

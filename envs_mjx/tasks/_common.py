@@ -137,10 +137,11 @@ class ObjectFamily:
     def set_mocap(self, data, body: str, pos: jax.Array):
         return data.replace(mocap_pos=data.mocap_pos.at[self._mc[body]].set(pos))
 
-    def instruction(self, info_host: dict, rng) -> str:
+    def instruction(self, info_host: dict, rng, which: str = "train") -> str:
         ids = np.asarray(info_host["colour_ids"]).astype(int)
         words = {f"c{i}": COLOUR_NAMES[c] for i, c in enumerate(ids)}
-        return self.instruction_templates[int(rng.integers(len(self.instruction_templates)))].format(**words)
+        templates = self.templates(which)
+        return templates[int(rng.integers(len(templates)))].format(**words)
 
 
 def pin(fam, data, joints: tuple[str, ...], values: jax.Array):

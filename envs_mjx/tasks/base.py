@@ -37,6 +37,13 @@ COLOUR_NAMES = tuple(COLOURS)
 
 SPLITS = ("seen", "unseen-scene", "unseen-combo")
 
+# Which instructions an env draws (EnvConfig.instructions): "train", the family's
+# `instruction_templates` (demos and the default evaluation); "heldout", its
+# `heldout_templates`, paraphrases no demo ever uses (language generalisation); "colour", the
+# bare colour words of the goal (e.g. "red", "red green"): the target's identity handed to
+# the policy without the language around it.
+INSTRUCTION_SETS = ("train", "heldout", "colour")
+
 
 @dataclasses.dataclass(frozen=True)
 class TaskArgs:
@@ -61,6 +68,8 @@ class TaskFamily:
     n_colour_args: ClassVar[int] = 1  # how many colour words the task string takes
     episode_length: ClassVar[int] = 100  # control steps
     instruction_templates: ClassVar[tuple[str, ...]] = ()
+    # Paraphrases of the same goals, kept out of every demo (INSTRUCTION_SETS "heldout").
+    heldout_templates: ClassVar[tuple[str, ...]] = ()
     # Geom names coloured by `info["colour_ids"]`: entry i (a name, or a tuple of names for a
     # multi-geom object) gets COLOURS[colour_ids[i]]. Empty: the env uses the named geoms of
     # `scene_xml()` in document order, one per colour id.
@@ -109,8 +118,19 @@ class TaskFamily:
         """(privileged state, expert state) -> (action float32 [4], expert state)."""
         raise NotImplementedError
 
-    def instruction(self, info_host: dict, rng) -> str:
-        """Host-side: plain-text instruction for one episode (rng: numpy Generator)."""
+    def templates(self, which: str = "train") -> tuple[str, ...]:
+        """The instruction templates of one of INSTRUCTION_SETS ({c0}, {c1}: colour words)."""
+        if which == "train":
+            return self.instruction_templates
+        if which == "heldout":
+            return self.heldout_templates
+        if which == "colour":
+            return (" ".join(f"{{c{i}}}" for i in range(self.n_colour_args)),)
+        raise ValueError(f"unknown instruction set {which!r}; choose one of {', '.join(INSTRUCTION_SETS)}")
+
+    def instruction(self, info_host: dict, rng, which: str = "train") -> str:
+        """Host-side: plain-text instruction for one episode (rng: numpy Generator), drawn
+        from the templates of instruction set `which`."""
         raise NotImplementedError
 
 

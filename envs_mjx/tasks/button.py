@@ -53,6 +53,10 @@ class Button(C.ObjectFamily, TaskFamily):
         "press the {c0} button with the gripper",
         "hit the {c0} button",
     )
+    heldout_templates = (
+        "push the {c0} switch down",
+        "activate the {c0} button",
+    )
     coloured_geoms = tuple(f"button{i}_cap" for i in range(N_BUTTONS))
     _joints = tuple(f"button{i}_{a}" for i in range(N_BUTTONS) for a in ("x", "y", "press"))
     _mocaps = tuple(f"button{i}_base" for i in range(N_BUTTONS))

@@ -205,6 +205,10 @@ class DrawerOpen(_Drawer):
         "pull out the {c0} drawer",
         "slide the {c0} drawer open",
     )
+    heldout_templates = (
+        "draw the {c0} drawer out",
+        "tug the {c0} drawer open",
+    )
 
 
 @register
@@ -216,4 +220,8 @@ class DrawerClose(_Drawer):
         "push the {c0} drawer shut",
         "push in the {c0} drawer",
         "slide the {c0} drawer closed",
+    )
+    heldout_templates = (
+        "shut the {c0} drawer",
+        "press the {c0} drawer closed",
     )

@@ -34,6 +34,10 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
         "lift the sliding {c0} block",
         "catch and pick up the {c0} block",
     )
+    heldout_templates = (
+        "grasp the {c0} block while it moves",
+        "snatch the moving {c0} cube",
+    )
     coloured_geoms = ("block0_geom", "block1_geom")
     _joints = ("block0_x", "block0_y", "block0_z")
     _mocaps = ("block1",)
@@ -108,6 +112,10 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
         "touch the {c0} sphere",
         "move the gripper to the drifting {c0} ball",
         "go to the {c0} target",
+    )
+    heldout_templates = (
+        "follow and touch the {c0} ball",
+        "chase the {c0} ball with the gripper",
     )
     coloured_geoms = tuple(f"ball{i}_geom" for i in range(N_TARGETS))
     _mocaps = tuple(f"ball{i}" for i in range(N_TARGETS))

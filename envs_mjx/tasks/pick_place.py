@@ -31,6 +31,10 @@ class PickPlace(C.ObjectFamily, TaskFamily):
         "move the {c0} block onto the {c1} plate",
         "place the {c0} cube on the {c1} plate",
     )
+    heldout_templates = (
+        "set the {c0} block down on the {c1} dish",
+        "transfer the {c0} cube to the {c1} plate",
+    )
     coloured_geoms = ("block0_geom", "plate0_geom", "block1_geom", "plate1_geom")
     _joints = ("block0_x", "block0_y", "block0_z")
     _mocaps = ("block1", "plate0", "plate1")

@@ -98,6 +98,10 @@ class Push(C.ObjectFamily, TaskFamily):
         "push the {c0} cube into the {c1} area",
         "move the {c0} block to the {c1} target by pushing it",
     )
+    heldout_templates = (
+        "nudge the {c0} block into the {c1} zone",
+        "shove the {c0} cube over to the {c1} goal",
+    )
     coloured_geoms = ("block0_geom", "goal0_geom", "block1_geom", "goal1_geom")
     _joints = ("block0_x", "block0_y")
     _mocaps = ("block1", "goal0", "goal1")

@@ -35,6 +35,10 @@ class Reach(C.ObjectFamily, TaskFamily):
         "go to the {c0} circle",
         "reach for the {c0} spot on the table",
     )
+    heldout_templates = (
+        "bring the gripper over the {c0} disc",
+        "put the fingers on the {c0} dot",
+    )
     coloured_geoms = tuple(f"reach_disc{i}" for i in range(N_TARGETS))
     _mocaps = tuple(f"reach_target{i}" for i in range(N_TARGETS))
 

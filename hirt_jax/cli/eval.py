@@ -67,6 +67,13 @@ def parse_args(argv=None):
         default=None,
         help="worker processes, one group of tasks each (default: min(tasks, CPU count // 2, 8))",
     )
+    p.add_argument(
+        "--instructions",
+        default=None,
+        choices=("train", "heldout", "colour"),
+        help="instruction set: 'train' templates, 'heldout' paraphrases no demo uses, 'colour' words "
+        "(default: the checkpoint's demos')",
+    )
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
     from envs_mjx.console import add_verbosity_args
 
@@ -102,6 +109,7 @@ def main(argv=None) -> int:
         timings_ms=timings or None,
         compile_workers=a.compile_workers,
         processes=a.processes,
+        instructions=a.instructions,
         log=say,
     )
     records = []

@@ -204,9 +204,12 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         if "state" not in mcfg.policy_inputs:
             batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
         lf = functools.partial(loss_fn, api, mcfg, dtype, stats, aux_weight=tcfg.aux_target_weight)
-        # Frozen leaves (the base VLM under LoRA) get no gradient: XLA then drops their
-        # weight-gradient products, which otherwise are computed and thrown away.
-        (loss, aux), grads = jax.value_and_grad(lf, has_aux=True)(freeze(state["params"], trainable), batch)
+        # Frozen leaves (the base VLM under LoRA) are cut off the graph inside the differentiated
+        # function, so their gradients are zeros XLA never computes (stop_gradient applied to
+        # the argument outside would not: jax differentiates with respect to the argument).
+        (loss, aux), grads = jax.value_and_grad(lambda p, b: lf(freeze(p, trainable), b), has_aux=True)(
+            state["params"], batch
+        )
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         new = {"params": params, "opt_state": opt_state}

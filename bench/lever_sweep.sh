@@ -4,13 +4,13 @@
 # one line per run (steps, samples/s, validation losses, success and failure counts per task).
 #   usage: bash bench/lever_sweep.sh [LEVER_FILE]   (default bench/levers_reach_button.txt)
 #   each line of LEVER_FILE: NAME TRAIN.PY-FLAGS...  (added to --recipe $RECIPE)
-#   env: RECIPE (gpu), TASKS (reach,button), EPS demos per task (1000), STEPS (6000),
+#   env: RECIPE (gpu), TASKS (reach,button), EPS demos per task (1000), STEPS (4000),
 #        TRAIN_S cap per run in seconds (270), RECORD_S / EVAL_S caps of those phases (170 / 150),
 #        EVAL_EPS episodes per task (64), OUT (out/levers)
 set -uo pipefail
 LEVERS=${1:-bench/levers_reach_button.txt}
 OUT=${OUT:-out/levers}; mkdir -p "$OUT/logs"
-RECIPE=${RECIPE:-gpu}; TASKS=${TASKS:-reach,button}; EPS=${EPS:-1000}; STEPS=${STEPS:-6000}
+RECIPE=${RECIPE:-gpu}; TASKS=${TASKS:-reach,button}; EPS=${EPS:-1000}; STEPS=${STEPS:-4000}
 TRAIN_S=${TRAIN_S:-270}; RECORD_S=${RECORD_S:-170}; EVAL_S=${EVAL_S:-150}; EVAL_EPS=${EVAL_EPS:-64}
 WORK=${WORK:-$OUT/work}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false

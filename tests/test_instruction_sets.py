@@ -51,22 +51,13 @@ def _any_env(task, split):
 
 def test_evaluation_overrides_the_checkpoints_set():
     from hirt_jax import evaluate as E
-    from hirt_jax import rollout as R
+    from hirt_jax import harness
 
     with pytest.raises(E.EvalError, match="unknown instruction set 'words'"):
         E.check_args(instructions="words")
     st = E.EvalSettings.checked(episodes=2, instructions="heldout")
     assert E.EvalSettings.checked(**st.to_json()).instructions == "heldout"
-    agent = E.Agent(  # a learned agent's shape without weights: preparing compiles nothing
-        name="stub",
-        vlm_fn=R.null_vlm,
-        policy=E.zero_policy,
-        context=1,
-        max_text_len=8,
-        tokenize=E._ignored_text_tokenize,
-        tasks=(),
-        env_config={"render": False},
-    )
+    agent = harness.make_agent(E.zero_policy, name="stub", env_config={"render": False})  # compiles nothing here
     job = E.prepare(st, tasks=["reach"], agent=agent, log=lambda *a: None)
     assert job.envs["reach"].cfg.instructions == "heldout"
     job = E.prepare(E.EvalSettings.checked(episodes=2), tasks=["reach"], agent=agent, log=lambda *a: None)

@@ -162,6 +162,23 @@ def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
         raise TrainError(f"{e} (--set max_text_len=...)") from None
 
 
+def train_batch(key, data: dict, step, mcfg, tcfg: TrainConfig, on_device: bool, shard=None) -> dict:
+    """The batch the train step learns from at `step` (inside jit): windows drawn from the
+    on-device dataset `data` (or `data` itself, a host loader's batch), laid out by `shard`
+    when given, then augmented (camera inputs only). key: the run's PRNGKey(tcfg.seed)."""
+    if on_device:
+        T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
+        idx = D.sample_indices(
+            D.step_key(key, step, 0), data["targets"], data["ep_start"], data["step_ep"], tcfg.batch_size, T, asyn
+        )
+        data = D.gather(data, idx, views=mcfg.policy_inputs)
+    if shard is not None:
+        data = jax.lax.with_sharding_constraint(data, shard)
+    if "state" not in mcfg.policy_inputs:
+        data = D.augment(D.step_key(key, step, 1), data, tcfg.aug_shift, tcfg.aug_jitter)
+    return data
+
+
 _FN_CACHE: dict = {}
 # XLA options for run-once programs (init): compile time matters, run time does not.
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
@@ -174,7 +191,6 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
     if ck in _FN_CACHE:
         return _FN_CACHE[ck]
     repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    T, asyn, B = int(mcfg.context_len), bool(mcfg.async_sampling), tcfg.batch_size
     abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
     trainable = api.trainable_mask(mcfg, abstract)
     tx = optim.make_optimizer(
@@ -193,16 +209,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
     key = jax.random.PRNGKey(tcfg.seed)
 
     def step_fn(state, data, step, stats):
-        if on_device:
-            idx = D.sample_indices(
-                D.step_key(key, step, 0), data["targets"], data["ep_start"], data["step_ep"], B, T, asyn
-            )
-            batch = D.gather(data, idx, views=mcfg.policy_inputs)
-        else:
-            batch = data
-        batch = jax.lax.with_sharding_constraint(batch, shard)
-        if "state" not in mcfg.policy_inputs:
-            batch = D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
+        batch = train_batch(key, data, step, mcfg, tcfg, on_device, shard)
         lf = functools.partial(loss_fn, api, mcfg, dtype, stats, aux_weight=tcfg.aux_target_weight)
         # Frozen leaves (the base VLM under LoRA) are cut off the graph inside the differentiated
         # function, so their gradients are zeros XLA never computes (stop_gradient applied to

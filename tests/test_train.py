@@ -62,17 +62,6 @@ def test_frozen_base_weights_and_both_lrs(overfit):
     assert not np.array_equal(np.asarray(p["policy"]["w1"]), np.asarray(init["policy"]["w1"]))
 
 
-def _batch(s, mcfg, tcfg, step=0):
-    """The batch the on-device train step draws at `step` (as TL's step_fn does)."""
-    key, d = jax.random.PRNGKey(tcfg.seed), s.arrays_dev
-    T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
-    idx = D.sample_indices(
-        D.step_key(key, step, 0), d["targets"], d["ep_start"], d["step_ep"], tcfg.batch_size, T, asyn
-    )
-    batch = D.gather(d, idx, views=mcfg.policy_inputs)
-    return D.augment(D.step_key(key, step, 1), batch, tcfg.aug_shift, tcfg.aug_jitter)
-
-
 def test_frozen_weights_get_no_gradient_computed():
     """The step differentiates through `freeze`: the frozen table's gradient is never formed, so
     the reported gradient norm is that of the trainable leaves alone."""
@@ -82,7 +71,16 @@ def test_frozen_weights_get_no_gradient_computed():
     params = jax.tree_util.tree_map(np.asarray, state["params"])
     _, m = s.step_fn(state, s.arrays_dev, jax.numpy.int32(0))
     trainable = API.trainable_mask(mcfg, params)
-    grads = jax.grad(lambda p: TL.loss_fn(API, mcfg, "float32", s.stats, p, _batch(s, mcfg, tcfg))[0])(params)
+    grads = jax.grad(
+        lambda p: TL.loss_fn(
+            API,
+            mcfg,
+            "float32",
+            s.stats,
+            p,
+            TL.train_batch(jax.random.PRNGKey(tcfg.seed), s.arrays_dev, 0, mcfg, tcfg, True),
+        )[0]
+    )(params)
     sq = lambda tree: sum(float((np.asarray(g, np.float64) ** 2).sum()) for g in jax.tree_util.tree_leaves(tree))  # noqa: E731
     kept = sq(jax.tree_util.tree_map(lambda g, t: g if t else np.zeros_like(g), grads, trainable))
     frozen = sq(jax.tree_util.tree_map(lambda g, t: np.zeros_like(g) if t else g, grads, trainable))

@@ -110,12 +110,25 @@ def synthetic_demos(
 # The privileged features of the "state" policy input, in this order (metres; finger
 # opening 0..0.08 m): what a policy needs to reach or press a known target.
 POLICY_STATE_KEYS = ("ee_pos", "finger_width", "target_pos")
+# The goal features of families without a single target (after ee_pos, finger_width): the
+# first set that a task's privileged state holds. push and pick_place: 10 features.
+GOAL_KEY_SETS = (("target_pos",), ("block_pos", "goal_pos"), ("block_pos", "plate_pos"), ("handle_pos", "drawer_q"))
 
 
-def policy_state(demos: Any, keys: tuple[str, ...] = POLICY_STATE_KEYS) -> np.ndarray:
-    """float32 [N, F]: the `keys` of every step's privileged state, cut out of the flattened
-    `demos.state` with each episode's layout (`meta["state_layout"][task]`, as `envs_mjx.record`
-    writes it). Raises DataError when a task's layout lacks a key."""
+def state_keys(available) -> tuple[str, ...]:
+    """The state policy's features of a task whose privileged state has the keys `available`:
+    `POLICY_STATE_KEYS`, or ee_pos, finger_width and the first of `GOAL_KEY_SETS` it holds."""
+    for goal in GOAL_KEY_SETS:
+        if all(k in available for k in goal):
+            return (*POLICY_STATE_KEYS[:2], *goal)
+    raise DataError(f"no state-policy goal features among the privileged state keys {sorted(available)}")
+
+
+def policy_state(demos: Any, keys: tuple[str, ...] | None = None) -> np.ndarray:
+    """float32 [N, F]: the `keys` (default: each task's `state_keys`) of every step's
+    privileged state, cut out of the flattened `demos.state` with each episode's layout
+    (`meta["state_layout"][task]`, as `envs_mjx.record` writes it). Raises DataError when a
+    task's layout lacks a key, or when the tasks' features differ in width."""
     layouts = (getattr(demos, "meta", {}) or {}).get("state_layout") or {}
     state = np.asarray(demos.state, np.float32)
     cols: dict[str, np.ndarray] = {}
@@ -126,13 +139,17 @@ def policy_state(demos: Any, keys: tuple[str, ...] = POLICY_STATE_KEYS) -> np.nd
         for k, n in layouts[task]:
             offs[k] = (o, o + int(n))
             o += int(n)
-        missing = [k for k in keys if k not in offs]
+        task_keys = state_keys(offs) if keys is None else keys
+        missing = [k for k in task_keys if k not in offs]
         if missing:
             raise DataError(f"task {task!r} has no privileged {missing[0]!r} for the state policy")
-        cols[task] = np.concatenate([np.arange(*offs[k]) for k in keys])
+        cols[task] = np.concatenate([np.arange(*offs[k]) for k in task_keys])
     width = {len(c) for c in cols.values()}
     if len(width) != 1:
-        raise DataError(f"the state keys {keys} differ in size between tasks")
+        raise DataError(
+            f"the state-policy features differ in width between the tasks {sorted(cols)} "
+            f"({sorted(width)}): train one state policy per group of equal width"
+        )
     out = np.zeros((len(state), width.pop()), np.float32)
     for e, (off, ln) in enumerate(zip(np.asarray(demos.ep_offset), np.asarray(demos.ep_length))):
         out[off : off + ln] = state[off : off + ln][:, cols[str(demos.ep_task[e])]]

@@ -14,7 +14,7 @@ The two functions (pure, jittable; the rollout vmaps nothing, it calls them on t
   policy_fn(frames [B, T, ...], mask bool [B, T], latent [B, D]) -> action float32 [B, 4]
       the fast system, every tick: the last T = `context` inputs of its `views` (uint8 camera
       images [B, T, H, W, 3V] stacked on channels in `views` order, or with views=("state",)
-      the privileged features float32 [B, T, F] of `data.POLICY_STATE_KEYS`; mask False marks
+      the privileged features float32 [B, T, F] of `data.state_keys`; mask False marks
       padding at episode start) and the latest latent it has received. Action: Δ end effector
       (dx, dy, dz) in metres per control tick (clipped by the env to EnvConfig.max_delta) and
       a gripper command (> 0.5 closes).

@@ -67,7 +67,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jax.tree_util import Partial
 
-from hirt_jax.data import POLICY_STATE_KEYS
+from hirt_jax.data import state_keys
 
 VlmFn = Callable[[jax.Array, jax.Array], jax.Array]
 PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -389,12 +389,12 @@ def init_history(wrist0, context: int):
 def policy_image(obs, views: tuple[str, ...] = ("wrist",)):
     """The policy's per-tick input: the named cameras stacked on the channel axis
     ([wrist] -> uint8 [B,H,W,3]; [wrist, front] -> [B,H,W,6], the models' `use_front` layout),
-    or ("state",): the privileged features `data.POLICY_STATE_KEYS` of obs["state"], float32
+    or ("state",): the task's privileged features `data.state_keys` of obs["state"], float32
     [B,F] in that order (as `data.policy_state` cuts them out of recorded demos)."""
     if tuple(views) == ("state",):
         st = obs["state"]
-        lead = st[POLICY_STATE_KEYS[0]].shape[:-1]
-        return jnp.concatenate([st[k].reshape(*lead, -1).astype(jnp.float32) for k in POLICY_STATE_KEYS], -1)
+        lead = st["ee_pos"].shape[:-1]
+        return jnp.concatenate([st[k].reshape(*lead, -1).astype(jnp.float32) for k in state_keys(st)], -1)
     if "state" in views:
         raise ValueError(f"policy inputs {views}: the state view cannot be mixed with cameras")
     return obs[views[0]] if len(views) == 1 else jnp.concatenate([obs[v] for v in views], -1)

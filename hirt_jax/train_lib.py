@@ -287,6 +287,12 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
                 "image augmentation (aug_shift, aug_jitter) does not apply to a state policy; set both to 0"
             )
         arrays["state"] = D.policy_state(demos)
+        width, want = arrays["state"].shape[1], getattr(mcfg, "state_dim", None)
+        if want is not None and width != want:
+            raise TrainError(
+                f"the demos' state-policy features are {width} wide but the model's state_dim is {want}; "
+                f"pass --set state_dim={width}"
+            )
     if tcfg.aux_target_weight > 0:
         if api.policy_action_aux is None or not mcfg.aux_target:
             raise TrainError(

@@ -103,3 +103,30 @@ def test_state_policy_refuses_image_augmentation(tmp_path):
     mcfg, tcfg = TC.make_configs(API, "mlp", "state", steps=1, aug_shift=4)
     with pytest.raises(TC.TrainError, match="augmentation"):
         TL.build(API, mcfg, tcfg, reach_demos(2, 3))
+
+
+def test_push_state_features_are_block_and_goal():
+    st = {
+        "ee_pos": jnp.ones((2, 3)),
+        "finger_width": jnp.full((2, 1), 0.5),
+        "block_pos": jnp.arange(6.0).reshape(2, 3),
+        "goal_pos": -jnp.arange(6.0).reshape(2, 3),
+        "distractor_xy": jnp.zeros((2, 4)),
+    }
+    assert D.state_keys(st) == ("ee_pos", "finger_width", "block_pos", "goal_pos")
+    np.testing.assert_array_equal(R.policy_image({"state": st}, ("state",))[1], [1, 1, 1, 0.5, 3, 4, 5, -3, -4, -5])
+    with pytest.raises(D.DataError, match="no state-policy goal features"):
+        D.state_keys({"ee_pos": 0, "finger_width": 0})
+
+
+def test_mixed_feature_widths_and_wrong_state_dim_are_refused(tmp_path):
+    d = reach_demos(4, 3)
+    push = [("ee_pos", 3), ("finger_width", 1), ("block_pos", 3), ("goal_pos", 3)]
+    mixed = dataclasses.replace(d, meta={**d.meta, "state_layout": {**LAYOUTS, "press/blue": push}})
+    with pytest.raises(D.DataError, match="differ in width"):
+        D.policy_state(mixed)
+    mcfg, tcfg = TC.make_configs(
+        TC.model_api("hirt_jax.models.state_policy"), "mlp", "state", ["state_dim=10"], steps=2, batch_size=4
+    )
+    with pytest.raises(TC.TrainError, match="--set state_dim=7"):
+        TL.train(str(tmp_path / "run"), TC.model_api("hirt_jax.models.state_policy"), mcfg, tcfg, d)

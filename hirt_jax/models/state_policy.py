@@ -1,9 +1,10 @@
 """Privileged-state policy: the pipeline's ceiling, through the same training and rollout code.
 
-A small MLP from the privileged state (`hirt_jax.data.POLICY_STATE_KEYS`: end effector,
-finger opening, target position) and an instruction embedding to the expert's action. It
-implements the Models API of docs/ARCHITECTURE.md, so `train_lib.train` trains it and
-`evaluate` rolls it out like HiRT; its per-step input is the "state" view:
+A small MLP from the privileged state (`hirt_jax.data.state_keys`: end effector, finger
+opening, target position; for push and pick_place the block and goal positions instead,
+state_dim 10) and an instruction embedding to the expert's action. It implements the
+Models API of docs/ARCHITECTURE.md, so `train_lib.train` trains it and `evaluate` rolls it
+out like HiRT; its per-step input is the "state" view:
 
   latent = vlm_latent(cfg, params, image, tokens)       # image ignored; int32 [B,L] -> f32 [B, latent_dim]
   dxyz, grip = policy_action(cfg, params, frames, mask, latent)
@@ -24,7 +25,6 @@ import jax.numpy as jnp
 
 from hirt_jax import text as _text
 
-STATE_DIM = 7  # ee_pos 3 + finger_width 1 + target_pos 3
 STATE_SCALE = 10.0  # metres -> decimetres: inputs of order 1
 
 
@@ -35,6 +35,7 @@ class StatePolicyConfig:
     hidden: int = 256
     depth: int = 3
     latent_dim: int = 32
+    state_dim: int = 7  # ee_pos 3 + finger_width 1 + target_pos 3 (push, pick_place: 10)
     max_text_len: int = 64
     context_len: int = 1
     compute_dtype: str = "float32"
@@ -45,7 +46,7 @@ class StatePolicyConfig:
     policy_inputs = ("state",)
 
     def validate(self) -> "StatePolicyConfig":
-        for name in ("hidden", "depth", "latent_dim", "max_text_len", "context_len"):
+        for name in ("hidden", "depth", "latent_dim", "state_dim", "max_text_len", "context_len"):
             if getattr(self, name) < 1:
                 raise ValueError(f"StatePolicyConfig.{name}={getattr(self, name)} must be >= 1")
         if self.compute_dtype != "float32":
@@ -90,7 +91,7 @@ def init_params(cfg: StatePolicyConfig, key: jax.Array) -> dict:
     k1, k2 = jax.random.split(key)
     tokens = jnp.ones((1, cfg.max_text_len), jnp.int32)
     vlm = _Instruction(cfg.latent_dim).init(k1, tokens)["params"]
-    pol = _MLP(cfg.hidden, cfg.depth).init(k2, jnp.zeros((1, STATE_DIM)), jnp.zeros((1, cfg.latent_dim)))["params"]
+    pol = _MLP(cfg.hidden, cfg.depth).init(k2, jnp.zeros((1, cfg.state_dim)), jnp.zeros((1, cfg.latent_dim)))["params"]
     return {"vlm": vlm, "policy": pol}
 
 
@@ -105,7 +106,7 @@ def vlm_latent(
 def policy_action(
     cfg: StatePolicyConfig, params: Any, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """frames f32 [B, T, STATE_DIM] (the newest step last), frame_mask ignored (the newest
+    """frames f32 [B, T, state_dim] (the newest step last), frame_mask ignored (the newest
     step is always valid) -> (dxyz f32 [B, 3] normalised, grip logit f32 [B])."""
     del frame_mask
     out = _MLP(cfg.hidden, cfg.depth).apply({"params": params["policy"]}, frames[:, -1].astype(jnp.float32), latent)

@@ -1,0 +1,154 @@
+"""The paper pipeline (hirt_jax.experiments.paper): plan, resume and tables, with a stand-in
+runner that writes what train.py / eval.py / envs_mjx.record would (no training here; the
+real `--quick` pipeline runs those commands)."""
+
+import csv
+import json
+import os
+
+import pytest
+
+from hirt_jax.experiments import paper as P
+
+CFG = P.PaperConfig(recipe="cpu", seeds=(0, 1, 2), episodes=4, demo_episodes=2)
+LATENCY = {v: {"vlm_ms": 200.0, "policy_ms": 10.0} for v in P.STATIC_VARIANTS}
+
+
+def _flag(argv, name):
+    return argv[argv.index(name) + 1]
+
+
+def successes(run: str, split: str, k: int, task: str) -> int:
+    """The stand-in evaluation's successes out of 4: a function of everything it depends on."""
+    seed = int(run.rsplit("-s", 1)[1])
+    return (seed + k + len(split) + len(task) + len(run)) % 5
+
+
+class FakeRunner:
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, argv, log_path):
+        self.calls.append(argv)
+        if argv[1] == "envs_mjx.record":
+            os.makedirs(_flag(argv, "--out"), exist_ok=True)
+            with open(os.path.join(_flag(argv, "--out"), "meta.json"), "w") as f:
+                json.dump({"complete": True}, f)
+        elif argv[1] == "hirt_jax.cli.train":
+            os.makedirs(os.path.join(_flag(argv, "--out"), "checkpoints", "4"), exist_ok=True)
+            with open(os.path.join(_flag(argv, "--out"), "main_job_summary.json"), "w") as f:
+                json.dump({"step": 4}, f)
+        elif argv[1] == "hirt_jax.cli.eval":
+            run = os.path.basename(_flag(argv, "--ckpt"))
+            split, mode = _flag(argv, "--split"), _flag(argv, "--latency-mode")
+            i = argv.index("--intervals") + 1
+            ks = []
+            while argv[i].isdigit():
+                ks.append(int(argv[i]))
+                i += 1
+            tasks = ("dynamic_pick", "dynamic_reach") if run.startswith("dynamic") else ("reach", "button")
+            recs = [
+                {
+                    "variant": run.rsplit("-s", 1)[0].split("-", 1)[1],
+                    "task": t,
+                    "split": split,
+                    "interval": k,
+                    "latency_mode": mode,
+                    "episodes": 4,
+                    "successes": successes(run, split, k, t),
+                    "mean_steps": 10.0 if successes(run, split, k, t) else None,
+                    "hz_parallel": 1000.0 / max(10.0, 200.0 / k),
+                }
+                for t in tasks
+                for k in ks
+            ]
+            recs.append({"variant": "do-nothing", "task": tasks[0], "interval": 1, "episodes": 4, "successes": 0})
+            os.makedirs(_flag(argv, "--out"), exist_ok=True)
+            with open(os.path.join(_flag(argv, "--out"), "results.json"), "w") as f:
+                json.dump({"records": recs}, f)
+        else:
+            raise AssertionError(argv)
+
+
+def test_plan_covers_every_table():
+    runs, cells = P.plan(CFG)
+    assert len(runs) == (len(P.STATIC_VARIANTS) + len(P.DYNAMIC_VARIANTS)) * 3
+    assert len({r.name for r in runs}) == len(runs)
+    hirt_seen = [c for c in cells if c.run.name == "static-hirt-s0" and c.split == "seen"]
+    assert hirt_seen[0].intervals == (1, 2, 4, 6, 8)
+    assert {c.intervals for c in cells if c.run.variant == "hirt-as"} == {(1, 6)}
+    dyn = [c for c in cells if c.run.data == "dynamic"]
+    assert {c.latency_mode for c in dyn} == {"none", "parallel"} and {c.split for c in dyn} == {"seen"}
+
+
+def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
+    out = str(tmp_path / "paper")
+    runner = FakeRunner()
+    tables = P.run_pipeline(CFG, out, runner, say=lambda *_: None, latency=LATENCY)
+    runs, cells = P.plan(CFG)
+    assert len(runner.calls) == 2 + len(runs) + len(cells)
+    assert all("--seeds" in a and _flag(a, "--seeds") == "reporting" for a in runner.calls if "hirt_jax.cli.eval" in a)
+
+    # Table 1's HiRT k = 4 row, seen split: pooled over tasks and the 3 seeds, per-seed spread.
+    row = next(r for r in tables["table1"] if r["method"] == "HiRT (k = 4)")
+    per_seed = [sum(successes(f"static-hirt-s{s}", "seen", 4, t) for t in ("reach", "button")) for s in (0, 1, 2)]
+    c = row["seen"]
+    assert (c["successes"], c["episodes"]) == (sum(per_seed), 24)
+    assert c["seed_rates"] == pytest.approx([x / 8 for x in per_seed])
+    assert c["hz"] == pytest.approx(1000.0 / 50.0)
+    assert row["reach"]["episodes"] == 12  # one task, 3 seeds
+    assert open(os.path.join(out, "tables", "missing.txt")).read() == ""
+    md = open(os.path.join(out, "tables", "table1.md")).read()
+    assert md.startswith("| method | Hz | reach | button | seen | unseen-scene | unseen-combo |")
+    assert "3 seeds" in md and "HiRT (k = 4)" in md
+    with open(os.path.join(out, "tables", "as.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert {r["method"] for r in rows} == {"HiRT-AS (k = 1)", "HiRT (k = 1)", "HiRT-AS (k = 6)", "HiRT (k = 6)"}
+    assert os.path.getsize(os.path.join(out, "tables", "fig3.png")) > 0
+
+    # A finished pipeline reruns nothing; a lost evaluation and a killed training are redone.
+    runner.calls.clear()
+    P.run_pipeline(CFG, out, runner, say=lambda *_: None, latency=LATENCY)
+    assert runner.calls == []
+    os.remove(os.path.join(out, "evals", "static-rt1-s1", "seen-none", "results.json"))
+    os.remove(os.path.join(out, "runs", "dynamic-hirt-s2", "main_job_summary.json"))
+    P.run_pipeline(CFG, out, runner, say=lambda *_: None, latency=LATENCY)
+    kinds = [
+        (a[1], os.path.basename(_flag(a, "--out" if a[1] != "hirt_jax.cli.eval" else "--ckpt"))) for a in runner.calls
+    ]
+    assert kinds == [("hirt_jax.cli.train", "dynamic-hirt-s2"), ("hirt_jax.cli.eval", "static-rt1-s1")]
+    assert "--resume" in runner.calls[0]
+
+
+def test_missing_cells_are_listed_not_invented(tmp_path):
+    out = str(tmp_path / "paper")
+    P.run_pipeline(CFG, out, FakeRunner(), say=lambda *_: None, latency=LATENCY)
+    for s in (0, 1, 2):
+        os.remove(os.path.join(out, "evals", f"static-hirt-cd-s{s}", "unseen-combo-none", "results.json"))
+    tables = P.build_tables(CFG, out)
+    row = next(r for r in tables["table3"] if r["method"] == "HiRT-CD")
+    assert row["unseen-combo"] is None and row["seen"] is not None
+    assert "| HiRT-CD |" in open(os.path.join(out, "tables", "table3.md")).read()
+    missing = open(os.path.join(out, "tables", "missing.txt")).read().split("\n")
+    assert "static-hirt-cd-s0 unseen-combo-none" in missing
+
+
+@pytest.mark.parametrize(
+    "over, msg",
+    [({"seeds": (0, 0)}, "distinct"), ({"intervals": (1, 2, 4)}, "must hold"), ({"recipe": "nope"}, "unknown recipe")],
+)
+def test_bad_config_is_refused_before_work(tmp_path, over, msg):
+    import dataclasses
+
+    runner = FakeRunner()
+    with pytest.raises(ValueError, match=msg):
+        P.run_pipeline(dataclasses.replace(CFG, **over), str(tmp_path / "p"), runner, latency=LATENCY)
+    assert runner.calls == [] and not os.path.exists(tmp_path / "p")
+
+
+def test_failed_step_names_its_log(tmp_path):
+    def failing(argv, log):
+        raise RuntimeError(f"exited with 1; see {log}")
+
+    with pytest.raises(RuntimeError, match="record-static.log"):
+        P.run_pipeline(CFG, str(tmp_path / "p"), failing, say=lambda *_: None, latency=LATENCY)

@@ -152,3 +152,11 @@ def test_failed_step_names_its_log(tmp_path):
 
     with pytest.raises(RuntimeError, match="record-static.log"):
         P.run_pipeline(CFG, str(tmp_path / "p"), failing, say=lambda *_: None, latency=LATENCY)
+
+
+def test_parallel_jobs_give_the_same_tables(tmp_path):
+    one = P.run_pipeline(CFG, str(tmp_path / "a"), FakeRunner(), say=lambda *_: None, latency=LATENCY)
+    runner = FakeRunner()
+    four = P.run_pipeline(CFG, str(tmp_path / "b"), runner, say=lambda *_: None, latency=LATENCY, jobs=4)
+    assert json.dumps(one, sort_keys=True) == json.dumps(four, sort_keys=True)
+    assert len(runner.calls) == 2 + sum(len(x) for x in P.plan(CFG))

@@ -249,8 +249,34 @@ def eval_argv(cfg: PaperConfig, out: str, cell: EvalCell, latency: dict) -> list
     return argv + ["--vlm-ms", f"{lat['vlm_ms']:.4f}", "--policy-ms", f"{lat['policy_ms']:.4f}", "-q"]
 
 
-def run_pipeline(cfg: PaperConfig, out: str, runner: Runner = run_subprocess, say=print, latency: dict | None = None):
-    """Every missing step, then the tables; returns the tables' cells (`build_tables`)."""
+def run_all(todo: list[tuple[str, list[str], str]], out: str, runner: Runner, jobs: int, say=print) -> None:
+    """Runs every (label, argv, log name) of one phase, `jobs` at a time; the others go on
+    when one fails, and the first failure is raised at the end."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(item):
+        label, argv, log = item
+        say(f"[paper] {label}")
+        runner(argv, os.path.join(out, "logs", log))
+
+    with ThreadPoolExecutor(max(1, jobs)) as ex:
+        futures = [ex.submit(one, t) for t in todo]
+    errors = [f.exception() for f in futures if f.exception() is not None]
+    if errors:
+        raise errors[0]
+
+
+def run_pipeline(
+    cfg: PaperConfig,
+    out: str,
+    runner: Runner = run_subprocess,
+    say=print,
+    latency: dict | None = None,
+    jobs: int = 1,
+):
+    """Every missing step, then the tables; returns the tables' cells (`build_tables`).
+    jobs: training runs (then evaluations) at once, each its own process: on a GPU the small
+    models leave most of the card idle, on a CPU each takes a core."""
     from hirt_jax import recipes
 
     cfg.validate()
@@ -263,14 +289,18 @@ def run_pipeline(cfg: PaperConfig, out: str, runner: Runner = run_subprocess, sa
     image = _image_size(cfg, recipes.get_recipe(cfg.recipe).image_size)
     latency = latency or measure_latency(cfg, out, image, say)
     runs, cells = plan(cfg)
-    for r in runs:
-        if not train_done(os.path.join(out, "runs", r.name)):
-            say(f"[paper] train {r.name}")
-            runner(train_argv(cfg, out, r), os.path.join(out, "logs", f"train-{r.name}.log"))
-    for c in cells:
-        if not os.path.exists(os.path.join(eval_dir(out, c), "results.json")):
-            say(f"[paper] eval {c.run.name} {c.name}")
-            runner(eval_argv(cfg, out, c, latency), os.path.join(out, "logs", f"eval-{c.run.name}-{c.name}.log"))
+    todo = [
+        (f"train {r.name}", train_argv(cfg, out, r), f"train-{r.name}.log")
+        for r in runs
+        if not train_done(os.path.join(out, "runs", r.name))
+    ]
+    run_all(todo, out, runner, jobs, say)
+    todo = [
+        (f"eval {c.run.name} {c.name}", eval_argv(cfg, out, c, latency), f"eval-{c.run.name}-{c.name}.log")
+        for c in cells
+        if not os.path.exists(os.path.join(eval_dir(out, c), "results.json"))
+    ]
+    run_all(todo, out, runner, jobs, say)
     tables = build_tables(cfg, out)
     say(f"[paper] done in {time.perf_counter() - t0:.0f} s: {os.path.join(out, 'tables')}")
     return tables
@@ -541,6 +571,7 @@ def parse_args(argv=None):
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default 0 1 2)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per task and cell (default 64)")
     p.add_argument("--quick", action="store_true", help="a tiny toy-model version of the whole pipeline (CPU, minutes)")
+    p.add_argument("--jobs", type=int, default=1, help="trainings / evaluations run at once (default 1)")
     p.add_argument("--tables-only", action="store_true", help="rebuild the tables from the evaluations that exist")
     return p.parse_args(argv)
 
@@ -560,7 +591,7 @@ def main(argv=None) -> int:
         build_tables(cfg, a.out)
         return 0
     try:
-        run_pipeline(cfg, a.out)
+        run_pipeline(cfg, a.out, jobs=a.jobs)
     except RuntimeError as e:
         print(f"paper: error: {e}", file=sys.stderr)
         return 1

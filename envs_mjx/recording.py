@@ -20,6 +20,7 @@ meta["state_dim"]) and the expert's action.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import os
 import re
@@ -72,6 +73,19 @@ def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
         return traj, length.astype(jnp.int32), s.success, s.info["task"]
 
     return jax.jit(jax.vmap(episode))
+
+
+# Built once per process and setup: a second `record` call of the same setup (a resume, a
+# second dataset, the tests) reuses the env and the traced program instead of tracing MJX
+# again (tens of seconds on 2 cores).
+@functools.lru_cache(maxsize=8)
+def _cached_env(task: str, split: str, cfg: EnvConfig):
+    return make_env(task, split, cfg)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_batch_fn(task: str, split: str, cfg: EnvConfig, state_dim: int, action_noise: float):
+    return make_batch_fn(_cached_env(task, split, cfg), state_dim, action_noise)
 
 
 def env_hash_payload(env) -> dict:
@@ -137,7 +151,7 @@ def record(
         raise ValueError(f"--out {out}: {problem}")
     os.makedirs(out, exist_ok=True)
 
-    envs = {t: make_env(t, split, cfg) for t in tasks}
+    envs = {t: _cached_env(t, split, cfg) for t in tasks}
     layouts = {t: state_layout(e) for t, e in envs.items()}
     state_dim = max(sum(s for _, s in lay) for lay in layouts.values())
     task_hashes = {t: ds.config_hash(env_hash_payload(e)) for t, e in envs.items()}
@@ -185,7 +199,7 @@ def record(
             if name in done:  # finished by an earlier run
                 n_ep, n_st = done[name]
             else:
-                fn = fn or make_batch_fn(env, state_dim, action_noise)
+                fn = fn or _cached_batch_fn(task, split, cfg, state_dim, float(action_noise))
                 seeds = seed_base + j * batch + np.arange(batch)
                 traj, length, success, tinfo = jax.device_get(fn(ds.episode_keys(seeds)))
                 eps = []

@@ -101,6 +101,10 @@ def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
     md = open(os.path.join(out, "tables", "table1.md")).read()
     assert md.startswith("| method | Hz | reach | button | seen | unseen-scene | unseen-combo |")
     assert "3 seeds" in md and "HiRT (k = 4)" in md
+    assert md.count("9.8 Hz; 76.4 / 80.8 / 76.0") == 2  # the paper's HiRT row beside both of ours
+    t2 = next(r for r in tables["table2"] if r["method"] == "RT-1")
+    lat = t2["latency-aware"]
+    assert t2["time (s)"] == pytest.approx(lat["mean_steps"] * P.CTRL_DT) and lat["mean_steps"] == 10.0
     with open(os.path.join(out, "tables", "as.csv")) as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"HiRT-AS (k = 1)", "HiRT (k = 1)", "HiRT-AS (k = 6)", "HiRT (k = 6)"}

@@ -46,6 +46,35 @@ STATIC_VARIANTS = ("hirt", "rt1", "vanilla-vla", "hirt-ic", "hirt-cd", "hirt-as"
 DYNAMIC_VARIANTS = ("hirt", "rt1", "vanilla-vla")
 DYNAMIC_TASKS = ("dynamic_pick", "dynamic_reach")
 SPLITS = ("seen", "unseen-scene", "unseen-combo")
+# The paper's numbers beside each row (hirt_corl2024.tex): Table 1 (speed, Metaworld seen,
+# Franka-Kitchen seen / unseen), Table 2 (real-world dynamic: time, seen, unseen), Table 3
+# (Franka-Kitchen averages), the asynchronous-sampling table (Franka-Kitchen averages).
+PAPER = {
+    "table1": {
+        "RT-1": "20.1 Hz; 65.8 / 63.8 / 33.0",
+        "Vanilla-VLA": "4.1 Hz; 73.8 / 73.4 / 70.0",
+        "HiRT": "9.8 Hz; 76.4 / 80.8 / 76.0",
+    },
+    "table2": {
+        "RT-1": "14.22 s; 25.0 / 10.0",
+        "Vanilla-VLA": "9.25 s; 55.0 / 40.0",
+        "HiRT": "6.18 s; 80.0 / 70.0",
+    },
+    "table3": {"HiRT": "9.8 Hz; 80.8 / 76.0", "HiRT-IC": "10.1 Hz; 58.8 / 47.0", "HiRT-CD": "10.9 Hz; 64.2 / 61.5"},
+    "as": {
+        "HiRT-AS (k = 1)": "1.97 Hz; 96.7 / 77.2",
+        "HiRT (k = 1)": "1.97 Hz; 94.2 / 76.0",
+        "HiRT-AS (k = 6)": "13.42 Hz; 52.2 / 50.0",
+        "HiRT (k = 6)": "13.42 Hz; 63.4 / 52.5",
+    },
+}
+PAPER_COLUMNS = {
+    "table1": "paper: Hz; Metaworld / Kitchen seen / unseen",
+    "table2": "paper (real robot): time; seen / unseen",
+    "table3": "paper: Hz; Kitchen seen / new",
+    "as": "paper: Hz; Kitchen seen / new",
+}
+CTRL_DT = 0.05  # s per control tick (EnvConfig.ctrl_dt; the recipes keep the default)
 METHOD_NAMES = {
     "hirt": "HiRT",
     "rt1": "RT-1",
@@ -421,6 +450,7 @@ def build_tables(cfg: PaperConfig, out: str) -> dict:
                 "Hz": moving and moving["hz"],
                 **{t: cell("dynamic", v, "seen", k, "parallel", (t,)) for t in cfg.dynamic_tasks},
                 "latency-aware": moving,
+                "time (s)": moving and moving["mean_steps"] and moving["mean_steps"] * CTRL_DT,
                 "no latency": cell("dynamic", v, "seen", k, "none"),
             }
         )
@@ -448,6 +478,9 @@ def build_tables(cfg: PaperConfig, out: str) -> dict:
         for k in (1, 6)
         for v in ("hirt-as", "hirt")
     ]
+    for name, col in PAPER_COLUMNS.items():
+        for r in tables[name]:
+            r[col] = PAPER[name].get(r["method"], PAPER[name].get(r["method"].split(" (")[0], "-"))
     write_tables(tables, os.path.join(out, "tables"), missing)
     return tables
 
@@ -464,21 +497,27 @@ def markdown(rows: list[dict]) -> str:
     cols = _columns(rows)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        vals = [
-            r[c]
-            if c == "method"
-            else (f"{r[c]:.1f}" if c == "Hz" and r[c] is not None else ("-" if c == "Hz" else fmt(r[c])))
-            for c in cols
-        ]
+        vals = [_text(r[c], c) for c in cols]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _text(v, column: str) -> str:
+    if isinstance(v, str):
+        return v
+    if column in SCALAR_COLUMNS:
+        return "-" if v is None else f"{v:.{2 if column == 'time (s)' else 1}f}"
+    return fmt(v)
+
+
+SCALAR_COLUMNS = ("Hz", "time (s)", "k")
 
 
 def csv_rows(rows: list[dict]) -> list[dict]:
     out = []
     for r in rows:
         for col, c in r.items():
-            if isinstance(c, dict) or (c is None and col not in ("method", "Hz", "k")):
+            if isinstance(c, dict) or (c is None and col not in SCALAR_COLUMNS):
                 c = c or {}
                 out.append(
                     {

@@ -27,10 +27,10 @@ interval, and the mean +- standard deviation of the per-seed success rates; the 
 numbers stand in the last column.
 
 Size, per training seed: 9 training runs (6 methods on the quasi-static tasks, 3 on the
-moving ones) and 24 evaluations. `--quick` (a toy
-model, 4 demos per task at 16 px, reach and dynamic_reach, 2 seeds, 2 episodes per cell) took
-46 min on 2 CPU cores shared with another job, almost all of it tracing each evaluation's
-rollout programs (~30 s a process); `--jobs N` runs N trainings or evaluations at once.
+moving ones) and 24 evaluations. `--quick` (a toy model, 4 demos per task at 16 px, reach
+and dynamic_reach, 2 seeds, 2 episodes per cell) took 46 min on 2 CPU cores shared with
+another job, almost all of it tracing each evaluation's rollout programs (~30 s a process);
+`--jobs N` runs N trainings or evaluations at once.
 """
 
 from __future__ import annotations

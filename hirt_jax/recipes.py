@@ -23,6 +23,12 @@ import os
 _STAGES_32PX = "[[1,3,1,8,1],[3,3,2,16,1],[3,3,2,24,1],[3,3,1,32,1]]"
 
 
+# Model fields a variant fixes itself (HiRT-IC: a 1-frame context; Vanilla-VLA, which has no
+# fast policy, one frame), which a recipe's own overrides leave to it; a user's --set of them
+# still goes through (and is refused where the variant forbids it).
+VARIANT_FIELDS = {"hirt-ic": ("policy.context_len",), "vanilla-vla": ("policy.context_len",)}
+
+
 @dataclasses.dataclass(frozen=True)
 class Recipe:
     """One complete training setup. `model_sets` and `train_sets` are `train_config.make_configs`
@@ -51,13 +57,19 @@ class Recipe:
         """Where `train.py --recipe NAME` records (and finds) this recipe's demos."""
         return os.path.join("demos", self.name)
 
+    def model_sets_for(self, variant: str) -> tuple[str, ...]:
+        """The recipe's model overrides that apply to `variant` (`VARIANT_FIELDS` left out)."""
+        fixed = VARIANT_FIELDS.get(variant, ())
+        return tuple(s for s in self.model_sets if s.split("=", 1)[0] not in fixed)
+
     def configs(self, api, variant: str | None = None, sets=(), **train_kwargs):
         """(model config, TrainConfig) of this recipe; `sets` and `train_kwargs` win."""
         from hirt_jax import train_config
 
+        variant = variant or self.variant
         kw = {"steps": self.steps, "batch_size": self.batch_size, **train_kwargs}
         return train_config.make_configs(
-            api, self.preset, variant or self.variant, [*self.model_sets, *self.train_sets, *sets], **kw
+            api, self.preset, variant, [*self.model_sets_for(variant), *self.train_sets, *sets], **kw
         )
 
 

@@ -35,3 +35,22 @@ def test_train_cli_takes_the_recipes_values_and_flags_win():
     # Another model: only the recipe's training overrides apply.
     c = parse(["--model-api", "toy"])
     assert c.recipe_sets == list(r.train_sets)
+
+
+@pytest.mark.parametrize("name", ["cpu", "gpu"])
+def test_every_variant_trains_under_the_pixel_recipes(name):
+    """The paper's tables train every variant with the recipe unchanged: the recipe's context
+    length applies to the fast policies and leaves HiRT-IC and Vanilla-VLA their one frame."""
+    from hirt_jax.cli.train import parse_args as parse
+    from hirt_jax.models.config import VARIANTS
+
+    r = RC.get_recipe(name)
+    api = TC.model_api(r.model_api)
+    recipe_t = r.configs(api)[0].policy.context_len
+    for v in VARIANTS:
+        via_cli = TC.make_configs(api, r.preset, v, parse(["--recipe", name, "--variant", v]).recipe_sets)[0]
+        mcfg = r.configs(api, variant=v)[0]
+        want = 1 if v in ("hirt-ic", "vanilla-vla") else recipe_t
+        assert mcfg.policy.context_len == via_cli.policy.context_len == want, v
+    with pytest.raises(TC.TrainError, match="1-frame context"):
+        r.configs(api, variant="hirt-ic", sets=["policy.context_len=2"])

@@ -135,7 +135,7 @@ def with_recipe(args: argparse.Namespace) -> argparse.Namespace:
     ):
         if getattr(args, flag) is None:
             setattr(args, flag, value)
-    args.recipe_sets = [*(r.model_sets if own_model else ()), *r.train_sets]
+    args.recipe_sets = [*(r.model_sets_for(args.variant) if own_model else ()), *r.train_sets]
     args.recipe_obj = r
     return args
 

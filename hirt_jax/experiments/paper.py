@@ -48,6 +48,7 @@ from typing import Callable, Sequence
 from envs_mjx import runtime
 
 runtime.setup()
+from envs_mjx.env import EnvConfig  # noqa: E402
 
 STATIC_VARIANTS = ("hirt", "rt1", "vanilla-vla", "hirt-ic", "hirt-cd", "hirt-as")
 DYNAMIC_VARIANTS = ("hirt", "rt1", "vanilla-vla")
@@ -81,7 +82,7 @@ PAPER_COLUMNS = {
     "table3": "paper: Hz; Kitchen seen / new",
     "as": "paper: Hz; Kitchen seen / new",
 }
-CTRL_DT = 0.05  # s per control tick (EnvConfig.ctrl_dt; the recipes keep the default)
+CTRL_DT = EnvConfig.ctrl_dt  # s per control tick (the recipes keep the env's default)
 METHOD_NAMES = {
     "hirt": "HiRT",
     "rt1": "RT-1",
@@ -107,6 +108,7 @@ class PaperConfig:
     tasks: tuple[str, ...] = ()  # quasi-static tasks (default: the recipe's)
     dynamic_tasks: tuple[str, ...] = DYNAMIC_TASKS
     demo_episodes: int = 0  # demos per task of every family (0: the recipe's)
+    image_size: int = 0  # demo image size (0: the recipe's)
     latency_preset: str = "base"
     train_args: tuple[str, ...] = ()
     record_args: tuple[str, ...] = ()
@@ -145,7 +147,8 @@ QUICK = PaperConfig(
         "--set",
         "max_text_len=64",
     ),
-    record_args=("--image-size", "16", "--batch", "4"),
+    image_size=16,
+    record_args=("--batch", "4"),
 )
 
 
@@ -229,7 +232,8 @@ def record_demos(cfg: PaperConfig, out: str, runner: Runner, say=print) -> None:
             continue
         path = os.path.join(out, "demos", data)
         argv = ["-m", "envs_mjx.record", "--tasks", ",".join(tasks), "--episodes-per-task", str(eps)]
-        argv += ["--image-size", str(r.image_size), "--batch", str(r.record_batch), "--out", path, "--no-progress"]
+        argv += ["--image-size", str(cfg.image_size or r.image_size), "--batch", str(r.record_batch)]
+        argv += ["--out", path, "--no-progress"]
         if r.action_noise:
             argv += ["--action-noise", str(r.action_noise)]
         say(f"[paper] demos/{data}: {','.join(tasks)} x {eps}")
@@ -297,7 +301,7 @@ def run_all(todo: list[tuple[str, list[str], str]], out: str, runner: Runner, jo
 
     with ThreadPoolExecutor(max(1, jobs)) as ex:
         futures = [ex.submit(one, t) for t in todo]
-    errors = [f.exception() for f in futures if f.exception() is not None]
+    errors = [e for e in (f.exception() for f in futures) if e is not None]
     if errors:
         raise errors[0]
 
@@ -320,9 +324,8 @@ def run_pipeline(
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(cfg), f, indent=1)
     t0 = time.perf_counter()
-    if not all(demos_done(os.path.join(out, "demos", d)) for d in ("static", "dynamic")):
-        record_demos(cfg, out, runner, say)
-    image = _image_size(cfg, recipes.get_recipe(cfg.recipe).image_size)
+    record_demos(cfg, out, runner, say)
+    image = cfg.image_size or recipes.get_recipe(cfg.recipe).image_size
     latency = latency or measure_latency(cfg, out, image, say)
     runs, cells = plan(cfg)
     todo = [
@@ -340,11 +343,6 @@ def run_pipeline(
     tables = build_tables(cfg, out)
     say(f"[paper] done in {time.perf_counter() - t0:.0f} s: {os.path.join(out, 'tables')}")
     return tables
-
-
-def _image_size(cfg: PaperConfig, default: int) -> int:
-    args = list(cfg.record_args)
-    return int(args[args.index("--image-size") + 1]) if "--image-size" in args else default
 
 
 # ----------------------------------------------------------------------------- tables
@@ -492,16 +490,12 @@ def build_tables(cfg: PaperConfig, out: str) -> dict:
     return tables
 
 
-def _columns(rows: list[dict]) -> list[str]:
-    return [k for k in rows[0] if k not in ("cell",)]
-
-
 def markdown(rows: list[dict]) -> str:
     if "cell" in rows[0]:  # fig3: one cell per row
         lines = ["| method | k | control rate (Hz) | success (seen) |", "|---|---|---|---|"]
         lines += [f"| {r['method']} | {r['k']} | {_hz(r['cell'])} | {fmt(r['cell'])} |" for r in rows]
         return "\n".join(lines) + "\n"
-    cols = _columns(rows)
+    cols = list(rows[0])
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         vals = [_text(r[c], c) for c in cols]
@@ -526,6 +520,7 @@ def csv_rows(rows: list[dict]) -> list[dict]:
         for col, c in r.items():
             if isinstance(c, dict) or (c is None and col not in SCALAR_COLUMNS):
                 c = c or {}
+                lo, hi = c.get("ci95") or (None, None)
                 out.append(
                     {
                         "method": r["method"],
@@ -533,8 +528,8 @@ def csv_rows(rows: list[dict]) -> list[dict]:
                         "successes": c.get("successes"),
                         "episodes": c.get("episodes"),
                         "rate": c.get("rate"),
-                        "ci_low": (c.get("ci95") or [None])[0],
-                        "ci_high": (c.get("ci95") or [None, None])[1],
+                        "ci_low": lo,
+                        "ci_high": hi,
                         "seed_mean": c.get("seed_mean"),
                         "seed_std": c.get("seed_std"),
                         "seeds": len(c.get("seed_rates", [])),

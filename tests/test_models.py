@@ -25,6 +25,7 @@ from hirt_jax.models import (
 from hirt_jax.models.film_cnn import FiLM, FiLMEfficientNet
 from hirt_jax.models.layers import LORA_LEAVES
 from hirt_jax.models.llm import LlamaModel
+from hirt_jax.models.policy import SpatialSoftmax
 
 B, S = 2, 32
 
@@ -241,6 +242,42 @@ def test_stem_stride_sets_the_feature_map_size():
         cnn = FiLMEfficientNet(pc)
         shape = jax.eval_shape(lambda: cnn.init_with_output(jax.random.PRNGKey(0), imgs, z)[0]).shape
         assert shape[1:3] == (side, side)
+
+
+def test_spatial_softmax_finds_the_peak_and_keypoint_tokens_run():
+    # A map with one hot cell: a keypoint whose channel reads it lands on that cell's (x, y).
+    fmap = np.zeros((1, 5, 7, 2), np.float32)
+    fmap[0, 1, 5, 0] = 60.0
+    kp = SpatialSoftmax(1)
+    p = kp.init(jax.random.PRNGKey(0), jnp.asarray(fmap))
+    p = {"params": {**p["params"], "conv": {"kernel": jnp.array([[[[1.0], [0.0]]]]), "bias": jnp.zeros(1)}}}
+    np.testing.assert_allclose(kp.apply(p, jnp.asarray(fmap)), [[[5 / 6 * 2 - 1, 1 / 4 * 2 - 1]]], atol=1e-4)
+    # The policy with keypoints: K tokens per view instead of h*w, and the action moves with them.
+    cfg, params = _model("hirt", policy__keypoints=4)
+    img, tok, fr, fm = _inputs(cfg)
+    assert "keypoints" in params["policy"]
+    fv, fp = _fns(cfg)
+    z = fv(params, img, tok)
+    a1, _ = fp(params, fr, fm, z)
+    a2, _ = fp(params, jnp.roll(fr, 8, axis=3), fm, z)
+    assert a1.shape == (B, 3) and np.isfinite(a1).all() and not np.allclose(a1, a2, atol=1e-5)
+
+
+def test_latent_query_adds_a_latent_projection_to_the_map_probe():
+    # With the query projection zeroed the policy is the plain one; with it, the latent moves
+    # the pooling. Variants without the prefix (hirt-cd, rt1) get no query.
+    cfg, params = _model("hirt", policy__latent_query=True)
+    cfg0, _ = _model("hirt")
+    img, tok, fr, fm = _inputs(cfg)
+    pol = params["policy"]
+    assert "query_proj" in pol
+    zeroed = {**params, "policy": {**pol, "query_proj": jax.tree.map(jnp.zeros_like, pol["query_proj"])}}
+    plain = {**params, "policy": {k: v for k, v in pol.items() if k != "query_proj"}}
+    z = _fns(cfg)[0](params, img, tok)
+    np.testing.assert_allclose(_fns(cfg)[1](zeroed, fr, fm, z)[0], _fns(cfg0)[1](plain, fr, fm, z)[0], atol=1e-5)
+    assert not np.allclose(_fns(cfg)[1](params, fr, fm, z)[0], _fns(cfg0)[1](plain, fr, fm, z)[0], atol=1e-5)
+    for variant in ("hirt-cd", "rt1"):
+        assert "query_proj" not in _model(variant, policy__latent_query=True)[1]["policy"]
 
 
 def test_lora_at_init_equals_base():

@@ -30,6 +30,7 @@ MAY_BE_ZERO = (
     "policy.head_channels",
     "policy.num_layers",
     "policy.se_ratio",
+    "policy.keypoints",
     "vit.depth",
     "qformer.num_layers",
     "lm.depth",
@@ -130,6 +131,13 @@ class PolicyConfig:
     # A linear head on the pooled feature that predicts the target's position (training
     # only: the loss term is train_lib's aux_target_weight; the rollout never reads it).
     aux_target: bool = False
+    # Spatial-softmax keypoints (Levine et al. 2016): K > 0 replaces the feature map's h*w cell
+    # tokens per view by K tokens, each the expected (x, y) of one learned 1x1-conv channel's
+    # softmax over the map; 0 keeps the cell tokens.
+    keypoints: int = 0
+    # The MAP head's probe plus a projection of the latent (hirt/ic/as), so the pooling's
+    # attention over the visual tokens depends on the instruction; False: a learned constant.
+    latent_query: bool = False
 
 
 @dataclass(frozen=True)

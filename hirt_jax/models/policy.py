@@ -1,9 +1,11 @@
 """Fast latent-conditioned policy (paper Sec. 3.2.2) and the vanilla-VLA action head.
 
 FastPolicy: wrist frames [B, T, H, W, 3V] -> FiLM-EfficientNet per frame (and view) ->
-tokens + temporal/spatial(/view) position embeddings -> transformer layers (self-attn over
+tokens (the feature map's cells, or its spatial-softmax keypoints with `policy.keypoints`)
++ temporal/spatial(/view) position embeddings -> transformer layers (self-attn over
 valid frames' tokens, + cross-attn to W_h z for hirt/hirt-ic/hirt-as) -> MAP head whose
-probe attends to [prefix W_p z (hirt/ic/as only), visual tokens] -> MLP -> (dxyz, grip_logit).
+probe (+ W_q z with `policy.latent_query`) attends to [prefix W_p z (hirt/ic/as only),
+visual tokens] -> MLP -> (dxyz, grip_logit).
 
 Outputs are *unbounded linear* in normalised action units: training targets are
 normalised by train_lib's dataset statistics (roughly zero-mean unit-variance), so a tanh
@@ -13,6 +15,7 @@ action to max_delta anyway.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
@@ -65,6 +68,27 @@ def _heads(x, cfg, kw, with_aux):
     return out
 
 
+class SpatialSoftmax(nn.Module):
+    """fmap [N, h, w, C] -> keypoints f32 [N, K, 2]: for each of K learned 1x1-conv channels,
+    the (x, y) expectation in [-1, 1] of its softmax over the h*w cells (learned temperature)."""
+
+    num_keypoints: int
+    dtype: object = jnp.float32
+    param_dtype: object = jnp.float32
+
+    @nn.compact
+    def __call__(self, fmap):
+        n, h, w, _ = fmap.shape
+        k = self.num_keypoints
+        logits = nn.Conv(k, (1, 1), name="conv", dtype=self.dtype, param_dtype=self.param_dtype)(fmap)
+        log_temp = self.param("log_temperature", nn.initializers.zeros, (k,), jnp.float32)
+        logits = logits.astype(jnp.float32).reshape(n, h * w, k) / jnp.exp(log_temp)
+        attn = jax.nn.softmax(logits, axis=1)  # [N, h*w, K]
+        ys, xs = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
+        grid = jnp.stack([xs.reshape(-1), ys.reshape(-1)], axis=-1)  # [h*w, 2]
+        return jnp.einsum("nsk,sc->nkc", attn, grid)
+
+
 class FastPolicy(nn.Module):
     """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, 3], [B]) f32
     (+ the aux target prediction [B, 3] with `with_aux`)."""
@@ -85,7 +109,9 @@ class FastPolicy(nn.Module):
         imgs = frames.reshape(b, t, hh, ww, v, 3).transpose(0, 1, 4, 2, 3, 5).reshape(b * t * v, hh, ww, 3)
         zr = jnp.repeat(z, t * v, axis=0)
         fmap = FiLMEfficientNet(p, name="cnn", **kw)(imgs, zr)  # [B*T*V, h, w, C]
-        s = fmap.shape[1] * fmap.shape[2]
+        if p.keypoints:
+            fmap = SpatialSoftmax(p.keypoints, name="keypoints", **kw)(fmap)[:, None].astype(kw["dtype"])
+        s = fmap.shape[1] * fmap.shape[2]  # tokens per view: h*w cells, or K keypoints
         if s * v > p.max_spatial_tokens:
             raise ValueError(f"policy: {s * v} tokens per frame > max_spatial_tokens {p.max_spatial_tokens}")
         d = p.token_dim
@@ -106,7 +132,8 @@ class FastPolicy(nn.Module):
             prefix = nn.Dense(d, name="prefix_proj", **kw)(z)[:, None]
             x = jnp.concatenate([prefix, x], axis=1)
             mask = jnp.concatenate([jnp.ones((b, 1), bool), mask], axis=1)
-        pooled = MAPHead(p.map_heads, p.map_mlp_dim, name="map", **kw)(x, mask)  # [B, D]
+        query = nn.Dense(d, name="query_proj", **kw)(z) if p.latent_query and c.use_prefix else None
+        pooled = MAPHead(p.map_heads, p.map_mlp_dim, name="map", **kw)(x, mask, query)  # [B, D]
         return _heads(pooled, c, kw, with_aux)
 
 

@@ -66,6 +66,7 @@ class EnvConfig:
     solver_iterations: int = 4
     ls_iterations: int = 6
     instructions: str = "train"  # which templates `instruction` draws (tasks.base.INSTRUCTION_SETS)
+    object_speed: float = 1.0  # factor on the moving tasks' object speeds (0: the objects stand still)
 
     def __post_init__(self):
         if self.instructions not in INSTRUCTION_SETS:
@@ -81,6 +82,10 @@ class EnvConfig:
                 f"EnvConfig: physics timestep ctrl_dt/n_substeps = {self.ctrl_dt / self.n_substeps:.4g} s "
                 "must be in [0.001, 0.02] s (default 0.05 s / 10)"
             )
+        if isinstance(self.object_speed, bool) or not (
+            isinstance(self.object_speed, (int, float)) and 0 <= self.object_speed <= 10
+        ):
+            raise ValueError(f"EnvConfig.object_speed={self.object_speed!r} must be a number in [0, 10] (1: as drawn)")
         if not 0 < self.max_delta <= 0.1:
             raise ValueError(f"EnvConfig.max_delta={self.max_delta} must be in (0, 0.1] m")
         if isinstance(self.cameras, str) or not self.cameras:
@@ -91,6 +96,14 @@ class EnvConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"EnvConfig.{name}={v!r} must be an int >= 1")
+
+    def to_dict(self) -> dict:
+        """The fields as a dict for recordings' meta and hashes; `object_speed` at its default
+        is left out, so recordings made before it existed keep their hash."""
+        d = dataclasses.asdict(self)
+        if d["object_speed"] == 1.0:
+            del d["object_speed"]
+        return d
 
 
 @struct.dataclass
@@ -131,6 +144,7 @@ class Env:
         m.opt.ls_iterations = cfg.ls_iterations
         self.mj_model = m
         self.family.ctrl_dt = float(cfg.ctrl_dt)
+        self.family.speed_scale = float(cfg.object_speed)
         self.family.bind(m)
         self.mx = mjx.put_model(m)
         self.idx = panda.robot_index(m)

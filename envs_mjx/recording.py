@@ -19,7 +19,6 @@ meta["state_dim"]) and the expert's action.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import os
@@ -90,7 +89,7 @@ def _cached_batch_fn(task: str, split: str, cfg: EnvConfig, state_dim: int, acti
 
 def env_hash_payload(env) -> dict:
     return {
-        "env_config": dataclasses.asdict(env.cfg),
+        "env_config": env.cfg.to_dict(),
         "split": env.split,
         "mjcf_sha256": hashlib.sha256(env.xml.encode()).hexdigest(),
     }
@@ -162,7 +161,7 @@ def record(
         "episodes_per_task": episodes_per_task,
         "batch": batch,
         "seed_base": seed_base,
-        "env_config": dataclasses.asdict(cfg),
+        "env_config": cfg.to_dict(),
         "task_hashes": task_hashes,
         "state_layout": {t: [list(x) for x in lay] for t, lay in layouts.items()},
         "state_dim": state_dim,

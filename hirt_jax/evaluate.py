@@ -132,6 +132,7 @@ def check_args(
     processes: int | None = None,
     out_dir: str | None = None,
     instructions: str | None = None,
+    object_speed: float | None = None,
 ) -> tuple[int, ...]:
     """Refuse bad evaluation inputs before any work (EvalError, one line naming the input);
     returns the intervals as `check_intervals` does. `evaluate` and the CLIs call it first."""
@@ -140,6 +141,10 @@ def check_args(
     intervals = check_intervals(intervals)
     if instructions is not None and instructions not in INSTRUCTION_SETS:
         raise EvalError(f"unknown instruction set {instructions!r}; choose one of {', '.join(INSTRUCTION_SETS)}")
+    if object_speed is not None and (
+        isinstance(object_speed, bool) or not isinstance(object_speed, (int, float)) or not 0 <= object_speed <= 10
+    ):
+        raise EvalError(f"object_speed must be a number in [0, 10] (0: objects still), got {object_speed!r}")
     if split not in SPLITS:
         raise EvalError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
     if latency_mode not in R.LATENCY_MODES:
@@ -201,6 +206,7 @@ class EvalSettings:
     with_baseline: bool = False
     compile_workers: int | None = None
     instructions: str | None = None
+    object_speed: float | None = None
 
     @classmethod
     def checked(cls, *, processes: int | None = None, with_baseline: bool = False, **kw) -> "EvalSettings":
@@ -229,6 +235,7 @@ class EvalSettings:
             with_baseline=bool(self.with_baseline),
             compile_workers=None if self.compile_workers is None else int(self.compile_workers),
             instructions=self.instructions,
+            object_speed=None if self.object_speed is None else float(self.object_speed),
         )
 
 
@@ -518,11 +525,14 @@ def prepare(
     n_proc = _n_processes(processes, len(tasks), agent is None, env_factory, factory_path)
     if env_factory is None:
         env_cfg = dict(resolved.env_config)
-        if settings.instructions is not None:
-            env_cfg["instructions"] = settings.instructions
+        for name in ("instructions", "object_speed"):
+            if getattr(settings, name) is not None:
+                env_cfg[name] = getattr(settings, name)
         env_factory = _default_env_factory(env_cfg)
-    elif settings.instructions is not None:
-        raise EvalError("instructions= applies to the default envs; build them into your env_factory instead")
+    elif settings.instructions is not None or settings.object_speed is not None:
+        raise EvalError(
+            "instructions= and object_speed= apply to the default envs; build them into your env_factory instead"
+        )
     intervals = effective_intervals(
         resolved, settings.intervals, settings.latency_mode, source.baseline is not None, log
     )
@@ -989,6 +999,7 @@ def setting_record(
         "task": tp.task,
         "split": st.split,
         "instructions": getattr(getattr(tp.env, "cfg", None), "instructions", None),
+        "object_speed": getattr(getattr(tp.env, "cfg", None), "object_speed", None),
         "interval": int(setting.interval),
         "latency": int(setting.schedule.vlm_delay),
         "latency_mode": setting.latency_mode,
@@ -1091,6 +1102,7 @@ def evaluate(
     random_weights: dict | None = None,
     processes: int | None = None,
     instructions: str | None = None,
+    object_speed: float | None = None,
 ) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
@@ -1137,6 +1149,8 @@ def evaluate(
         or a module-level env_factory) and the GPU is not preallocated, else 1.
     instructions: the instruction set the envs draw from (`envs_mjx.tasks.base.INSTRUCTION_SETS`:
         "train", "heldout" paraphrases, "colour" words); None: the checkpoint's (its demos').
+    object_speed: factor on the moving tasks' object speeds (`EnvConfig.object_speed`; 0: the
+        same episodes with the objects still); None: the checkpoint's env config (1).
     """
     settings = EvalSettings.checked(
         intervals=intervals,
@@ -1156,6 +1170,7 @@ def evaluate(
         compile_workers=compile_workers,
         processes=processes,
         instructions=instructions,
+        object_speed=object_speed,
     )
     source = AgentSource(ckpt_path, which, expert, baseline, random_weights)
     job = prepare(settings, source, tasks, agent=agent, env_factory=env_factory, processes=processes, log=log)

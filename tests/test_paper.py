@@ -18,10 +18,10 @@ def _flag(argv, name):
     return argv[argv.index(name) + 1]
 
 
-def successes(run: str, split: str, k: int, task: str) -> int:
+def successes(run: str, split: str, k: int, task: str, still: bool = False) -> int:
     """The stand-in evaluation's successes out of 4: a function of everything it depends on."""
     seed = int(run.rsplit("-s", 1)[1])
-    return (seed + k + len(split) + len(task) + len(run)) % 5
+    return (seed + k + len(split) + len(task) + len(run) + 2 * still) % 5
 
 
 class FakeRunner:
@@ -41,6 +41,7 @@ class FakeRunner:
         elif argv[1] == "hirt_jax.cli.eval":
             run = os.path.basename(_flag(argv, "--ckpt"))
             split, mode = _flag(argv, "--split"), _flag(argv, "--latency-mode")
+            still = "--object-speed" in argv and float(_flag(argv, "--object-speed")) == 0
             i = argv.index("--intervals") + 1
             ks = []
             while argv[i].isdigit():
@@ -55,8 +56,8 @@ class FakeRunner:
                     "interval": k,
                     "latency_mode": mode,
                     "episodes": 4,
-                    "successes": successes(run, split, k, t),
-                    "mean_steps": 10.0 if successes(run, split, k, t) else None,
+                    "successes": successes(run, split, k, t, still),
+                    "mean_steps": 10.0 if successes(run, split, k, t, still) else None,
                     "hz_parallel": 1000.0 / max(10.0, 200.0 / k),
                 }
                 for t in tasks
@@ -78,7 +79,8 @@ def test_plan_covers_every_table():
     assert hirt_seen[0].intervals == (1, 2, 4, 6, 8)
     assert {c.intervals for c in cells if c.run.variant == "hirt-as"} == {(1, 6)}
     dyn = [c for c in cells if c.run.data == "dynamic"]
-    assert {c.latency_mode for c in dyn} == {"none", "parallel"} and {c.split for c in dyn} == {"seen"}
+    assert {(c.latency_mode, c.still) for c in dyn} == {("none", False), ("parallel", False), ("parallel", True)}
+    assert {c.split for c in dyn} == {"seen"} and not any(c.still for c in cells if c.run.data == "static")
 
 
 def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
@@ -105,6 +107,9 @@ def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
     t2 = next(r for r in tables["table2"] if r["method"] == "RT-1")
     lat = t2["latency-aware"]
     assert t2["time (s)"] == pytest.approx(lat["mean_steps"] * P.CTRL_DT) and lat["mean_steps"] == 10.0
+    # Table 2's reference column: the same runs evaluated with --object-speed 0.
+    still = [successes(f"dynamic-rt1-s{s}", "seen", 1, t, True) for s in (0, 1, 2) for t in P.DYNAMIC_TASKS]
+    assert t2["objects still"]["successes"] == sum(still) != lat["successes"]
     with open(os.path.join(out, "tables", "as.csv")) as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"HiRT-AS (k = 1)", "HiRT (k = 1)", "HiRT-AS (k = 6)", "HiRT (k = 6)"}

@@ -71,3 +71,26 @@ def test_dynamic_motion_follows_env_ctrl_dt():
         info = fam.sample(jax.random.PRNGKey(0), env.args, "seen", env.mj_model)
         moved = np.asarray(fam._balls(info, 4) - fam._balls(info, 0))
         np.testing.assert_allclose(moved, np.asarray(info["vel"]) * 4 * dt, rtol=1e-5, atol=1e-7)
+
+
+def test_object_speed_scales_the_drawn_motion_and_zero_holds_objects_still():
+    """EnvConfig.object_speed multiplies the moving tasks' drawn velocities (0: objects still);
+    a default config's dict (recordings' meta and hashes) does not name it."""
+    from envs_mjx.env import EnvConfig, make_env
+
+    for task in ("dynamic_reach", "dynamic_pick"):
+        vels = {}
+        for speed in (1.0, 0.5, 0.0):
+            env = make_env(task, "seen", EnvConfig(object_speed=speed, render=False))
+            info = env.family.sample(jax.random.PRNGKey(3), env.args, "seen", env.mj_model)
+            vels[speed] = np.asarray(info["vel"])
+        assert np.abs(vels[1.0]).max() > 0.005
+        np.testing.assert_allclose(vels[0.5], 0.5 * vels[1.0], rtol=1e-5, atol=1e-8)
+        np.testing.assert_array_equal(vels[0.0], 0.0)
+    env = make_env("dynamic_reach", "seen", EnvConfig(object_speed=0.0, render=False))
+    info = env.family.sample(jax.random.PRNGKey(3), env.args, "seen", env.mj_model)
+    np.testing.assert_array_equal(np.asarray(env.family._balls(info, 30)), np.asarray(env.family._balls(info, 0)))
+    assert "object_speed" not in EnvConfig().to_dict() and EnvConfig(object_speed=0.0).to_dict()["object_speed"] == 0
+    for bad in (-1.0, True, "fast"):
+        with pytest.raises(ValueError, match="object_speed"):
+            EnvConfig(object_speed=bad)

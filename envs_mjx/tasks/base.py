@@ -77,6 +77,8 @@ class TaskFamily:
     # Seconds per control step; the env sets it from EnvConfig.ctrl_dt before `bind`, so
     # time-based task dynamics (moving objects) follow the configured control rate.
     ctrl_dt: float = 0.05
+    # Factor on moving objects' drawn speeds; the env sets it from EnvConfig.object_speed.
+    speed_scale: float = 1.0
 
     def scene_xml(self) -> str:
         """MJCF fragment (children of <worldbody>) with this family's objects."""

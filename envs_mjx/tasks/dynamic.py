@@ -5,7 +5,8 @@ conveyor: its x/y slide velocities are set every control step while it rests on 
 next to a distractor block of another colour moving alongside it; pick it up (lift 5 cm).
 dynamic_reach/<colour>: three coloured spheres drift at a constant speed; touch the named one.
 
-Speed is drawn per episode from `speed_range` (m/s, default 1-5 cm/s), direction along ±y
+Speed is drawn per episode from `speed_range` (m/s, default 1-5 cm/s) times the env's
+`EnvConfig.object_speed` (0: the same episodes with the objects still), direction along ±y
 (pick) or any horizontal direction (reach); subclass and override `speed_range` to
 configure. Positions are start + velocity * t * ctrl_dt (the env's EnvConfig.ctrl_dt), so
 speeds are in m/s at any control rate. Objects move kinematically, so the motion is exactly constant speed.
@@ -52,7 +53,7 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
         self._ensure(mj_model)
         kc, kx, ks, kd = jax.random.split(key, 4)
         sign = jnp.where(jax.random.bernoulli(kd), 1.0, -1.0)
-        speed = jax.random.uniform(ks, (), minval=self.speed_range[0], maxval=self.speed_range[1])
+        speed = self.speed_scale * jax.random.uniform(ks, (), minval=self.speed_range[0], maxval=self.speed_range[1])
         x = jax.random.uniform(kx, (2,), minval=0.42, maxval=0.58)
         x = x.at[1].set(jnp.where(x[0] < 0.5, x[0] + 0.10, x[0] - 0.10))
         y0 = -sign * 0.08
@@ -128,7 +129,8 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
         self._ensure(mj_model)
         kc, kp, kz, ks, kd = jax.random.split(key, 5)
         span = self.episode_length * self.ctrl_dt
-        speed = jax.random.uniform(ks, (N_TARGETS, 1), minval=self.speed_range[0], maxval=self.speed_range[1])
+        lo, hi = self.speed_range
+        speed = self.speed_scale * jax.random.uniform(ks, (N_TARGETS, 1), minval=lo, maxval=hi)
         ang = jax.random.uniform(kd, (N_TARGETS,), minval=0, maxval=2 * jnp.pi)
         vel = jnp.concatenate([jnp.stack([jnp.cos(ang), jnp.sin(ang)], 1) * speed, jnp.zeros((N_TARGETS, 1))], 1)
         mid = C.place_xy(kp, N_TARGETS, (0.42, -0.16), (0.60, 0.16), 0.10)

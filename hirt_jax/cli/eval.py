@@ -74,6 +74,12 @@ def parse_args(argv=None):
         help="instruction set: 'train' templates, 'heldout' paraphrases no demo uses, 'colour' words "
         "(default: the checkpoint's demos')",
     )
+    p.add_argument(
+        "--object-speed",
+        type=float,
+        default=None,
+        help="factor on the moving tasks' object speeds (0: the same episodes with the objects still; default 1)",
+    )
     p.add_argument("--out", default=None, help="EVAL_DIR (default: no files written)")
     from envs_mjx.console import add_verbosity_args
 
@@ -110,6 +116,7 @@ def main(argv=None) -> int:
         compile_workers=a.compile_workers,
         processes=a.processes,
         instructions=a.instructions,
+        object_speed=a.object_speed,
         log=say,
     )
     records = []

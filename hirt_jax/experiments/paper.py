@@ -27,7 +27,8 @@ interval, and the mean +- standard deviation of the per-seed success rates; the 
 numbers stand in the last column.
 
 Size, per training seed: 9 training runs (6 methods on the quasi-static tasks, 3 on the
-moving ones) and 24 evaluations. `--quick` (a toy model, 4 demos per task at 16 px, reach
+moving ones) and 27 evaluations (the moving tasks also with their objects still, Table 2's
+reference column). `--quick` (a toy model, 4 demos per task at 16 px, reach
 and dynamic_reach, 2 seeds, 2 episodes per cell) took 46 min on 2 CPU cores shared with
 another job, almost all of it tracing each evaluation's rollout programs (~30 s a process);
 `--jobs N` runs N trainings or evaluations at once.
@@ -166,16 +167,18 @@ class TrainRun:
 
 @dataclasses.dataclass(frozen=True)
 class EvalCell:
-    """One `eval.py` call: a run on one split, at some intervals, in one latency mode."""
+    """One `eval.py` call: a run on one split, at some intervals, in one latency mode, with
+    the moving tasks' objects moving or (`still`) standing still."""
 
     run: TrainRun
     split: str
     intervals: tuple[int, ...]
     latency_mode: str = "none"
+    still: bool = False
 
     @property
     def name(self) -> str:
-        return f"{self.split}-{self.latency_mode}"
+        return f"{self.split}-{self.latency_mode}" + ("-still" if self.still else "")
 
 
 def _intervals(cfg: PaperConfig, variant: str) -> tuple[int, ...]:
@@ -195,7 +198,8 @@ def plan(cfg: PaperConfig) -> tuple[list[TrainRun], list[EvalCell]]:
             cells += [EvalCell(r, split, _intervals(cfg, r.variant)) for split in SPLITS]
         else:
             ks = (1, cfg.hirt_k) if r.variant == "hirt" else (1,)
-            cells += [EvalCell(r, "seen", ks, "none"), EvalCell(r, "seen", ks, "parallel")]
+            cells += [EvalCell(r, "seen", ks, mode) for mode in ("none", "parallel")]
+            cells.append(EvalCell(r, "seen", ks, "parallel", still=True))
     return runs, cells
 
 
@@ -286,6 +290,8 @@ def eval_argv(cfg: PaperConfig, out: str, cell: EvalCell, latency: dict) -> list
     argv = ["-m", "hirt_jax.cli.eval", "--ckpt", os.path.join(out, "runs", cell.run.name), "--seeds", "reporting"]
     argv += ["--split", cell.split, "--intervals", *map(str, cell.intervals), "--latency-mode", cell.latency_mode]
     argv += ["--episodes", str(cfg.episodes), "--batch-size", str(cfg.eval_batch), "--out", eval_dir(out, cell)]
+    if cell.still:
+        argv += ["--object-speed", "0"]
     return argv + ["--vlm-ms", f"{lat['vlm_ms']:.4f}", "--policy-ms", f"{lat['policy_ms']:.4f}", "-q"]
 
 
@@ -409,17 +415,17 @@ def build_tables(cfg: PaperConfig, out: str) -> dict:
     from hirt_jax import recipes
 
     runs, cells = plan(cfg)
-    by = {}  # (data, variant, split, mode) -> {seed: records}
+    by = {}  # (data, variant, split, mode, still) -> {seed: records}
     missing = []
     for c in cells:
         recs = load_records(out, c)
         if recs is None:
             missing.append(f"{c.run.name} {c.name}")
             continue
-        by.setdefault((c.run.data, c.run.variant, c.split, c.latency_mode), {})[c.run.seed] = recs
+        by.setdefault((c.run.data, c.run.variant, c.split, c.latency_mode, c.still), {})[c.run.seed] = recs
 
-    def cell(data, variant, split, k, mode="none", tasks=None):
-        return aggregate(by.get((data, variant, split, mode), {}), k, tasks)
+    def cell(data, variant, split, k, mode="none", tasks=None, still=False):
+        return aggregate(by.get((data, variant, split, mode, still), {}), k, tasks)
 
     static_tasks = cfg.tasks or recipes.get_recipe(cfg.recipe).tasks
     tables: dict[str, list] = {}
@@ -457,6 +463,7 @@ def build_tables(cfg: PaperConfig, out: str) -> dict:
                 "latency-aware": moving,
                 "time (s)": moving and moving["mean_steps"] and moving["mean_steps"] * CTRL_DT,
                 "no latency": cell("dynamic", v, "seen", k, "none"),
+                "objects still": cell("dynamic", v, "seen", k, "parallel", still=True),
             }
         )
     tables["table2"] = t2

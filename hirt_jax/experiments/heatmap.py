@@ -165,7 +165,7 @@ def main(argv=None) -> int:
         return 2
     write(cells, a.out, meta, a.title or f"{os.path.basename(a.ckpt.rstrip('/'))}: success over k and d")
     ks, ds = check_grid(a.intervals, a.latencies)
-    print("d \\ k " + "".join(f"{k:>14}" for k in ks))
+    print(f"{'d / k':>6}" + "".join(f"{k:>15}" for k in ks))
     for d in ds:
         row = [cells[f"{k},{d}"] for k in ks]
         print(f"{d:>6}" + "".join(f"{c['successes']:>6}/{c['episodes']:<3} {c['rate']:.2f}" for c in row))

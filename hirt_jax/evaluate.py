@@ -529,10 +529,10 @@ def prepare(
             if getattr(settings, name) is not None:
                 env_cfg[name] = getattr(settings, name)
         env_factory = _default_env_factory(env_cfg)
-    elif settings.instructions is not None or settings.object_speed is not None:
-        raise EvalError(
-            "instructions= and object_speed= apply to the default envs; build them into your env_factory instead"
-        )
+    else:
+        for name in ("instructions", "object_speed"):
+            if getattr(settings, name) is not None:
+                raise EvalError(f"{name}= applies to the default envs; build it into your env_factory instead")
     intervals = effective_intervals(
         resolved, settings.intervals, settings.latency_mode, source.baseline is not None, log
     )

@@ -185,7 +185,7 @@ def test_eval_cli_end_to_end(tiny_ckpt, tmp_path, monkeypatch, capsys):
         ({"latency_mode": "fast"}, "latency mode"),
         ({"episodes": 0}, "episodes"),
         ({"object_speed": -1.0}, "object_speed"),
-        ({"object_speed": 0.0}, "object_speed= apply to the default envs"),
+        ({"object_speed": 0.0}, "object_speed= applies to the default envs"),
     ],
 )
 def test_bad_input_clear_errors(tiny_ckpt, kw, msg):

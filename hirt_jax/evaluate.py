@@ -239,6 +239,10 @@ class EvalSettings:
         )
 
 
+# EvalSettings fields that override the checkpoint's EnvConfig fields of the same name.
+ENV_SETTINGS = ("instructions", "object_speed")
+
+
 def _default_env_factory(env_config: dict | None):
     from envs_mjx import env as E
 
@@ -525,12 +529,12 @@ def prepare(
     n_proc = _n_processes(processes, len(tasks), agent is None, env_factory, factory_path)
     if env_factory is None:
         env_cfg = dict(resolved.env_config)
-        for name in ("instructions", "object_speed"):
+        for name in ENV_SETTINGS:
             if getattr(settings, name) is not None:
                 env_cfg[name] = getattr(settings, name)
         env_factory = _default_env_factory(env_cfg)
     else:
-        for name in ("instructions", "object_speed"):
+        for name in ENV_SETTINGS:
             if getattr(settings, name) is not None:
                 raise EvalError(f"{name}= applies to the default envs; build it into your env_factory instead")
     intervals = effective_intervals(

@@ -23,6 +23,12 @@ from envs_mjx.tasks.base import TaskFamily, register
 LIFT = 0.05
 
 
+def _draw_speeds(family, key, shape) -> jax.Array:
+    """Speeds (m/s) uniform in `family.speed_range`, times the env's object speed factor."""
+    lo, hi = family.speed_range
+    return family.speed_scale * jax.random.uniform(key, shape, minval=lo, maxval=hi)
+
+
 @register
 class DynamicPick(C.ObjectFamily, TaskFamily):
     name = "dynamic_pick"
@@ -53,7 +59,7 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
         self._ensure(mj_model)
         kc, kx, ks, kd = jax.random.split(key, 4)
         sign = jnp.where(jax.random.bernoulli(kd), 1.0, -1.0)
-        speed = self.speed_scale * jax.random.uniform(ks, (), minval=self.speed_range[0], maxval=self.speed_range[1])
+        speed = _draw_speeds(self, ks, ())
         x = jax.random.uniform(kx, (2,), minval=0.42, maxval=0.58)
         x = x.at[1].set(jnp.where(x[0] < 0.5, x[0] + 0.10, x[0] - 0.10))
         y0 = -sign * 0.08
@@ -129,8 +135,7 @@ class DynamicReach(C.ObjectFamily, TaskFamily):
         self._ensure(mj_model)
         kc, kp, kz, ks, kd = jax.random.split(key, 5)
         span = self.episode_length * self.ctrl_dt
-        lo, hi = self.speed_range
-        speed = self.speed_scale * jax.random.uniform(ks, (N_TARGETS, 1), minval=lo, maxval=hi)
+        speed = _draw_speeds(self, ks, (N_TARGETS, 1))
         ang = jax.random.uniform(kd, (N_TARGETS,), minval=0, maxval=2 * jnp.pi)
         vel = jnp.concatenate([jnp.stack([jnp.cos(ang), jnp.sin(ang)], 1) * speed, jnp.zeros((N_TARGETS, 1))], 1)
         mid = C.place_xy(kp, N_TARGETS, (0.42, -0.16), (0.60, 0.16), 0.10)

@@ -3,7 +3,8 @@ config, norm_stats, meta}.
 
 - params, opt_state: StandardSave pytrees (f32 master weights, optimiser moments);
 - train_state: {'step', 'rng'} (the sampler state is (seed, step): windows are a pure
-  function of them, see hirt_jax.data);
+  function of them, see hirt_jax.data), + 'ema' (the weights' moving average, a pytree like
+  params) when the run keeps one (`ema_decay` > 0): inference then loads it;
 - config (JSON): {'model': HiRTConfig fields, 'train': TrainConfig fields, 'model_api'};
 - norm_stats (JSON): {'mean': [3], 'std': [3]} of the training set's Δxyz;
 - meta (JSON): tasks, env_config, image_size, preset, variant, step, val_loss, ...
@@ -138,7 +139,9 @@ class RunCheckpointer:
         args = ocp.args.Composite(
             params=ocp.args.StandardSave(state["params"]),
             opt_state=ocp.args.StandardSave(state["opt_state"]),
-            train_state=ocp.args.StandardSave({"step": np.int64(step), "rng": np.asarray(rng)}),
+            train_state=ocp.args.StandardSave(
+                {"step": np.int64(step), "rng": np.asarray(rng), **({"ema": state["ema"]} if "ema" in state else {})}
+            ),
             config=ocp.args.JsonSave(config),
             norm_stats=ocp.args.JsonSave(norm_stats),
             meta=ocp.args.JsonSave(meta),
@@ -159,7 +162,8 @@ class RunCheckpointer:
         return _check_json(r, os.path.join(self.directory, str(step)))
 
     def restore_train(self, step: int, abstract: dict) -> dict:
-        """abstract: {'params', 'opt_state'} of jax.ShapeDtypeStruct (with shardings)."""
+        """abstract: {'params', 'opt_state'} (+ 'ema') of jax.ShapeDtypeStruct (with shardings)."""
+        ts_abstract = _train_state_abstract(abstract["ema"]) if "ema" in abstract else None
         r = _restore(
             self.mngr,
             self.directory,
@@ -167,7 +171,7 @@ class RunCheckpointer:
             ocp.args.Composite(
                 params=ocp.args.StandardRestore(abstract["params"]),
                 opt_state=ocp.args.StandardRestore(abstract["opt_state"]),
-                train_state=ocp.args.StandardRestore(),
+                train_state=ocp.args.StandardRestore(ts_abstract),
             ),
         )
         ts = r["train_state"]
@@ -178,8 +182,11 @@ class RunCheckpointer:
                 f"{self.directory}/{step}: bad train_state ({_first_line(e)}); "
                 "delete this step to resume from an earlier one"
             ) from None
+        state = {"params": r["params"], "opt_state": r["opt_state"]}
+        if "ema" in abstract:
+            state["ema"] = ts["ema"]
         return {
-            "state": {"params": r["params"], "opt_state": r["opt_state"]},
+            "state": state,
             "step": saved_step,
             "rng": np.asarray(ts["rng"]),
         }
@@ -189,6 +196,11 @@ class RunCheckpointer:
             self._mngr.wait_until_finished()
             self._mngr.close()
             self._mngr = None
+
+
+def _train_state_abstract(ema: Any) -> dict:
+    """The train_state item of a run that keeps a weight average (step, rng as numpy)."""
+    return {"step": np.zeros((), np.int64), "rng": np.zeros((2,), np.uint32), "ema": ema}
 
 
 def _metrics(mngr, step: int) -> dict | None:
@@ -289,8 +301,9 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
 
     which: 'best' (lowest validation loss; falls back to latest) or 'latest'; ignored when
     `path` names a step. Returns (cfg, params, norm_stats, meta): the model config, the
-    params pytree (f32, on the default device), {'mean': [3], 'std': [3]} and the meta dict
-    (tasks, env_config, image_size, preset, variant, step, val_loss, train config...).
+    params pytree (f32, on the default device; the weight average for a run with
+    `ema_decay` > 0, then meta['weights'] == 'ema'), {'mean': [3], 'std': [3]} and the meta
+    dict (tasks, env_config, image_size, preset, variant, step, val_loss, train config...).
     The model API comes from `model_api` or the checkpoint's registered name
     (`train_config.MODEL_APIS`); a checkpoint never names code to import. Raises
     CheckpointError (one line).
@@ -327,8 +340,15 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
             raise CheckpointError(f"{where}: unusable model config ({_first_line(e)})") from None
         dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
-        r = _restore(mngr, directory, step, ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
+        if config["train"].get("ema_decay", 0.0) > 0:  # the weight average is the inference weights
+            args = ocp.args.Composite(train_state=ocp.args.StandardRestore(_train_state_abstract(abstract)))
+            params = _restore(mngr, directory, step, args)["train_state"]["ema"]
+            meta["weights"] = "ema"
+        else:
+            params = _restore(mngr, directory, step, ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))[
+                "params"
+            ]
         meta.update(step=step, checkpoint=where, train_config=config["train"])
-        return cfg, r["params"], stats, meta
+        return cfg, params, stats, meta
     finally:
         mngr.close()

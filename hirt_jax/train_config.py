@@ -67,6 +67,11 @@ class TrainConfig:
     # Weight of the auxiliary target loss: MSE of the policy's aux head (policy.aux_target)
     # against the demos' privileged target position, normalised per axis (0 = off).
     aux_target_weight: float = 0.0
+    # Exponential moving average of the weights (decay per step, 0 = off): validation, the
+    # best checkpoint and inference use the average; training steps the raw weights. The
+    # decay ramps as min(ema_decay, (1 + step) / (10 + step)) so early averages are not
+    # dominated by the initialisation.
+    ema_decay: float = 0.0
     data_on_device: str = "auto"  # auto | device | host
     device_data_max_frac: float = 0.5  # 'auto' keeps data on device if it uses < this share
     prefetch: int = 2  # host loader queue depth
@@ -99,6 +104,7 @@ class TrainConfig:
         for name in ("end_lr_frac", "aug_jitter", "device_data_max_frac"):
             check_float(name, getattr(self, name), 0.0, 1.0)
         check_float("val_fraction", self.val_fraction, 0.0, 1.0, hi_open=True)
+        check_float("ema_decay", self.ema_decay, 0.0, 1.0, hi_open=True)
         if self.data_on_device not in ("auto", "device", "host"):
             raise TrainError(f"data_on_device={self.data_on_device!r}; choose auto, device or host")
         if not isinstance(self.vlm_weights, str):

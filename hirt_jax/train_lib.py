@@ -220,6 +220,9 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         new = {"params": params, "opt_state": opt_state}
+        if "ema" in state:
+            d = jnp.minimum(tcfg.ema_decay, (1.0 + step) / (10.0 + step)).astype(jnp.float32)
+            new["ema"] = jax.tree_util.tree_map(lambda e, p: d * e + (1.0 - d) * p, state["ema"], params)
         # The loss is computed before the update, so the updated state is checked too. A
         # non-finite one leaves the state untouched (the loop then stops, nothing is saved).
         ok = jnp.isfinite(loss) & all_finite(new)
@@ -229,7 +232,10 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
 
     def init_raw(pkey):
         params = api.init_params(mcfg, pkey)
-        return {"params": params, "opt_state": tx.init(params)}
+        state = {"params": params, "opt_state": tx.init(params)}
+        if tcfg.ema_decay > 0:
+            state["ema"] = jax.tree_util.tree_map(jnp.copy, params)
+        return state
 
     def init_fn(pkey):
         # The init runs once, so it is compiled with XLA's backend optimisations off: on a
@@ -350,7 +356,8 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
 
 
 def init_state(setup: Setup) -> dict:
-    """{'params', 'opt_state'} replicated over the mesh (params from PRNGKey(seed) folded)."""
+    """{'params', 'opt_state'} (+ 'ema', a copy of params, with ema_decay > 0) replicated over
+    the mesh (params from PRNGKey(seed) folded)."""
     return setup.init_fn(jax.random.fold_in(setup.key, 2**31 - 2))
 
 
@@ -359,7 +366,15 @@ def abstract_state(setup: Setup) -> dict:
     params = jax.eval_shape(functools.partial(setup.api.init_params, setup.mcfg), jax.random.PRNGKey(0))
     opt = jax.eval_shape(setup.tx.init, params)
     f = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl)  # noqa: E731
-    return {"params": jax.tree_util.tree_map(f, params), "opt_state": jax.tree_util.tree_map(f, opt)}
+    state = {"params": jax.tree_util.tree_map(f, params), "opt_state": jax.tree_util.tree_map(f, opt)}
+    if setup.tcfg.ema_decay > 0:
+        state["ema"] = state["params"]
+    return state
+
+
+def inference_params(state: dict):
+    """The weights validation and inference use: the moving average when the run keeps one."""
+    return state.get("ema", state["params"])
 
 
 def host_loader(setup: Setup, start_step: int) -> D.HostLoader:
@@ -441,7 +456,8 @@ def train(
     log=print,
 ) -> dict:
     """Train (or resume) into run_dir. `stop_after` ends this invocation after that global
-    step (a simulated kill; the last step is checkpointed). Returns {'params', 'step',
+    step (a simulated kill; the last step is checkpointed). Returns {'params' (the inference
+    weights: `inference_params`), 'state', 'step',
     'val_loss', 'history', 'setup'}. Raises TrainError (incl. NonFiniteLoss) / D.DataError."""
     from hirt_jax import checkpoint as C
 
@@ -565,7 +581,7 @@ def train(
                     ),
                 }
                 if boundary:
-                    val_loss = validate(setup, state["params"])
+                    val_loss = validate(setup, inference_params(state))
                     rec["val_loss"] = val_loss
                 emit(rec)  # before the checkpoint: a resume truncates to the restored step
                 if boundary:
@@ -591,7 +607,7 @@ def train(
     if step > first_step + 1:
         timing["steady_s_per_step"] = (time.perf_counter() - t_steady) / (step - s_steady)
     return {
-        "params": state["params"],
+        "params": inference_params(state),
         "state": state,
         "step": step,
         "val_loss": val_loss,

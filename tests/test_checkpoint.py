@@ -69,6 +69,26 @@ def test_kill_and_resume_is_exact(tmp_path):
     _equal(rest["state"], full["state"])
 
 
+def test_weight_average_resumes_exactly_and_is_what_inference_loads(tmp_path):
+    mcfg, tcfg = _cfg(ema_decay=0.9)
+    one = TL.train(str(tmp_path / "one"), API, mcfg, tcfg, DEMOS, progress=False, stop_after=1)
+    init, raw = TL.init_state(one["setup"])["params"], one["state"]["params"]
+    # step 0's decay is min(0.9, 1/10): the average is 0.1 init + 0.9 of the first update
+    for e, p0, p1 in zip(*(jax.tree_util.tree_leaves(t) for t in (one["params"], init, raw))):
+        np.testing.assert_allclose(np.asarray(e), 0.1 * np.asarray(p0) + 0.9 * np.asarray(p1), rtol=1e-6, atol=1e-7)
+    full = TL.train(str(tmp_path / "a"), API, mcfg, tcfg, DEMOS, progress=False)
+    TL.train(str(tmp_path / "b"), API, mcfg, tcfg, DEMOS, progress=False, stop_after=3)
+    rest = TL.train(str(tmp_path / "b"), API, mcfg, tcfg, DEMOS, progress=False, resume=True)
+    _equal(rest["state"], full["state"])
+    raw, ema = full["state"]["params"], full["state"]["ema"]
+    assert not np.allclose(*(np.asarray(jax.tree_util.tree_leaves(t)[-1]) for t in (raw, ema)))
+    _, params, _, meta = C.load_policy(str(tmp_path / "a"), which="latest")
+    _equal(params, ema)
+    assert meta["weights"] == "ema"
+    with pytest.raises(TC.TrainError, match="ema_decay=1.0"):
+        _cfg(ema_decay=1.0)
+
+
 def test_refusals(tmp_path):
     mcfg, tcfg = _cfg()
     TL.train(str(tmp_path), API, mcfg, tcfg, DEMOS, progress=False, stop_after=2)

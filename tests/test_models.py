@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+import flax.linen as nn
 from flax import traverse_util
 
 from hirt_jax import text
@@ -22,7 +23,7 @@ from hirt_jax.models import (
     trainable_mask,
     vlm_latent,
 )
-from hirt_jax.models.film_cnn import FiLM, FiLMEfficientNet
+from hirt_jax.models.film_cnn import DepthwiseConv, FiLM, FiLMEfficientNet
 from hirt_jax.models.layers import LORA_LEAVES
 from hirt_jax.models.llm import LlamaModel
 from hirt_jax.models.policy import SpatialSoftmax
@@ -229,6 +230,28 @@ def test_film_identity_at_init():
     imgs = jnp.asarray(np.random.RandomState(0).randint(0, 256, (2, S, S, 3)), jnp.uint8)
     pc = cnn.init(jax.random.PRNGKey(0), imgs, z)
     np.testing.assert_allclose(cnn.apply(pc, imgs, z), cnn.apply(pc, imgs, 3 * z), atol=1e-6)
+
+
+@pytest.mark.parametrize("size,kernel,stride", [(16, 3, 1), (16, 3, 2), (9, 3, 2), (8, 5, 2), (7, 5, 1)])
+def test_depthwise_shifted_equals_grouped_convolution(size, kernel, stride):
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, size, size, 6))
+    mods = {impl: DepthwiseConv(kernel, stride, impl=impl) for impl in ("shifted", "grouped")}
+    params = mods["grouped"].init(jax.random.PRNGKey(1), x)
+    ref = nn.Conv(6, (kernel, kernel), (stride, stride), padding="SAME", feature_group_count=6, use_bias=False)
+    # the parameter nn.Conv's grouped convolution has, drawn the same
+    np.testing.assert_array_equal(params["params"]["kernel"], ref.init(jax.random.PRNGKey(1), x)["params"]["kernel"])
+    want = ref.apply(params, x)
+    assert want.shape == (3, -(-size // stride), -(-size // stride), 6)
+    outs, grads = {}, {}
+    for impl, m in mods.items():
+        outs[impl], vjp = jax.vjp(lambda p, x: m.apply(p, x), params, x)
+        grads[impl] = vjp(jnp.cos(outs[impl]))
+    np.testing.assert_allclose(outs["shifted"], want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(outs["grouped"], want, rtol=1e-5, atol=1e-5)
+    for g1, g2 in zip(jax.tree_util.tree_leaves(grads["shifted"]), jax.tree_util.tree_leaves(grads["grouped"])):
+        np.testing.assert_allclose(g1, g2, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="impl='fft'"):
+        DepthwiseConv(kernel, stride, impl="fft").init(jax.random.PRNGKey(1), x)
 
 
 def test_stem_stride_sets_the_feature_map_size():

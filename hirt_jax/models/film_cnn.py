@@ -2,6 +2,10 @@
 
 Every MBConv block is followed by FiLM: H <- (1 + gamma(z)) * H + beta(z), with gamma/beta
 zero-initialised Dense layers of the conditioning vector z, so FiLM is the identity at init.
+
+The depthwise convolutions run as k*k shifted multiply-adds on the CPU, where XLA's grouped
+convolution is 10-40x slower than that at these sizes (bench/depthwise_conv.py), and as
+grouped convolutions elsewhere; both have the same parameter and give the same values.
 """
 
 from __future__ import annotations
@@ -38,6 +42,52 @@ class FiLM(nn.Module):
         return (1.0 + g) * h + b
 
 
+def depthwise_shifted(x, kernel, stride: int):
+    """x [N, H, W, C], kernel [k, k, 1, C] -> [N, ceil(H/stride), ceil(W/stride), C]: the
+    depthwise convolution with "SAME" padding as a sum of k*k strided slices times a tap."""
+    kh, kw = kernel.shape[:2]
+    n, h, w, c = x.shape
+    oh, ow = -(-h // stride), -(-w // stride)
+    ph, pw = max((oh - 1) * stride + kh - h, 0), max((ow - 1) * stride + kw - w, 0)
+    xp = jnp.pad(x, ((0, 0), (ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)))
+    out = jnp.zeros((n, oh, ow, c), x.dtype)
+    for a in range(kh):
+        for b in range(kw):
+            end = (n, a + (oh - 1) * stride + 1, b + (ow - 1) * stride + 1, c)
+            out = out + jax.lax.slice(xp, (0, a, b, 0), end, (1, stride, stride, 1)) * kernel[a, b, 0]
+    return out
+
+
+def depthwise_grouped(x, kernel, stride: int):
+    """The same convolution as `depthwise_shifted`, as XLA's grouped convolution."""
+    dn = ("NHWC", "HWIO", "NHWC")
+    return jax.lax.conv_general_dilated(
+        x, kernel, (stride, stride), "SAME", dimension_numbers=dn, feature_group_count=x.shape[-1]
+    )
+
+
+class DepthwiseConv(nn.Module):
+    """x [N, H, W, C] -> [N, ceil(H/stride), ceil(W/stride), C], no bias. Its parameter
+    (`kernel` [k, k, 1, C], LeCun-normal) is the one nn.Conv(C, feature_group_count=C) has.
+    impl: 'auto' (shifted on the CPU, grouped elsewhere), 'shifted' or 'grouped'."""
+
+    kernel_size: int
+    stride: int
+    impl: str = "auto"
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, c), self.param_dtype)
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        impl = self.impl if self.impl != "auto" else ("shifted" if jax.default_backend() == "cpu" else "grouped")
+        if impl not in ("shifted", "grouped"):
+            raise ValueError(f"DepthwiseConv impl={self.impl!r}; choose auto, shifted or grouped")
+        return (depthwise_shifted if impl == "shifted" else depthwise_grouped)(x, kernel, self.stride)
+
+
 class MBConv(nn.Module):
     """x [B, H, W, Cin] -> [B, H/stride, W/stride, Cout]: expand 1x1, depthwise kxk, SE, project 1x1."""
 
@@ -59,16 +109,7 @@ class MBConv(nn.Module):
         if self.expand != 1:
             h = nn.Conv(ce, (1, 1), use_bias=False, name="expand_conv", **kw)(h)
             h = nn.swish(_gn(ce, self.gn_groups, "expand_gn", kw)(h))
-        h = nn.Conv(
-            ce,
-            (self.kernel, self.kernel),
-            (self.stride, self.stride),
-            padding="SAME",
-            feature_group_count=ce,
-            use_bias=False,
-            name="dw_conv",
-            **kw,
-        )(h)
+        h = DepthwiseConv(self.kernel, self.stride, name="dw_conv", **kw)(h)
         h = nn.swish(_gn(ce, self.gn_groups, "dw_gn", kw)(h))
         if self.se_ratio > 0:
             s = jnp.mean(h, axis=(1, 2), keepdims=True)

@@ -78,9 +78,9 @@ RECIPES: dict[str, Recipe] = {
     for r in (
         Recipe(
             name="cpu",
-            summary="the main job on a 2-core CPU, ~13 minutes cold: HiRT tiny at 32 px with a "
-            "2-frame context and the VLM base frozen without LoRA, reach + button (record ~3 min, "
-            "train ~5.5 min, evaluate ~3.5 min)",
+            summary="the main job on a 2-core CPU, ~14 minutes cold: HiRT tiny at 32 px with a "
+            "2-frame context and the VLM base frozen without LoRA, reach + button, 1,500 steps "
+            "(record ~3.5 min, train ~7 min, evaluate ~3.5 min)",
             tasks=("reach", "button"),
             episodes_per_task=128,
             image_size=32,
@@ -92,7 +92,7 @@ RECIPES: dict[str, Recipe] = {
                 "lora.rank=0",
             ),
             train_sets=("lr_policy=1e-3", "warmup_steps=50", "aug_shift=2", "val_every=200", "log_every=50"),
-            steps=600,
+            steps=1500,
             batch_size=32,
             eval_episodes=32,
             eval_intervals=(1, 4),

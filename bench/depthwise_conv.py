@@ -23,26 +23,33 @@ from envs_mjx import runtime  # noqa: E402
 
 runtime.setup()  # before jax: XLA flags, third-party noise filters
 import jax  # noqa: E402
+import flax.linen as nn  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hirt_jax import train_config as TC  # noqa: E402
-from hirt_jax.models.film_cnn import DepthwiseConv  # noqa: E402
+from hirt_jax.models.film_cnn import DepthwiseConv, FiLMEfficientNet  # noqa: E402
 from hirt_jax.recipes import get_recipe  # noqa: E402
 
 IMPLS = ("shifted", "grouped")
 
 
 def block_shapes(policy, image_size: int, images: int) -> list[dict]:
-    """The depthwise convolution of every MBConv block: its input shape, kernel and stride."""
-    size = -(-image_size // policy.stem_stride)
-    cin, out = policy.stem_channels, []
-    for e, k, s, co, r in policy.stages:
-        for j in range(r):
-            stride = s if j == 0 else 1
-            out.append({"shape": (images, size, size, cin * e), "kernel": k, "stride": stride})
-            size, cin = -(-size // stride), co
-    return out
+    """The depthwise convolution of every MBConv block, as the policy CNN calls it: its input
+    shape, kernel and stride (recorded by intercepting `DepthwiseConv` in an abstract init)."""
+    calls = []
+
+    def record(next_fun, args, kwargs, context):
+        if isinstance(context.module, DepthwiseConv) and context.method_name == "__call__":
+            m = context.module
+            calls.append({"shape": tuple(args[0].shape), "kernel": m.kernel_size, "stride": m.stride})
+        return next_fun(*args, **kwargs)
+
+    images_in = jnp.zeros((images, image_size, image_size, 3), jnp.uint8)
+    z = jnp.zeros((images, 8), jnp.float32)
+    with nn.intercept_methods(record):
+        jax.eval_shape(FiLMEfficientNet(policy).init, jax.random.PRNGKey(0), images_in, z)
+    return calls
 
 
 def time_block(shape, kernel: int, stride: int, steps: int) -> dict:

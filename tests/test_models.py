@@ -420,3 +420,23 @@ def test_bf16_compute_matches_f32():
     sa = float(jnp.abs(a32).max()) + float(jnp.abs(g32).max())
     np.testing.assert_allclose(a16, a32, atol=0.05 * sa + 1e-3)
     np.testing.assert_allclose(g16, g32, atol=0.05 * sa + 1e-3)
+
+
+def test_stem_film_is_the_identity_at_init_and_conditions_the_stem_once_trained():
+    # film_stem's zero-initialised gamma/beta leave the plain CNN's output; a non-zero gamma
+    # makes the stem's features (and so the action) depend on the latent.
+    cfg, params = _model("hirt", policy__stem_film=True)
+    cfg0, _ = _model("hirt")
+    img, tok, fr, fm = _inputs(cfg)
+    cnn = params["policy"]["cnn"]
+    assert "film_stem" in cnn
+    plain = {**params, "policy": {**params["policy"], "cnn": {k: v for k, v in cnn.items() if k != "film_stem"}}}
+    z = _fns(cfg)[0](params, img, tok)
+    np.testing.assert_allclose(_fns(cfg)[1](params, fr, fm, z)[0], _fns(cfg0)[1](plain, fr, fm, z)[0], atol=1e-5)
+    film = cnn["film_stem"]
+    gamma = {**film["gamma"], "kernel": jax.random.normal(jax.random.PRNGKey(1), film["gamma"]["kernel"].shape)}
+    moved = {**params, "policy": {**params["policy"], "cnn": {**cnn, "film_stem": {**film, "gamma": gamma}}}}
+    a1, _ = _fns(cfg)[1](moved, fr, fm, z)
+    a2, _ = _fns(cfg)[1](moved, fr, fm, 2.0 * z)
+    a0, _ = _fns(cfg)[1](params, fr, fm, 2.0 * z)
+    assert not np.allclose(a1, a2, atol=1e-5) and not np.allclose(a2, a0, atol=1e-5)

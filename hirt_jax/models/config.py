@@ -114,6 +114,9 @@ class PolicyConfig:
 
     stem_channels: int = 8
     stem_stride: int = 2  # the first conv's stride (1 keeps objects of a few pixels whole)
+    # FiLM after the stem too (at the stem's resolution), so the conditioning can select
+    # colour channels before any block mixes them; False: FiLM after each MBConv block only.
+    stem_film: bool = False
     stages: tuple[Stage, ...] = ((1, 3, 1, 8, 1), (4, 3, 2, 16, 1), (4, 3, 2, 24, 1), (4, 3, 2, 32, 1))
     head_channels: int = 64  # final 1x1 conv; 0 = none
     se_ratio: float = 0.25

@@ -1,6 +1,6 @@
 """FiLM-conditioned EfficientNet-style CNN (BC-Z / RT-1 style), GroupNorm, no batch stats.
 
-Every MBConv block is followed by FiLM: H <- (1 + gamma(z)) * H + beta(z), with gamma/beta
+Every MBConv block (and with `stem_film` the stem) is followed by FiLM: H <- (1 + gamma(z)) * H + beta(z), with gamma/beta
 zero-initialised Dense layers of the conditioning vector z, so FiLM is the identity at init.
 
 The depthwise convolutions run as k*k shifted multiply-adds on the CPU, where XLA's grouped
@@ -143,6 +143,8 @@ class FiLMEfficientNet(nn.Module):
         x = nn.Conv(c.stem_channels, (3, 3), s, padding="SAME", use_bias=False, name="stem_conv", **kw)(x)
         x = nn.swish(_gn(c.stem_channels, c.gn_groups, "stem_gn", kw)(x))
         z = z.astype(self.dtype)
+        if c.stem_film:
+            x = FiLM(name="film_stem", **kw)(x, z)
         i = 0
         for e, k, s, co, r in c.stages:
             for j in range(r):

@@ -1,7 +1,8 @@
 """FiLM-conditioned EfficientNet-style CNN (BC-Z / RT-1 style), GroupNorm, no batch stats.
 
-Every MBConv block (and with `stem_film` the stem) is followed by FiLM: H <- (1 + gamma(z)) * H + beta(z), with gamma/beta
-zero-initialised Dense layers of the conditioning vector z, so FiLM is the identity at init.
+Every MBConv block (and with `stem_film` the stem) is followed by FiLM:
+H <- (1 + gamma(z)) * H + beta(z), with gamma/beta zero-initialised Dense layers of the
+conditioning vector z, so FiLM is the identity at init.
 
 The depthwise convolutions run as k*k shifted multiply-adds on the CPU, where XLA's grouped
 convolution is 10-40x slower than that at these sizes (bench/depthwise_conv.py), and as

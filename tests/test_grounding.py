@@ -72,3 +72,16 @@ def test_cli_refuses_a_missing_run_in_one_line(tmp_path, capsys):
     assert G.main(["--run", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err
+
+
+def test_latent_colour_probe_reads_a_colour_the_latent_carries():
+    # The toy latent is a function of the image and the instruction's byte embeddings: with the
+    # image term's weights zeroed it is the instruction alone, so the colour is read exactly.
+    api, cfg, params, demos, _ = _toy()
+    demos = D.synthetic_demos(n_episodes=24, length=4, image_size=16, tasks=("reach/red", "press/blue", "reach/green"))
+    head = params["vlm"]["head"]
+    text_only = {**params, "vlm": {**params["vlm"], "head": {**head, "w": head["w"].at[:48].set(0.0)}}}
+    res = G.latent_colour_probe(api, cfg, text_only, demos, np.arange(12), np.arange(12, 24))
+    assert res["accuracy"] == 1.0 and res["chance"] == pytest.approx(1 / 3) and res["episodes"] == [12, 12]
+    assert G.first_colour("press the blue thing") == COLOUR_NAMES.index("blue")
+    assert G.first_colour("open the drawer") == -1

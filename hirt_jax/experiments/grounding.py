@@ -13,6 +13,12 @@ moves to *an* object) has the same loss either way. The losses are reported per 
 step, binned (`BINS`), since the choice of object is made in the first steps, before the
 gripper's heading gives the target away.
 
+A second question, asked of the same run: is the colour in what the policy is given? A ridge
+classifier of the instruction's colour from the VLM latent of each episode's first frame,
+fitted on the run's training episodes and scored on its validation episodes
+(`latent_colour_probe`). A latent that carries the colour with a policy insensitive to it
+points at the policy's use of the latent, not at the VLM.
+
 Prints a table and one JSON line; `--out FILE` also writes the JSON.
 """
 
@@ -126,6 +132,40 @@ def instruction_sensitivity(api, cfg, params, stats: dict, demos, episodes, shif
     }
 
 
+def first_colour(instruction: str) -> int:
+    """Index in COLOUR_NAMES of the instruction's first colour word (-1: none)."""
+    return next((COLOUR_NAMES.index(w) for w in instruction.split(" ") if w in COLOUR_NAMES), -1)
+
+
+def latent_colour_probe(api, cfg, params, demos, train_eps, val_eps, ridge: float = 1.0) -> dict:
+    """Is the colour in the latent? A ridge classifier (one-hot targets, standardised latents)
+    of each episode's first colour word from the VLM latent of its first front frame, fitted
+    on `train_eps` and scored on `val_eps`: {'accuracy', 'chance' (the most frequent val
+    colour's share), 'episodes'}. Episodes without a colour word are left out."""
+    first = np.asarray(demos.ep_offset, np.int64)
+    texts = [str(s) for s in demos.ep_instruction]
+    y = np.asarray([first_colour(t) for t in texts])
+    tr = np.asarray([e for e in train_eps if y[e] >= 0], np.int64)
+    va = np.asarray([e for e in val_eps if y[e] >= 0], np.int64)
+    if len(tr) == 0 or len(va) == 0:
+        raise GroundingError("no episodes with a colour word on one side of the split")
+    tokens = np.asarray(api.tokenize(texts, cfg.max_text_len), np.int32)
+    fn = jax.jit(lambda img, tok: api.vlm_latent(cfg, params, img, tok))
+    eps = np.concatenate([tr, va])
+    z = np.concatenate(
+        [
+            np.asarray(fn(jnp.asarray(demos.front[first[c]]), jnp.asarray(tokens[c])))
+            for c in np.array_split(eps, -(-len(eps) // 256))
+        ]
+    ).astype(np.float64)
+    ztr, zva = z[: len(tr)], z[len(tr) :]
+    mu, sd = ztr.mean(0), ztr.std(0) + 1e-6
+    a, b = (ztr - mu) / sd, (zva - mu) / sd
+    w = np.linalg.solve(a.T @ a + ridge * np.eye(a.shape[1]), a.T @ np.eye(len(COLOUR_NAMES))[y[tr]])
+    acc = float((np.argmax(b @ w, 1) == y[va]).mean())
+    return {"accuracy": acc, "chance": float(np.bincount(y[va]).max() / len(va)), "episodes": [len(tr), len(va)]}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", required=True, help="training run directory, its checkpoints dir, or one step dir")
@@ -151,6 +191,7 @@ def main(argv=None) -> int:
                 f"{path} has {len(demos.ep_length)} episodes, the run's validation ids go to {max(val)}"
             )
         res = instruction_sensitivity(api, cfg, params, stats, demos, val)
+        res["latent_colour_probe"] = latent_colour_probe(api, cfg, params, demos, meta.get("train_episodes") or [], val)
     except (GroundingError, checkpoint.CheckpointError, train_config.TrainError, TL.TrainError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -160,6 +201,11 @@ def main(argv=None) -> int:
         span = f"{b['from']}-{b['to'] - 1}" if b["to"] is not None else f"{b['from']}-end"
         print(f"{span:>14} {b['steps']:>5} {b['loss']:>7.3f} {b['swapped_loss']:>8.3f}")
     print(f"{'all':>14} {sum(b['steps'] for b in res['bins']):>5} {res['loss']:>7.3f} {res['swapped_loss']:>8.3f}")
+    pr = res["latent_colour_probe"]
+    print(
+        f"the instruction's colour read from the latent (ridge probe, {pr['episodes'][0]} train / "
+        f"{pr['episodes'][1]} val episodes): {pr['accuracy']:.2f} (chance {pr['chance']:.2f})"
+    )
     line = json.dumps({"grounding": res})
     print(line)
     if args.out:

@@ -78,11 +78,12 @@ RECIPES: dict[str, Recipe] = {
     for r in (
         Recipe(
             name="cpu",
-            summary="the main job on a 2-core CPU, ~14 minutes cold: HiRT tiny at 32 px with a "
-            "2-frame context and the VLM base frozen without LoRA, reach + button, 1,500 steps "
-            "(record ~3.5 min, train ~7 min, evaluate ~3.5 min)",
+            summary="the main job on a 2-core CPU, ~20 minutes cold: HiRT tiny at 32 px with a "
+            "2-frame context and the VLM base frozen without LoRA (its pooling and projection "
+            "train at 1e-3), reach + button, 256 demos per task, 4,000 steps "
+            "(record ~5 min, train ~12 min, evaluate ~3.5 min)",
             tasks=("reach", "button"),
-            episodes_per_task=128,
+            episodes_per_task=256,
             image_size=32,
             model_sets=(
                 f"policy.stages={_STAGES_32PX}",
@@ -91,8 +92,15 @@ RECIPES: dict[str, Recipe] = {
                 "policy.use_front=true",
                 "lora.rank=0",
             ),
-            train_sets=("lr_policy=1e-3", "warmup_steps=50", "aug_shift=2", "val_every=200", "log_every=50"),
-            steps=1500,
+            train_sets=(
+                "lr_policy=1e-3",
+                "lr_vlm=1e-3",
+                "warmup_steps=50",
+                "aug_shift=2",
+                "val_every=500",
+                "log_every=50",
+            ),
+            steps=4000,
             batch_size=32,
             eval_episodes=32,
             eval_intervals=(1, 4),

@@ -54,3 +54,29 @@ def test_every_variant_trains_under_the_pixel_recipes(name):
         assert mcfg.policy.context_len == via_cli.policy.context_len == want, v
     with pytest.raises(TC.TrainError, match="1-frame context"):
         r.configs(api, variant="hirt-ic", sets=["policy.context_len=2"])
+
+
+def test_default_demos_of_another_recipe_setting_are_refused_and_kept(tmp_path):
+    # A demos/<recipe> dir recorded by an earlier setting of the recipe (here: 128 demos per
+    # task where the recipe now records 256) is neither trained on silently nor overwritten.
+    import json
+
+    from hirt_jax.cli.train import ensure_demos
+
+    r = RC.get_recipe("cpu")
+    d = tmp_path / "cpu"
+    d.mkdir()
+    meta = {"complete": True, "tasks": list(r.tasks), "episodes_per_task": 128, "image_size": r.image_size}
+    (d / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(SystemExit, match=r"128 demos per task, not the cpu recipe's 256; move it aside .*--data"):
+        ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
+    assert json.loads((d / "meta.json").read_text()) == meta
+    for change, words in (({"image_size": 16}, "16 px demos"), ({"tasks": ["reach"]}, "demos of reach, not of")):
+        (d / "meta.json").write_text(json.dumps({**meta, "episodes_per_task": r.episodes_per_task, **change}))
+        with pytest.raises(SystemExit, match=words):
+            ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
+    # the recipe's own complete demos are used as they are; --data skips the check
+    (d / "meta.json").write_text(json.dumps({**meta, "episodes_per_task": r.episodes_per_task}))
+    ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
+    (d / "meta.json").write_text(json.dumps(meta))
+    ensure_demos(str(d), False, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)

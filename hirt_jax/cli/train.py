@@ -169,6 +169,24 @@ def check_args(args) -> tuple[int, ...]:
         _fail(f"final evaluation (--eval-intervals / --eval-episodes): {e}")
 
 
+def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episodes: int) -> str | None:
+    """What differs between a demos dir's meta.json and the demos the recipe records (tasks,
+    episodes per task, image size, DART noise), as words, or None."""
+    have = (sorted(meta.get("tasks") or []), meta.get("episodes_per_task"), meta.get("image_size"))
+    if "tasks" not in meta and "episodes_per_task" not in meta:  # a meta from before these fields
+        return None
+    noise = float(meta.get("action_noise", 0.0))
+    if have[0] != sorted(tasks):
+        return f"demos of {', '.join(have[0]) or 'no tasks'}, not of {', '.join(tasks)}"
+    if have[1] != episodes:
+        return f"{have[1]} demos per task, not the {recipe.name} recipe's {episodes}"
+    if have[2] != recipe.image_size:
+        return f"{have[2]} px demos, not the {recipe.name} recipe's {recipe.image_size} px"
+    if noise != recipe.action_noise:
+        return f"demos with action noise {noise}, not the {recipe.name} recipe's {recipe.action_noise}"
+    return None
+
+
 def ensure_demos(
     path: str, default: bool, recipe: RC.Recipe, tasks: list[str], episodes: int, log=print, progress: bool = True
 ) -> None:
@@ -180,10 +198,17 @@ def ensure_demos(
     if os.path.exists(mpath):
         try:
             with open(mpath) as f:
-                if json.load(f).get("complete", True):
-                    return
+                meta = json.load(f)
         except (OSError, ValueError):
-            pass
+            meta = {"complete": False}
+        problem = recipe_demos_mismatch(meta, recipe, tasks, episodes)
+        if problem:
+            _fail(
+                f"{path} holds {problem}; move it aside so that the recipe records its own demos, "
+                f"or pass --data {path} to train on these"
+            )
+        if meta.get("complete", True):
+            return
         log(f"{path}: recording incomplete; resuming it", flush=True)
     try:
         from envs_mjx import dataset, recording

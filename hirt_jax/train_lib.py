@@ -86,21 +86,29 @@ def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict, aux_weight:
     adds aux_weight * its squared error summed over the axes. The reported mse + bce is the
     behaviour-cloning loss alone, comparable across runs."""
     p = params if dtype == "float32" else cast_floating(params, jnp.dtype(dtype))
-    latent = api.vlm_latent(mcfg, p, batch["image"], batch["tokens"])
-    if aux_weight > 0:
-        dxyz, logit, aux = api.policy_action_aux(mcfg, p, batch["frames"], batch["frame_mask"], latent)
-    else:
-        dxyz, logit = api.policy_action(mcfg, p, batch["frames"], batch["frame_mask"], latent)
-    target = D.normalise_action(batch["action"], stats)
-    mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
-    grip = (batch["action"][:, 3] > 0.5).astype(jnp.float32)
-    bce = optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip)
+    mse, bce, aux = bc_terms(api, mcfg, stats, p, batch, with_aux=aux_weight > 0)
     metrics = {"mse": jnp.mean(mse), "bce": jnp.mean(bce)}
     loss = jnp.mean(mse + bce)
     if aux_weight > 0:
         metrics["aux"] = jnp.mean(jnp.sum((aux - batch["aux_target"]) ** 2, -1))
         loss = loss + aux_weight * metrics["aux"]
     return loss, metrics
+
+
+def bc_terms(api, mcfg, stats: dict, params, batch: dict, with_aux: bool = False):
+    """Per sample of `batch` (see `loss_fn`): (squared error of the normalised Δxyz summed over
+    the axes f32 [B], the gripper's binary cross-entropy f32 [B], the aux target prediction
+    f32 [B, 3] with `with_aux`, else None)."""
+    latent = api.vlm_latent(mcfg, params, batch["image"], batch["tokens"])
+    aux = None
+    if with_aux:
+        dxyz, logit, aux = api.policy_action_aux(mcfg, params, batch["frames"], batch["frame_mask"], latent)
+    else:
+        dxyz, logit = api.policy_action(mcfg, params, batch["frames"], batch["frame_mask"], latent)
+    target = D.normalise_action(batch["action"], stats)
+    mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
+    grip = (batch["action"][:, 3] > 0.5).astype(jnp.float32)
+    return mse, optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip), aux
 
 
 def _bc_loss(out):

@@ -172,16 +172,16 @@ def check_args(args) -> tuple[int, ...]:
 def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episodes: int) -> str | None:
     """What differs between a demos dir's meta.json and the demos the recipe records (tasks,
     episodes per task, image size, DART noise), as words, or None."""
-    have = (sorted(meta.get("tasks") or []), meta.get("episodes_per_task"), meta.get("image_size"))
     if "tasks" not in meta and "episodes_per_task" not in meta:  # a meta from before these fields
         return None
-    noise = float(meta.get("action_noise", 0.0))
-    if have[0] != sorted(tasks):
-        return f"demos of {', '.join(have[0]) or 'no tasks'}, not of {', '.join(tasks)}"
-    if have[1] != episodes:
-        return f"{have[1]} demos per task, not the {recipe.name} recipe's {episodes}"
-    if have[2] != recipe.image_size:
-        return f"{have[2]} px demos, not the {recipe.name} recipe's {recipe.image_size} px"
+    have_tasks = sorted(meta.get("tasks") or [])
+    noise = float(meta.get("action_noise", 0.0))  # absent when 0
+    if have_tasks != sorted(tasks):
+        return f"demos of {', '.join(have_tasks) or 'no tasks'}, not of {', '.join(tasks)}"
+    if meta.get("episodes_per_task") != episodes:
+        return f"{meta.get('episodes_per_task')} demos per task, not the {recipe.name} recipe's {episodes}"
+    if meta.get("image_size") != recipe.image_size:
+        return f"{meta.get('image_size')} px demos, not the {recipe.name} recipe's {recipe.image_size} px"
     if noise != recipe.action_noise:
         return f"demos with action noise {noise}, not the {recipe.name} recipe's {recipe.action_noise}"
     return None

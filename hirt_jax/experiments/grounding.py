@@ -34,7 +34,6 @@ runtime.setup()
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from envs_mjx import dataset
 from envs_mjx.tasks import COLOUR_NAMES
@@ -69,12 +68,8 @@ def step_losses(api, cfg, params, stats: dict, arrays: dict, tables: dict, steps
 
     @jax.jit
     def losses(batch):
-        latent = api.vlm_latent(cfg, params, batch["image"], batch["tokens"])
-        dxyz, logit = api.policy_action(cfg, params, batch["frames"], batch["frame_mask"], latent)
-        target = D.normalise_action(batch["action"], stats)
-        mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
-        grip = (batch["action"][:, 3] > 0.5).astype(jnp.float32)
-        return mse + optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip)
+        mse, bce, _ = TL.bc_terms(api, cfg, stats, params, batch)
+        return mse + bce
 
     out = []
     for i in range(0, len(steps), chunk):

@@ -78,10 +78,10 @@ RECIPES: dict[str, Recipe] = {
     for r in (
         Recipe(
             name="cpu",
-            summary="the main job on a 2-core CPU, ~18 minutes cold: HiRT tiny at 32 px with a "
+            summary="the main job on a 2-core CPU, ~13 minutes cold: HiRT tiny at 32 px with a "
             "2-frame context and the VLM base frozen without LoRA (its pooling and projection "
             "train at 1e-3), reach + button, 256 demos per task, 4,000 steps "
-            "(record ~3 min, train ~12 min, evaluate ~3 min)",
+            "(record ~2 min, train ~10 min, evaluate ~2 min)",
             tasks=("reach", "button"),
             episodes_per_task=256,
             image_size=32,

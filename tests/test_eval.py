@@ -225,8 +225,17 @@ def test_zero_baseline_same_path(tiny_ckpt, tmp_path, monkeypatch, capsys):
     import eval as cli
 
     monkeypatch.setattr(E, "_default_env_factory", lambda env_config: fake_factory)
-    assert cli.main(["--ckpt", tiny_ckpt, "--episodes", "2", "--zero", "--speed-calls", "3"]) == 0
-    assert "do-nothing" in capsys.readouterr().out
+    out = tmp_path / "ev"
+    assert cli.main(["--ckpt", tiny_ckpt, "--episodes", "4", "--zero", "--speed-calls", "3", "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert "do-nothing" in log
+    # eval.py runs the baseline through the checkpoint's own programs (one compile, not two),
+    # with the same records as the baseline alone.
+    assert log.count("[eval] compiling ") == 1, log
+    recs = json.load(open(out / "results.json"))["records"]
+    assert [r["variant"] for r in recs] == ["hirt", "do-nothing"]
+    keys = ("successes", "episodes", "mean_steps_all", "seed_first", "interval", "task")
+    assert {k: recs[1][k] for k in keys} == {k: z[0][k] for k in keys}
 
 
 def test_concurrent_precompile_gives_the_same_records(tiny_ckpt, monkeypatch):

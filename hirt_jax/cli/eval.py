@@ -125,13 +125,16 @@ def main(argv=None) -> int:
         for ck in a.ckpt:
             if not os.path.exists(ck):
                 raise E.EvalError(f"no checkpoint at {ck!r} (give a run dir, its checkpoints dir or a step dir)")
-        for ck in a.ckpt:
-            records += E.evaluate(ck, tasks=a.tasks, which=a.which, **common)
-        if a.zero:
-            if not a.ckpt and not a.tasks:
-                raise E.EvalError("--zero needs --ckpt or --tasks")
+        if a.zero and not a.ckpt and not a.tasks:
+            raise E.EvalError("--zero needs --ckpt or --tasks")
+        for i, ck in enumerate(a.ckpt):
+            # The do-nothing baseline rides on the first checkpoint's rollout programs (the
+            # zero-action flag is a traced argument): the same episodes, no extra compile.
+            share = a.zero and i == 0
+            records += E.evaluate(ck, tasks=a.tasks, which=a.which, with_baseline=share, **common)
+        if a.zero and not a.ckpt:
             records += E.evaluate(
-                a.ckpt[0] if a.ckpt else None,
+                None,
                 tasks=a.tasks,
                 baseline="zero",
                 **{**common, "timings_ms": None, "intervals": [1]},

@@ -129,6 +129,28 @@ def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
     assert "--resume" in runner.calls[0]
 
 
+def test_no_train_evaluates_only_finished_runs(tmp_path):
+    # Two runs trained elsewhere: --no-train records and trains nothing, evaluates those two
+    # runs' cells alone, and lists every other cell as missing.
+    out = str(tmp_path / "paper")
+    for name in ("static-hirt-s0", "static-rt1-s0"):
+        os.makedirs(os.path.join(out, "runs", name, "checkpoints", "4"))
+        with open(os.path.join(out, "runs", name, "main_job_summary.json"), "w") as f:
+            json.dump({"step": 4}, f)
+    os.makedirs(os.path.join(out, "runs", "static-hirt-s1", "checkpoints", "2"))  # still training
+    runner = FakeRunner()
+    tables = P.run_pipeline(CFG, out, runner, say=lambda *_: None, latency=LATENCY, train=False)
+    assert {a[1] for a in runner.calls} == {"hirt_jax.cli.eval"}
+    assert {os.path.basename(_flag(a, "--ckpt")) for a in runner.calls} == {"static-hirt-s0", "static-rt1-s0"}
+    _, cells = P.plan(CFG)
+    assert len(runner.calls) == sum(c.run.name in ("static-hirt-s0", "static-rt1-s0") for c in cells)
+    row = next(r for r in tables["table1"] if r["method"] == "RT-1")
+    assert row["seen"]["episodes"] == 8 and len(row["seen"]["seed_rates"]) == 1
+    assert next(r for r in tables["table1"] if r["method"] == "Vanilla-VLA")["seen"] is None
+    missing = open(os.path.join(out, "tables", "missing.txt")).read().split("\n")
+    assert "static-hirt-s1 seen-none" in missing and "static-hirt-s0 seen-none" not in missing
+
+
 def test_missing_cells_are_listed_not_invented(tmp_path):
     out = str(tmp_path / "paper")
     P.run_pipeline(CFG, out, FakeRunner(), say=lambda *_: None, latency=LATENCY)

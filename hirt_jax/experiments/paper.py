@@ -31,7 +31,9 @@ moving ones) and 27 evaluations (the moving tasks also with their objects still,
 reference column). `--quick` (a toy model, 4 demos per task at 16 px, reach
 and dynamic_reach, 2 seeds, 2 episodes per cell) took 46 min on 2 CPU cores shared with
 another job, almost all of it tracing each evaluation's rollout programs (~30 s a process);
-`--jobs N` runs N trainings or evaluations at once.
+`--jobs N` runs N trainings or evaluations at once. `--no-train` records and trains nothing: it
+evaluates the runs that have finished training and tabulates them (the other cells stay "-"
+and are listed in missing.txt), for a machine that can train only part of the set.
 """
 
 from __future__ import annotations
@@ -319,10 +321,13 @@ def run_pipeline(
     say=print,
     latency: dict | None = None,
     jobs: int = 1,
+    train: bool = True,
 ):
     """Every missing step, then the tables; returns the tables' cells (`build_tables`).
     jobs: training runs (then evaluations) at once, each its own process: on a GPU the small
-    models leave most of the card idle, on a CPU each takes a core."""
+    models leave most of the card idle, on a CPU each takes a core. train=False records and
+    trains nothing: it evaluates the runs that have finished training (a partial set, e.g.
+    those a CPU had time for) and tabulates them; the other cells stay missing."""
     from hirt_jax import recipes
 
     cfg.validate()
@@ -330,20 +335,22 @@ def run_pipeline(
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(cfg), f, indent=1)
     t0 = time.perf_counter()
-    record_demos(cfg, out, runner, say)
+    if train:
+        record_demos(cfg, out, runner, say)
     image = cfg.image_size or recipes.get_recipe(cfg.recipe).image_size
     latency = latency or measure_latency(cfg, out, image, say)
     runs, cells = plan(cfg)
     todo = [
         (f"train {r.name}", train_argv(cfg, out, r), f"train-{r.name}.log")
         for r in runs
-        if not train_done(os.path.join(out, "runs", r.name))
+        if train and not train_done(os.path.join(out, "runs", r.name))
     ]
     run_all(todo, out, runner, jobs, say)
     todo = [
         (f"eval {c.run.name} {c.name}", eval_argv(cfg, out, c, latency), f"eval-{c.run.name}-{c.name}.log")
         for c in cells
-        if not os.path.exists(os.path.join(eval_dir(out, c), "results.json"))
+        if train_done(os.path.join(out, "runs", c.run.name))
+        and not os.path.exists(os.path.join(eval_dir(out, c), "results.json"))
     ]
     run_all(todo, out, runner, jobs, say)
     tables = build_tables(cfg, out)
@@ -621,6 +628,11 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="a tiny toy-model version of the whole pipeline (CPU, minutes)")
     p.add_argument("--jobs", type=int, default=1, help="trainings / evaluations run at once (default 1)")
     p.add_argument("--tables-only", action="store_true", help="rebuild the tables from the evaluations that exist")
+    p.add_argument(
+        "--no-train",
+        action="store_true",
+        help="record and train nothing: evaluate the runs that finished training, then the tables",
+    )
     return p.parse_args(argv)
 
 
@@ -639,7 +651,7 @@ def main(argv=None) -> int:
         build_tables(cfg, a.out)
         return 0
     try:
-        run_pipeline(cfg, a.out, jobs=a.jobs)
+        run_pipeline(cfg, a.out, jobs=a.jobs, train=not a.no_train)
     except RuntimeError as e:
         print(f"paper: error: {e}", file=sys.stderr)
         return 1

@@ -408,7 +408,7 @@ def fmt(c: dict | None) -> str:
     return (
         f"{100 * c['rate']:.1f} [{100 * c['ci95'][0]:.0f}, {100 * c['ci95'][1]:.0f}] "
         f"({c['successes']}/{c['episodes']}; {100 * c['seed_mean']:.1f} ± {100 * c['seed_std']:.1f}, "
-        f"{len(c['seed_rates'])} seeds)"
+        f"{len(c['seed_rates'])} seed{'s' if len(c['seed_rates']) != 1 else ''})"
     )
 
 

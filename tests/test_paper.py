@@ -110,6 +110,7 @@ def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
     # Table 2's reference column: the same runs evaluated with --object-speed 0.
     still = [successes(f"dynamic-rt1-s{s}", "seen", 1, t, True) for s in (0, 1, 2) for t in P.DYNAMIC_TASKS]
     assert t2["objects still"]["successes"] == sum(still) != lat["successes"]
+    assert t2["time still (s)"] == pytest.approx(t2["objects still"]["mean_steps"] * P.CTRL_DT)
     with open(os.path.join(out, "tables", "as.csv")) as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"HiRT-AS (k = 1)", "HiRT (k = 1)", "HiRT-AS (k = 6)", "HiRT (k = 6)"}

@@ -402,6 +402,12 @@ def aggregate(per_seed: dict[int, list[dict]], k: int, tasks: Sequence[str] | No
     }
 
 
+def _seconds(c: dict | None) -> float | None:
+    """Mean simulated time to success (s) of a cell's successful episodes; None without any.
+    In the latency-aware mode the ticks include the world's moving on while the models think."""
+    return c and c["mean_steps"] and c["mean_steps"] * CTRL_DT
+
+
 def fmt(c: dict | None) -> str:
     if c is None:
         return "-"
@@ -462,15 +468,17 @@ def build_tables(cfg: PaperConfig, out: str) -> dict:
     for v, k in (("rt1", 1), ("vanilla-vla", 1), ("hirt", 1), ("hirt", cfg.hirt_k)):
         name = f"{METHOD_NAMES[v]}" + (f" (k = {k})" if v == "hirt" else "")
         moving = cell("dynamic", v, "seen", k, "parallel")
+        still = cell("dynamic", v, "seen", k, "parallel", still=True)
         t2.append(
             {
                 "method": name,
                 "Hz": moving and moving["hz"],
                 **{t: cell("dynamic", v, "seen", k, "parallel", (t,)) for t in cfg.dynamic_tasks},
                 "latency-aware": moving,
-                "time (s)": moving and moving["mean_steps"] and moving["mean_steps"] * CTRL_DT,
+                "time (s)": _seconds(moving),
                 "no latency": cell("dynamic", v, "seen", k, "none"),
-                "objects still": cell("dynamic", v, "seen", k, "parallel", still=True),
+                "objects still": still,
+                "time still (s)": _seconds(still),
             }
         )
     tables["table2"] = t2
@@ -521,11 +529,11 @@ def _text(v, column: str) -> str:
     if isinstance(v, str):
         return v
     if column in SCALAR_COLUMNS:
-        return "-" if v is None else f"{v:.{2 if column == 'time (s)' else 1}f}"
+        return "-" if v is None else f"{v:.{2 if column.startswith('time') else 1}f}"
     return fmt(v)
 
 
-SCALAR_COLUMNS = ("Hz", "time (s)", "k")
+SCALAR_COLUMNS = ("Hz", "time (s)", "time still (s)", "k")
 
 
 def csv_rows(rows: list[dict]) -> list[dict]:

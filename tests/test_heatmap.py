@@ -47,6 +47,26 @@ def test_every_k_d_cell_pooled_over_tasks_and_resumed(tmp_path):
     assert (tmp_path / "heatmap.png").stat().st_size > 1000
 
 
+def test_a_killed_run_keeps_the_latencies_it_finished():
+    calls, saved = [], []
+    evaluate = fake_evaluate(calls)
+
+    def dies_at_the_second_latency(*a, **kw):
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return evaluate(*a, **kw)
+
+    kw = dict(tasks=["dynamic_reach"], log=lambda *_: None, save=saved.append)
+    try:
+        H.heatmap("RUN", [1, 2], [0, 4], 8, evaluate=dies_at_the_second_latency, **kw)
+    except KeyboardInterrupt:
+        pass
+    assert len(saved) == 1 and sorted(saved[0]) == ["1,0", "2,0"]
+    calls.clear()
+    cells = H.heatmap("RUN", [1, 2], [0, 4], 8, done=saved[0], evaluate=evaluate, **kw)
+    assert calls == [((1, 2), 4, "none", "reporting")] and sorted(cells) == ["1,0", "1,4", "2,0", "2,4"]
+
+
 def test_bad_grids_are_refused_in_one_line_before_any_work(tmp_path, capsys):
     for args in (["--latencies", "-1"], ["--intervals", "0"], []):
         assert H.main(["--ckpt", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), *args]) == 2

@@ -48,10 +48,12 @@ def heatmap(
     done: dict | None = None,
     evaluate: Callable = E.evaluate,
     log=print,
+    save: Callable[[dict], None] | None = None,
     **eval_kw,
 ) -> dict:
     """{"k,d": cell} for every k x d, cell = {k, d, successes, episodes, rate, ci95,
-    per_task}; cells in `done` (an earlier run's) are kept and not evaluated again."""
+    per_task}; cells in `done` (an earlier run's) are kept and not evaluated again.
+    save(cells), if given, is called after each latency's cells, so a killed run keeps them."""
     ks, ds = check_grid(intervals, latencies)
     cells = dict(done or {})
     for d in ds:
@@ -73,6 +75,8 @@ def heatmap(
             rk = [r for r in recs if r["interval"] == k and r.get("variant") != "do-nothing"]
             per_task = {r["task"]: [int(r["successes"]), int(r["episodes"])] for r in rk}
             cells[f"{k},{d}"] = {"k": k, "d": d, **pooled(rk), "per_task": per_task}
+        if save is not None:
+            save(dict(cells))
     return cells
 
 
@@ -149,6 +153,7 @@ def main(argv=None) -> int:
                 raise E.EvalError(f"{path} holds another heat map ({old.get('ckpt')}); use a new --out")
             done = old["cells"]
         tasks = a.tasks.split(",") if a.tasks else None
+        title = a.title or f"{os.path.basename(a.ckpt.rstrip('/'))}: success over k and d"
         cells = heatmap(
             a.ckpt,
             a.intervals,
@@ -158,12 +163,13 @@ def main(argv=None) -> int:
             a.seeds,
             done,
             log=lambda *_: None,
+            save=lambda c: write(c, a.out, meta, title),
             batch_size=a.batch_size,
         )
     except E.EvalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    write(cells, a.out, meta, a.title or f"{os.path.basename(a.ckpt.rstrip('/'))}: success over k and d")
+    write(cells, a.out, meta, title)
     ks, ds = check_grid(a.intervals, a.latencies)
     print(f"{'d / k':>6}" + "".join(f"{k:>15}" for k in ks))
     for d in ds:

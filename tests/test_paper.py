@@ -57,7 +57,7 @@ class FakeRunner:
                     "latency_mode": mode,
                     "episodes": 4,
                     "successes": successes(run, split, k, t, still),
-                    "mean_steps": 10.0 if successes(run, split, k, t, still) else None,
+                    "mean_steps": (12.0 if still else 10.0) if successes(run, split, k, t, still) else None,
                     "hz_parallel": 1000.0 / max(10.0, 200.0 / k),
                 }
                 for t in tasks
@@ -111,6 +111,7 @@ def test_pipeline_tables_pool_seeds_and_resume(tmp_path):
     still = [successes(f"dynamic-rt1-s{s}", "seen", 1, t, True) for s in (0, 1, 2) for t in P.DYNAMIC_TASKS]
     assert t2["objects still"]["successes"] == sum(still) != lat["successes"]
     assert t2["time still (s)"] == pytest.approx(t2["objects still"]["mean_steps"] * P.CTRL_DT)
+    assert t2["time still (s)"] != t2["time (s)"]
     with open(os.path.join(out, "tables", "as.csv")) as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"HiRT-AS (k = 1)", "HiRT (k = 1)", "HiRT-AS (k = 6)", "HiRT (k = 6)"}

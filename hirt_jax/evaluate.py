@@ -133,6 +133,7 @@ def check_args(
     out_dir: str | None = None,
     instructions: str | None = None,
     object_speed: float | None = None,
+    vlm_in_flight: int | None = None,
 ) -> tuple[int, ...]:
     """Refuse bad evaluation inputs before any work (EvalError, one line naming the input);
     returns the intervals as `check_intervals` does. `evaluate` and the CLIs call it first."""
@@ -151,6 +152,7 @@ def check_args(
         raise EvalError(f"unknown latency mode {latency_mode!r}; choose one of {R.LATENCY_MODES}")
     if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
         raise EvalError(f"latency must be an integer >= 0 control steps, got {latency!r}")
+    _count("VLM calls in flight (--vlm-in-flight; leave it out for no limit)", vlm_in_flight, 1, allow_none=True)
     if (
         isinstance(time_scale, bool)
         or not isinstance(time_scale, (int, float))
@@ -207,6 +209,7 @@ class EvalSettings:
     compile_workers: int | None = None
     instructions: str | None = None
     object_speed: float | None = None
+    vlm_in_flight: int | None = None
 
     @classmethod
     def checked(cls, *, processes: int | None = None, with_baseline: bool = False, **kw) -> "EvalSettings":
@@ -236,6 +239,7 @@ class EvalSettings:
             compile_workers=None if self.compile_workers is None else int(self.compile_workers),
             instructions=self.instructions,
             object_speed=None if self.object_speed is None else float(self.object_speed),
+            vlm_in_flight=None if self.vlm_in_flight is None else int(self.vlm_in_flight),
         )
 
 
@@ -733,7 +737,9 @@ def setting_schedule(
     the baseline) in latency mode "none" and for the baseline, else latency-aware from the
     batch-1 timings (ms: timings['vlm_ms'], ['policy_ms']) x time_scale, ctrl_dt s per tick."""
     if zero or settings.latency_mode == "none":
-        return R.Schedule.ideal(episode_length, interval, 0 if zero else settings.latency)
+        return R.Schedule.ideal(
+            episode_length, interval, 0 if zero else settings.latency, None if zero else settings.vlm_in_flight
+        )
     return R.Schedule.latency_aware(
         episode_length,
         interval,
@@ -742,6 +748,7 @@ def setting_schedule(
         ctrl_dt=ctrl_dt,
         mode=settings.latency_mode,
         time_scale=settings.time_scale,
+        vlm_in_flight=settings.vlm_in_flight,
     )
 
 
@@ -1007,6 +1014,7 @@ def setting_record(
         "interval": int(setting.interval),
         "latency": int(setting.schedule.vlm_delay),
         "latency_mode": setting.latency_mode,
+        "vlm_in_flight": setting.schedule.vlm_in_flight,
         "time_scale": float(st.time_scale),
         "episodes": int(e),
         "successes": s,
@@ -1107,6 +1115,7 @@ def evaluate(
     processes: int | None = None,
     instructions: str | None = None,
     object_speed: float | None = None,
+    vlm_in_flight: int | None = None,
 ) -> list[dict]:
     """Evaluates one checkpoint (or, with expert=True / ckpt_path=None, the scripted experts;
     with baseline="zero", the do-nothing policy on the checkpoint's tasks / env config).
@@ -1155,6 +1164,9 @@ def evaluate(
         "train", "heldout" paraphrases, "colour" words); None: the checkpoint's (its demos').
     object_speed: factor on the moving tasks' object speeds (`EnvConfig.object_speed`; 0: the
         same episodes with the objects still); None: the checkpoint's env config (1).
+    vlm_in_flight: at most this many VLM calls running at once (1: one VLM worker, which
+        skips the due refreshes that find it busy); None: no limit (a pipelined VLM when the
+        latency exceeds the interval). See hirt_jax.rollout.
     """
     settings = EvalSettings.checked(
         intervals=intervals,
@@ -1175,6 +1187,7 @@ def evaluate(
         processes=processes,
         instructions=instructions,
         object_speed=object_speed,
+        vlm_in_flight=vlm_in_flight,
     )
     source = AgentSource(ckpt_path, which, expert, baseline, random_weights)
     job = prepare(settings, source, tasks, agent=agent, env_factory=env_factory, processes=processes, log=log)
@@ -1394,15 +1407,24 @@ def failure_counts(
 
 
 def average_records(records: list[dict]) -> list[dict]:
-    """Per (variant, split, interval, latency, latency_mode): mean rate over tasks, with a
-    Wilson CI on the pooled episodes."""
+    """Per (variant, split, interval, latency, latency_mode, VLM calls in flight): mean rate
+    over tasks, with a Wilson CI on the pooled episodes."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
         groups.setdefault(
-            (r["variant"], r["ckpt"], r["split"], r["interval"], r["latency"], r["latency_mode"]), []
+            (
+                r["variant"],
+                r["ckpt"],
+                r["split"],
+                r["interval"],
+                r["latency"],
+                r["latency_mode"],
+                r.get("vlm_in_flight"),
+            ),
+            [],
         ).append(r)
     out = []
-    for (v, ck, sp, k, d, m), rs in groups.items():
+    for (v, ck, sp, k, d, m, fl), rs in groups.items():
         s, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
         lo, hi = wilson_interval(s, n)
         fails = [r.get("failures") for r in rs]
@@ -1420,6 +1442,7 @@ def average_records(records: list[dict]) -> list[dict]:
                 "interval": k,
                 "latency": d,
                 "latency_mode": m,
+                "vlm_in_flight": fl,
                 "episodes": n,
                 "successes": s,
                 "rate": float(np.mean([r["rate"] for r in rs])),
@@ -1464,6 +1487,7 @@ CSV_FIELDS = (
     "interval",
     "latency",
     "latency_mode",
+    "vlm_in_flight",
     "time_scale",
     "episodes",
     "successes",

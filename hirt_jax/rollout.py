@@ -28,6 +28,12 @@ observation before action s is applied; tick s applies one action and steps the 
   With one policy call per tick (the default) this is exactly: the VLM runs at t ≡ 0 (mod k),
   and a latent computed at t_k is used from t_k + d on. d >= k means several latents are in
   flight at once (a pipelined VLM); the rollout keeps them in a small ring buffer.
+* At most m VLM calls in flight (`vlm_in_flight=m`; default None: no limit, the pipelined
+  VLM above): a due launch (n mod k == 0) that finds m launches not yet delivered at S_n is
+  skipped, and the next due call tries again. m = 1 is one VLM worker that must finish a
+  call before it takes the next image (a single device running the VLM beside the policy):
+  with d > k its latent is refreshed every k * ceil(d / k) calls and is up to that many plus
+  d ticks old.
 * Episode start (a choice, documented here): the world waits for the first latent and the
   first action. Launch 0 (t = 0) is delivered at tick 0 whatever d is, and the action of
   call 0 is applied from tick 0 whatever c_0 is. Staleness applies from then on.
@@ -118,6 +124,7 @@ class Schedule:
     vlm_delay: int
     mode: str = "none"
     call_ticks: tuple[int, ...] = ()  # ticks per policy call (diagnostics)
+    vlm_in_flight: int | None = None  # the limit it was built with (diagnostics; None: none)
 
     def __post_init__(self):
         n = len(self.vlm_launch)
@@ -168,13 +175,17 @@ class Schedule:
 
     # -- constructors --------------------------------------------------------------------
     @staticmethod
-    def from_calls(length: int, call_ticks, interval: int, vlm_delay: int, mode: str = "none") -> "Schedule":
+    def from_calls(
+        length: int, call_ticks, interval: int, vlm_delay: int, mode: str = "none", vlm_in_flight: int | None = None
+    ) -> "Schedule":
         """Builds the tick arrays from per-call durations (see the module doc).
 
         call_ticks: callable n -> ticks of policy call n (>= 1); interval k >= 1; vlm_delay
-        d >= 0 ticks (delivery of launch j >= 1 at its launch tick + d; launch 0 at tick 0).
+        d >= 0 ticks (delivery of launch j >= 1 at its launch tick + d; launch 0 at tick 0);
+        vlm_in_flight: at most this many launches undelivered at once (None: no limit).
         """
         _check_interval(interval)
+        _check_in_flight(vlm_in_flight)
         if vlm_delay < 0:
             raise ValueError(f"latency must be >= 0 control steps, got {vlm_delay}")
         if length < 1:
@@ -187,8 +198,14 @@ class Schedule:
                 raise ValueError(f"policy call {n} takes {c} ticks; must be >= 1")
             starts.append(s), durs.append(c)
             s, n = s + c, n + 1
-        launch_ticks = [st for i, st in enumerate(starts) if i % interval == 0]
-        deliver = [0] + [lt + vlm_delay for lt in launch_ticks[1:]]
+        launch_ticks, deliver = [], []
+        for i, st in enumerate(starts):
+            if i % interval:
+                continue
+            pending = sum(dt > st for dt in deliver)
+            if vlm_in_flight is None or pending < vlm_in_flight:
+                launch_ticks.append(st)
+                deliver.append(0 if i == 0 else st + vlm_delay)
         policy_call = np.zeros(length, bool)
         release = np.zeros(length, bool)
         vlm_launch = np.zeros(length, bool)
@@ -222,12 +239,14 @@ class Schedule:
             vlm_delay,
             mode,
             tuple(durs),
+            vlm_in_flight,
         )
 
     @staticmethod
-    def ideal(length: int, interval: int = 1, latency: int = 0) -> "Schedule":
-        """One policy call per tick; VLM at t ≡ 0 (mod k), its latent used from t + d."""
-        return Schedule.from_calls(length, lambda n: 1, interval, latency, "none")
+    def ideal(length: int, interval: int = 1, latency: int = 0, vlm_in_flight: int | None = None) -> "Schedule":
+        """One policy call per tick; VLM at t ≡ 0 (mod k), its latent used from t + d (with
+        `vlm_in_flight`, launches that find that many undelivered are skipped)."""
+        return Schedule.from_calls(length, lambda n: 1, interval, latency, "none", vlm_in_flight)
 
     @staticmethod
     def latency_aware(
@@ -238,9 +257,12 @@ class Schedule:
         ctrl_dt: float = 0.05,
         mode: str = "in-turn",
         time_scale: float = 1.0,
+        vlm_in_flight: int | None = None,
     ) -> "Schedule":
         """Compute times (seconds, at batch 1; multiplied by `time_scale`, e.g. 4.0 for
-        hardware 4x slower than the one measured) turned into ticks of ctrl_dt."""
+        hardware 4x slower than the one measured) turned into ticks of ctrl_dt. In "parallel"
+        mode `vlm_in_flight` limits the VLM calls running at once (None: no limit); "in-turn"
+        runs one at a time by construction."""
         if mode not in ("parallel", "in-turn"):
             raise ValueError(f"latency mode must be 'parallel' or 'in-turn', got {mode!r}")
         if min(t_vlm_s, t_policy_s) < 0 or time_scale <= 0 or ctrl_dt <= 0:
@@ -251,10 +273,15 @@ class Schedule:
         if mode == "parallel":
             d = math.ceil(tv / ctrl_dt - 1e-9)
             h = ticks(tp)
-            return Schedule.from_calls(length, lambda n: h, interval, d, mode)
+            return Schedule.from_calls(length, lambda n: h, interval, d, mode, vlm_in_flight)
         return Schedule.from_calls(
             length, lambda n: ticks(tv + tp) if n % interval == 0 else ticks(tp), interval, 0, mode
         )
+
+
+def _check_in_flight(m) -> None:
+    if m is not None and (not isinstance(m, (int, np.integer)) or isinstance(m, bool) or m < 1):
+        raise ValueError(f"VLM calls in flight must be an integer >= 1 or None (no limit), got {m!r}")
 
 
 def _check_interval(k) -> None:

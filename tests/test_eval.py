@@ -126,6 +126,19 @@ def test_evaluate_library(tiny_ckpt, tmp_path):
         log=lambda *a: None,
     )
     assert la[0]["policy_calls_per_episode"] == 3 and la[0]["hz_in_turn"] == pytest.approx(1e3 / 130)
+    # one VLM worker beside the policy: d = 3 ticks, so k = 1 refreshes at ticks 0, 1, 4, 7 of 8
+    one = E.evaluate(
+        tiny_ckpt,
+        intervals=(1,),
+        episodes=2,
+        env_factory=fake_factory,
+        latency_mode="parallel",
+        vlm_in_flight=1,
+        timings_ms={"vlm_ms": 120.0, "policy_ms": 10.0},
+        speed_calls=3,
+        log=lambda *a: None,
+    )
+    assert one[0]["vlm_calls_per_episode"] == 4 and one[0]["vlm_in_flight"] == 1 and one[0]["latency"] == 3
 
 
 def test_eval_cli_end_to_end(tiny_ckpt, tmp_path, monkeypatch, capsys):
@@ -184,6 +197,7 @@ def test_eval_cli_end_to_end(tiny_ckpt, tmp_path, monkeypatch, capsys):
         ({"tasks": ["nope"]}, "unknown task"),
         ({"latency_mode": "fast"}, "latency mode"),
         ({"episodes": 0}, "episodes"),
+        ({"vlm_in_flight": 0}, "in flight"),
         ({"object_speed": -1.0}, "object_speed"),
         ({"object_speed": 0.0}, "object_speed= applies to the default envs"),
     ],

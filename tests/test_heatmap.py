@@ -68,8 +68,20 @@ def test_a_killed_run_keeps_the_latencies_it_finished():
 
 
 def test_bad_grids_are_refused_in_one_line_before_any_work(tmp_path, capsys):
-    for args in (["--latencies", "-1"], ["--intervals", "0"], []):
+    for args in (["--latencies", "-1"], ["--intervals", "0"], ["--vlm-in-flight", "0"], []):
         assert H.main(["--ckpt", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_heat_map_of_another_vlm_limit_is_not_continued(tmp_path, capsys):
+    run, out = tmp_path / "run", tmp_path / "o"
+    run.mkdir()
+    meta = {"ckpt": str(run), "tasks": None, "seeds": "reporting", "episodes": 64}
+    out.mkdir()  # an earlier map without the limit (pipelined VLM)
+    (out / "heatmap.json").write_text(json.dumps({**meta, "cells": {}}))
+    before = (out / "heatmap.json").read_text()
+    assert H.main(["--ckpt", str(run), "--out", str(out), "--vlm-in-flight", "1"]) == 2
+    assert "another heat map" in capsys.readouterr().err
+    assert (out / "heatmap.json").read_text() == before

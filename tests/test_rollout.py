@@ -181,6 +181,47 @@ def test_latent_changes_exactly_at_scheduled_steps(k, d):
     assert int(res.n_vlm) == len(range(0, n, k)) and int(res.n_policy) == n
 
 
+@pytest.mark.parametrize("k,d,m", [(1, 3, 1), (2, 3, 1), (1, 4, 2), (3, 1, 1), (2, 5, 1), (1, 0, 1)])
+def test_vlm_in_flight_limit_skips_launches_while_busy(k, d, m):
+    n = 16
+    launches = []  # straight from the rule: a due tick launches unless m launches are undelivered
+    for t in range(0, n, k):
+        if t == 0 or sum(lt != 0 and lt + d > t for lt in launches) < m:
+            launches.append(t)
+    sch = Schedule.ideal(n, k, d, vlm_in_flight=m)
+    np.testing.assert_array_equal(np.flatnonzero(sch.vlm_launch), launches)
+    assert sch.n_slots <= m + 1
+    res = rollout(
+        FakeEnv(episode_length=100),
+        probe_vlm,
+        probe_policy,
+        _keys(range(2)),
+        _tokens(2),
+        sch,
+        T_CTX,
+        record_actions=True,
+    )
+    used = [max(lt for lt in launches if lt == 0 or lt + d <= t) for t in range(n)]
+    np.testing.assert_array_equal(np.asarray(res.actions)[:, 0, 0], used)
+    assert int(res.n_vlm) == len(launches)
+    if d > k and m == 1:  # one worker: after launch 0 (delivered at once), every k * ceil(d / k) ticks
+        assert launches[1] == k and np.all(np.diff(launches[1:]) == k * -(-d // k))
+    unlimited = Schedule.ideal(n, k, d)
+    assert Schedule.ideal(n, k, d, vlm_in_flight=n) == unlimited
+    assert (sch == unlimited) == (sch.n_vlm_calls == unlimited.n_vlm_calls)
+
+
+def test_vlm_in_flight_in_parallel_latency_mode():
+    # VLM 0.12 s -> d = 3 ticks; policy every tick; k = 1: one worker relaunches every 3 ticks
+    # (launch 0 is delivered at tick 0, so the worker is free at tick 1)
+    s = Schedule.latency_aware(12, 1, 0.12, 0.01, ctrl_dt=0.05, mode="parallel", vlm_in_flight=1)
+    np.testing.assert_array_equal(np.flatnonzero(s.vlm_launch), [0, 1, 4, 7, 10])
+    assert s.vlm_in_flight == 1 and Schedule.latency_aware(12, 1, 0.12, 0.01, mode="parallel").n_vlm_calls == 12
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="in flight"):
+            Schedule.ideal(10, 1, 2, vlm_in_flight=bad)
+
+
 @pytest.mark.parametrize("k,d", [(1, 0), (3, 2), (2, 5)])
 def test_scan_equals_python_loop(k, d):
     env = FakeEnv(episode_length=10, tol=0.12)

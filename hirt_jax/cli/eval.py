@@ -2,7 +2,7 @@
 
     python eval.py --ckpt RUN_DIR [RUN_DIR2 ...] --intervals 1 2 4 6 8 --latency 0 \
         --split seen --episodes 50 --out EVAL_DIR [--tasks reach/red ...] [--seed 0] \
-        [--latency-mode none|parallel|in-turn] [--time-scale 1.0] [--videos 2] [--expert]
+        [--latency-mode none|parallel|in-turn] [--vlm-in-flight 1] [--time-scale 1.0] [--videos 2] [--expert]
 
 Writes EVAL_DIR/results.json, results.csv, success_vs_hz.png and videos/*.gif; prints a
 table (success with 95% Wilson intervals per task and interval, and the average).
@@ -30,6 +30,13 @@ def parse_args(argv=None):
     p.add_argument("--intervals", nargs="+", type=int, default=[1])
     p.add_argument("--latency", type=int, default=0, help="VLM latency d in control steps (mode none)")
     p.add_argument("--latency-mode", default="none", choices=("none", "parallel", "in-turn"))
+    p.add_argument(
+        "--vlm-in-flight",
+        type=int,
+        default=None,
+        help="at most N VLM calls running at once (1: one VLM worker that skips refreshes while "
+        "busy; default: no limit, a pipelined VLM)",
+    )
     p.add_argument(
         "--time-scale",
         type=float,
@@ -117,6 +124,7 @@ def main(argv=None) -> int:
         processes=a.processes,
         instructions=a.instructions,
         object_speed=a.object_speed,
+        vlm_in_flight=a.vlm_in_flight,
         log=say,
     )
     records = []

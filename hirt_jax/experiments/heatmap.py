@@ -5,7 +5,8 @@
 
 Evaluates RUN's best checkpoint with the ideal schedule (`latency_mode="none"`): the VLM
 called every k policy steps, its latent used d control ticks after the frame it saw (d = 0:
-at once). The same episodes for every cell, on reporting seeds (`--seeds selection` to
+at once; `--vlm-in-flight 1`: one VLM worker, so with d > k the due refreshes that find it
+busy are skipped). The same episodes for every cell, on reporting seeds (`--seeds selection` to
 choose settings with it). Writes OUT/heatmap.json (every cell's successes, episodes, rate
 and 95 % Wilson interval, pooled over the tasks, and per task), OUT/heatmap.csv and
 OUT/heatmap.png, and prints the grid and one JSON line. One `evaluate` call per latency d
@@ -136,13 +137,28 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="reporting", choices=("reporting", "selection"))
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--out", required=True, help="directory for heatmap.json / .csv / .png")
+    p.add_argument(
+        "--vlm-in-flight", type=int, default=None, help="at most N VLM calls at once (default: no limit, pipelined)"
+    )
     p.add_argument("--title", default=None)
     a = p.parse_args(argv)
     path = os.path.join(a.out, "heatmap.json")
-    meta = {"ckpt": os.path.abspath(a.ckpt), "tasks": a.tasks, "seeds": a.seeds, "episodes": a.episodes}
+    meta = {
+        "ckpt": os.path.abspath(a.ckpt),
+        "tasks": a.tasks,
+        "seeds": a.seeds,
+        "episodes": a.episodes,
+        "vlm_in_flight": a.vlm_in_flight,
+    }
     try:
         check_grid(a.intervals, a.latencies)
-        E.check_args(intervals=tuple(a.intervals), episodes=a.episodes, seed_range=a.seeds, batch_size=a.batch_size)
+        E.check_args(
+            intervals=tuple(a.intervals),
+            episodes=a.episodes,
+            seed_range=a.seeds,
+            batch_size=a.batch_size,
+            vlm_in_flight=a.vlm_in_flight,
+        )
         if not os.path.exists(a.ckpt):
             raise E.EvalError(f"no checkpoint at {a.ckpt!r} (give a run dir or a step dir)")
         done = {}
@@ -165,6 +181,7 @@ def main(argv=None) -> int:
             log=lambda *_: None,
             save=lambda c: write(c, a.out, meta, title),
             batch_size=a.batch_size,
+            vlm_in_flight=a.vlm_in_flight,
         )
     except E.EvalError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -32,8 +32,9 @@ observation before action s is applied; tick s applies one action and steps the 
   VLM above): a due launch (n mod k == 0) that finds m launches not yet delivered at S_n is
   skipped, and the next due call tries again. m = 1 is one VLM worker that must finish a
   call before it takes the next image (a single device running the VLM beside the policy):
-  with d > k its latent is refreshed every k * ceil(d / k) calls and is up to that many plus
-  d ticks old.
+  with policy calls of h ticks and d > k * h, a new latent comes every
+  P = k * ceil(d / (k * h)) calls (k * h * ceil(...) ticks), and the latent in use is up to
+  P * h + d - 1 ticks old. In-turn mode has d = 0, so nothing is ever skipped there.
 * Episode start (a choice, documented here): the world waits for the first latent and the
   first action. Launch 0 (t = 0) is delivered at tick 0 whatever d is, and the action of
   call 0 is applied from tick 0 whatever c_0 is. Staleness applies from then on.
@@ -260,9 +261,9 @@ class Schedule:
         vlm_in_flight: int | None = None,
     ) -> "Schedule":
         """Compute times (seconds, at batch 1; multiplied by `time_scale`, e.g. 4.0 for
-        hardware 4x slower than the one measured) turned into ticks of ctrl_dt. In "parallel"
-        mode `vlm_in_flight` limits the VLM calls running at once (None: no limit); "in-turn"
-        runs one at a time by construction."""
+        hardware 4x slower than the one measured) turned into ticks of ctrl_dt.
+        `vlm_in_flight` limits the VLM calls running at once (None: no limit); it matters in
+        "parallel" mode only, as "in-turn" runs one at a time by construction."""
         if mode not in ("parallel", "in-turn"):
             raise ValueError(f"latency mode must be 'parallel' or 'in-turn', got {mode!r}")
         if min(t_vlm_s, t_policy_s) < 0 or time_scale <= 0 or ctrl_dt <= 0:
@@ -275,7 +276,7 @@ class Schedule:
             h = ticks(tp)
             return Schedule.from_calls(length, lambda n: h, interval, d, mode, vlm_in_flight)
         return Schedule.from_calls(
-            length, lambda n: ticks(tv + tp) if n % interval == 0 else ticks(tp), interval, 0, mode
+            length, lambda n: ticks(tv + tp) if n % interval == 0 else ticks(tp), interval, 0, mode, vlm_in_flight
         )
 
 

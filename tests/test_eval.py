@@ -227,6 +227,14 @@ def test_missing_checkpoint(tmp_path, capsys):
     assert cli.main(["--ckpt", str(tmp_path / "nothing"), "--episodes", "2"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     assert cli.main(["--ckpt", str(tmp_path), "--intervals", "0"]) == 2
+    capsys.readouterr()
+    assert cli.main(["--ckpt", str(tmp_path / "nothing"), "--vlm-in-flight", "0"]) == 2
+    assert "in flight" in capsys.readouterr().err  # refused before the checkpoint is looked for
+
+
+def test_settings_survive_the_worker_spec_round_trip():
+    st = E.EvalSettings.checked(intervals=(1, 4), episodes=3, latency_mode="parallel", vlm_in_flight=1, latency=2)
+    assert E.EvalSettings.checked(**st.to_json()) == st
 
 
 def test_zero_baseline_same_path(tiny_ckpt, tmp_path, monkeypatch, capsys):

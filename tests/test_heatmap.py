@@ -68,10 +68,15 @@ def test_a_killed_run_keeps_the_latencies_it_finished():
 
 
 def test_bad_grids_are_refused_in_one_line_before_any_work(tmp_path, capsys):
-    for args in (["--latencies", "-1"], ["--intervals", "0"], ["--vlm-in-flight", "0"], []):
+    for args, says in (
+        (["--latencies", "-1"], "latencies"),
+        (["--intervals", "0"], "interval"),
+        (["--vlm-in-flight", "0"], "in flight"),
+        ([], "no checkpoint"),
+    ):
         assert H.main(["--ckpt", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("error: ")
+        assert len(err) == 1 and err[0].startswith("error: ") and says in err[0], (args, err)
     assert not (tmp_path / "o").exists()
 
 

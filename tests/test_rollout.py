@@ -217,6 +217,13 @@ def test_vlm_in_flight_in_parallel_latency_mode():
     s = Schedule.latency_aware(12, 1, 0.12, 0.01, ctrl_dt=0.05, mode="parallel", vlm_in_flight=1)
     np.testing.assert_array_equal(np.flatnonzero(s.vlm_launch), [0, 1, 4, 7, 10])
     assert s.vlm_in_flight == 1 and Schedule.latency_aware(12, 1, 0.12, 0.01, mode="parallel").n_vlm_calls == 12
+    # policy calls of h = 2 ticks (0.07 s): d = 3 > k * h = 2, so a refresh every
+    # P = ceil(3 / 2) = 2 calls = 4 ticks after the free one at tick 2
+    s2 = Schedule.latency_aware(16, 1, 0.12, 0.07, ctrl_dt=0.05, mode="parallel", vlm_in_flight=1)
+    assert set(s2.call_ticks) == {2}
+    np.testing.assert_array_equal(np.flatnonzero(s2.vlm_launch), [0, 2, 6, 10, 14])
+    turn = Schedule.latency_aware(12, 1, 0.12, 0.01, mode="in-turn", vlm_in_flight=1)
+    assert turn == Schedule.latency_aware(12, 1, 0.12, 0.01, mode="in-turn") and turn.vlm_in_flight == 1
     for bad in (0, -2, 1.5, True):
         with pytest.raises(ValueError, match="in flight"):
             Schedule.ideal(10, 1, 2, vlm_in_flight=bad)

@@ -203,8 +203,7 @@ class Schedule:
         for i, st in enumerate(starts):
             if i % interval:
                 continue
-            pending = sum(dt > st for dt in deliver)
-            if vlm_in_flight is None or pending < vlm_in_flight:
+            if vlm_in_flight is None or sum(dt > st for dt in deliver) < vlm_in_flight:
                 launch_ticks.append(st)
                 deliver.append(0 if i == 0 else st + vlm_delay)
         policy_call = np.zeros(length, bool)

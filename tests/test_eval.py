@@ -115,29 +115,18 @@ def test_evaluate_library(tiny_ckpt, tmp_path):
     ex = E.evaluate(None, tasks=["fake"], expert=True, episodes=4, env_factory=fake_factory, log=lambda *a: None)
     assert ex[0]["variant"] == "expert" and ex[0]["successes"] == 4
     # latency-aware mode with given timings: VLM 120 ms -> 3 ticks in turn for k = 1
-    la = E.evaluate(
-        tiny_ckpt,
+    timed = dict(
         intervals=(1,),
         episodes=2,
         env_factory=fake_factory,
-        latency_mode="in-turn",
         timings_ms={"vlm_ms": 120.0, "policy_ms": 10.0},
         speed_calls=3,
         log=lambda *a: None,
     )
+    la = E.evaluate(tiny_ckpt, latency_mode="in-turn", **timed)
     assert la[0]["policy_calls_per_episode"] == 3 and la[0]["hz_in_turn"] == pytest.approx(1e3 / 130)
     # one VLM worker beside the policy: d = 3 ticks, so k = 1 refreshes at ticks 0, 1, 4, 7 of 8
-    one = E.evaluate(
-        tiny_ckpt,
-        intervals=(1,),
-        episodes=2,
-        env_factory=fake_factory,
-        latency_mode="parallel",
-        vlm_in_flight=1,
-        timings_ms={"vlm_ms": 120.0, "policy_ms": 10.0},
-        speed_calls=3,
-        log=lambda *a: None,
-    )
+    one = E.evaluate(tiny_ckpt, latency_mode="parallel", vlm_in_flight=1, **timed)
     assert one[0]["vlm_calls_per_episode"] == 4 and one[0]["vlm_in_flight"] == 1 and one[0]["latency"] == 3
 
 

@@ -348,6 +348,11 @@ class Env:
     def expert_init(self) -> Any:
         return self.family.expert_init()
 
+    def failure_points(self, state: dict):
+        """(target [..., 3], distractors [..., n, 3]) of obs["state"] for the failure
+        analysis (`TaskFamily.failure_points`), or None."""
+        return self.family.failure_points(state)
+
     def expert_episode(
         self, key: jax.Array, keep: Callable | None = None, n_steps: int | None = None, action_noise: float = 0.0
     ):

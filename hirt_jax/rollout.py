@@ -368,8 +368,8 @@ class RolloutResult(NamedTuple):
     actions f32 [N,B,4] applied actions (if record_actions); front / wrist uint8
     [N+1,V,H,W,3] frames of the first V envs (if record_frames=V > 0), o_0 .. o_N;
     near_target / near_distractor f32 [B]: the closest the end effector came to the target
-    and to any distractor over the counted ticks (m; for envs whose privileged state has
-    `target_pos` and `distractor_pos`, else None): the failure analysis of `evaluate`."""
+    and to any distractor over the counted ticks (m; for envs whose `failure_points` name
+    them, else None): the failure analysis of `evaluate`."""
 
     success: jax.Array
     steps: jax.Array
@@ -382,14 +382,15 @@ class RolloutResult(NamedTuple):
     near_distractor: jax.Array | None = None
 
 
-def _distances(st: dict | None):
+def _distances(st: dict | None, points: Callable | None):
     """Privileged state [B, ...] -> (|ee - target| [B], min over distractors |ee - d| [B]),
-    or None when the env has no privileged state or its task no target / distractor positions."""
-    if st is None or not {"ee_pos", "target_pos", "distractor_pos"} <= set(st) or st["distractor_pos"].shape[-1] % 3:
+    or None when the env has no privileged state, no `failure_points` (`points`), or they
+    give none for its task (`envs_mjx.tasks.TaskFamily.failure_points`)."""
+    pts = None if st is None or points is None or "ee_pos" not in st else points(st)
+    if pts is None:
         return None
-    ee = st["ee_pos"]
-    d = st["distractor_pos"].reshape(ee.shape[0], -1, 3)
-    return (jnp.linalg.norm(ee - st["target_pos"], axis=-1), jnp.linalg.norm(ee[:, None] - d, axis=-1).min(-1))
+    ee, (target, distractors) = st["ee_pos"], pts
+    return jnp.linalg.norm(ee - target, axis=-1), jnp.linalg.norm(ee[:, None] - distractors, axis=-1).min(-1)
 
 
 def push_frame(frames, mask, new):
@@ -463,7 +464,8 @@ def rollout_from_state(
     pcarry = policy.init(state0)
     a_shape = jax.eval_shape(lambda c: policy.act(c, state0, frames, mask, ring[0])[0], pcarry)
     zero_a = jnp.zeros(a_shape.shape, jnp.float32)
-    near0 = _distances(state0.obs.get("state"))
+    points = getattr(env, "failure_points", None)
+    near0 = _distances(state0.obs.get("state"), points)
     carry = dict(
         state=state0,
         frames=frames,
@@ -513,9 +515,8 @@ def rollout_from_state(
         frames, fmask = push_frame(c["frames"], c["mask"], policy_image(nst.obs, views))
         near = c["near"]
         if near is not None:
-            near = tuple(
-                jnp.where(counting, jnp.minimum(a, b), a) for a, b in zip(near, _distances(nst.obs.get("state")))
-            )
+            now = _distances(nst.obs.get("state"), points)
+            near = tuple(jnp.where(counting, jnp.minimum(a, b), a) for a, b in zip(near, now))
         out = {}
         if record_actions:
             out["actions"] = applied

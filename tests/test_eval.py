@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from hirt_jax import evaluate as E
+from envs_mjx.tasks.base import target_points
 from hirt_jax import rollout as R
 from test_rollout import FakeEnv
 
@@ -356,11 +357,12 @@ def test_failure_counts_and_closest_approaches():
         "target_pos": jnp.array([[0.0, 0.0, 0.1], [0.3, 0.4, 0.0]]),
         "distractor_pos": jnp.array([[0.0, 0.2, 0.0, 0.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0, 0.0, 2.0]]),
     }
-    dt, dd = R._distances(st)
+    dt, dd = R._distances(st, target_points)
     np.testing.assert_allclose(dt, [0.1, 0.5], rtol=1e-6)
     np.testing.assert_allclose(dd, [0.05, 1.0], rtol=1e-6)
-    assert R._distances({**st, "distractor_pos": jnp.zeros((2, 2))}) is None
-    assert R._distances({"ee_pos": st["ee_pos"]}) is None
+    assert R._distances({**st, "distractor_pos": jnp.zeros((2, 2))}, target_points) is None
+    assert R._distances({"ee_pos": st["ee_pos"]}, target_points) is None
+    assert R._distances(st, None) is None
 
 
 # -- the steps of `evaluate`, each alone ------------------------------------------------

@@ -84,3 +84,44 @@ def test_drawer_success_predicate(task):
         assert succ(0.09, 0.0) and not succ(0.05, 0.0) and not succ(0.0, 0.15)  # wrong drawer: no
     else:
         assert succ(0.005, 0.12) and not succ(0.03, 0.12) and not succ(0.12, 0.0)
+
+
+# The failure analysis's points (`TaskFamily.failure_points`) of the families whose privileged
+# state has no `target_pos`: the named object and the distractor object, located through the
+# rendered geoms of their colours (the geoms named first and as the distractor). A reset
+# compiles for ~15-25 s on CPU, so two families run it; the other block families share
+# `block_points` and are checked on a privileged state of known values below.
+_FAILURE_GEOMS = {"push": (0, 2), "drawer_open": (0, 1)}
+
+
+def test_failure_points_of_the_other_block_families():
+    st = {
+        "block_pos": jnp.array([[0.5, 0.1, 0.02]]),
+        "distractor_xy": jnp.array([[0.4, -0.1, 0.6, 0.0]]),  # pick_place: block1 xy, plate1 xy
+        "distractor_pos": jnp.array([[0.45, 0.05]]),  # dynamic_pick: block1 xy
+    }
+    for task, d_xy in (("pick_place", [0.4, -0.1]), ("dynamic_pick", [0.45, 0.05])):
+        target, distractors = FAMILIES[task]().failure_points(st)
+        np.testing.assert_allclose(target, st["block_pos"])
+        np.testing.assert_allclose(distractors, [[[*d_xy, C.BLOCK_HALF]]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("task", sorted(_FAILURE_GEOMS))
+def test_failure_points_are_the_named_and_the_distractor_object(task):
+    import mujoco
+
+    from envs_mjx.env import EnvConfig, make_env
+
+    env = make_env(task, "seen", EnvConfig(render=False))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 3))
+    target, distractors = env.failure_points(s.obs["state"])
+    assert target.shape == (3, 3) and distractors.shape == (3, 1, 3)
+    named, other = (
+        mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, env.family.coloured_geoms[i])
+        for i in _FAILURE_GEOMS[task]
+    )
+    xy = np.asarray(s.data.geom_xpos)[:, :, :2]
+    for pt, near, far in ((np.asarray(target), named, other), (np.asarray(distractors[:, 0]), other, named)):
+        d_near = np.linalg.norm(pt[:, :2] - xy[:, near], axis=-1)
+        d_far = np.linalg.norm(pt[:, :2] - xy[:, far], axis=-1)
+        assert (d_near < 0.06).all() and (d_near < d_far).all(), (task, d_near, d_far)

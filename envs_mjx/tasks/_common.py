@@ -181,6 +181,13 @@ def block_pos(fam, data, name: str) -> jax.Array:
     return (q + jnp.array([0.0, 0.0, BLOCK_HALF])).astype(jnp.float32)
 
 
+def block_points(block: jax.Array, distractor_xy: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`TaskFamily.failure_points` of a one-block task: the block [..., 3] to be handled, and
+    the distractor block [..., 1, 3] resting on the table at `distractor_xy` [..., 2]."""
+    d = jnp.concatenate([distractor_xy, jnp.full((*distractor_xy.shape[:-1], 1), BLOCK_HALF, distractor_xy.dtype)], -1)
+    return block, d[..., None, :]
+
+
 # Pick-and-place phase machine (expert state = (phase, timer) int32). Phases:
 APPROACH, DESCEND, CLOSE, CARRY, LOWER, RELEASE = range(6)
 _NO_LEAD = np.zeros(3, np.float32)  # a host constant: importing a task starts no jax backend

@@ -57,6 +57,15 @@ class TaskArgs:
         return "/".join([self.family, *(COLOUR_NAMES[c] for c in self.colours if c >= 0)])
 
 
+def target_points(state: dict) -> tuple[jax.Array, jax.Array] | None:
+    """(target [..., 3], distractors [..., n, 3]) from a privileged state's `target_pos` and
+    `distractor_pos` (n position triples, flattened), or None where it lacks either."""
+    if not {"target_pos", "distractor_pos"} <= set(state) or state["distractor_pos"].shape[-1] % 3:
+        return None
+    target = state["target_pos"]
+    return target, state["distractor_pos"].reshape(*target.shape[:-1], -1, 3)
+
+
 class TaskFamily:
     """Base class of a task family. Subclasses override the hooks below.
 
@@ -112,6 +121,13 @@ class TaskFamily:
     def privileged_state(self, data: Any, info: dict) -> dict:
         """Dict of float32 arrays for the expert (never seen by the learned policy)."""
         raise NotImplementedError
+
+    def failure_points(self, state: dict) -> tuple[jax.Array, jax.Array] | None:
+        """Where the end effector must go and where a wrong choice would take it, for the
+        rollout's failure analysis: (target [..., 3], distractors [..., n, 3]) in metres from
+        the privileged `state` (leading batch axes kept), or None where the family has none.
+        Default: the state's `target_pos` and `distractor_pos` (`target_points`)."""
+        return target_points(state)
 
     def expert_init(self) -> Any:
         return jnp.zeros((), jnp.int32)

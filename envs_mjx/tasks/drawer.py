@@ -186,6 +186,10 @@ class _Drawer(C.ObjectFamily, TaskFamily):
             "distractor_handle_pos": self._handle(data, 1),
         }
 
+    def failure_points(self, state):
+        """The named drawer's handle, and the other drawer's."""
+        return state["handle_pos"], state["distractor_handle_pos"][..., None, :]
+
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

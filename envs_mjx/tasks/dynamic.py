@@ -94,6 +94,10 @@ class DynamicPick(C.ObjectFamily, TaskFamily):
             "distractor_pos": jnp.concatenate([data.mocap_pos[self._mc["block1"]][:2]]).astype(jnp.float32),
         }
 
+    def failure_points(self, state):
+        """The moving block to pick, and the distractor block."""
+        return C.block_points(state["block_pos"], state["distractor_pos"])
+
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

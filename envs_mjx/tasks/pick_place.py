@@ -77,6 +77,10 @@ class PickPlace(C.ObjectFamily, TaskFamily):
             "distractor_xy": jnp.concatenate([xy[2], xy[3]]).astype(jnp.float32),
         }
 
+    def failure_points(self, state):
+        """The block to pick, and the distractor block."""
+        return C.block_points(state["block_pos"], state["distractor_xy"][..., :2])
+
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

@@ -144,6 +144,10 @@ class Push(C.ObjectFamily, TaskFamily):
             "distractor_xy": jnp.concatenate([xy[2], xy[3]]).astype(jnp.float32),
         }
 
+    def failure_points(self, state):
+        """The block to push, and the distractor block (the goals are reached through it)."""
+        return C.block_points(state["block_pos"], state["distractor_xy"][..., :2])
+
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

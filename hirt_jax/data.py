@@ -111,8 +111,15 @@ def synthetic_demos(
 # opening 0..0.08 m): what a policy needs to reach or press a known target.
 POLICY_STATE_KEYS = ("ee_pos", "finger_width", "target_pos")
 # The goal features of families without a single target (after ee_pos, finger_width): the
-# first set that a task's privileged state holds. push and pick_place: 10 features.
-GOAL_KEY_SETS = (("target_pos",), ("block_pos", "goal_pos"), ("block_pos", "plate_pos"), ("handle_pos", "drawer_q"))
+# first set that a task's privileged state holds. push and pick_place: 10 features; the
+# drawers and dynamic_pick (the moving block and its velocity): 9.
+GOAL_KEY_SETS = (
+    ("target_pos",),
+    ("block_pos", "goal_pos"),
+    ("block_pos", "plate_pos"),
+    ("handle_pos", "drawer_q"),
+    ("block_pos", "block_vel"),
+)
 
 
 def state_keys(available) -> tuple[str, ...]:

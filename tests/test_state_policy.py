@@ -117,6 +117,8 @@ def test_push_state_features_are_block_and_goal():
     np.testing.assert_array_equal(R.policy_image({"state": st}, ("state",))[1], [1, 1, 1, 0.5, 3, 4, 5, -3, -4, -5])
     with pytest.raises(D.DataError, match="no state-policy goal features"):
         D.state_keys({"ee_pos": 0, "finger_width": 0})
+    moving = {"ee_pos": 0, "finger_width": 0, "block_pos": 0, "block_vel": 0, "distractor_pos": 0}
+    assert D.state_keys(moving) == ("ee_pos", "finger_width", "block_pos", "block_vel")  # dynamic_pick
 
 
 def test_mixed_feature_widths_and_wrong_state_dim_are_refused(tmp_path):

@@ -26,3 +26,22 @@ def test_script_target_is_importable_and_callable(name, capsys):
         target(["--help"])
     assert e.value.code == 0
     assert "usage:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("script", sorted(f for f in os.listdir(os.path.join(ROOT, "bench")) if f.endswith(".sh")))
+def test_bench_shell_scripts_parse(script):
+    import subprocess
+
+    r = subprocess.run(["bash", "-n", os.path.join(ROOT, "bench", script)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_gpu_report_refuses_a_phase_it_does_not_know_before_any_work(tmp_path):
+    import subprocess
+
+    script = os.path.join(ROOT, "bench", "gpu_report.sh")
+    env = {**os.environ, "W": str(tmp_path / "w")}
+    for args, msg in ((["bogus"], "unknown phase 'bogus'"), (["train"], "train needs a cap in seconds")):
+        r = subprocess.run(["bash", script, *args], capture_output=True, text=True, env=env, cwd=tmp_path)
+        assert r.returncode == 2 and msg in r.stdout, (r.stdout, r.stderr)
+    assert not (tmp_path / "w" / "demos").exists()

@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# The `gpu` recipe's report on one GPU, in resumable slices (each phase capped, so a call of
+# under ten minutes can run one or several): record the recipe's demos once, train the runs of
+# RUNS side by side (a killed run continues from its latest checkpoint on the next call),
+# evaluate each on reporting and selection seeds, draw one run's learning curve. State lives
+# in $W; results are packed into $OUT/report.tgz after every phase.
+#   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
+#   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push), EPS demos per task (1000),
+#        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),
+#        STEPS (the recipe's), EVAL_EPS episodes per task (64), CURVE_RUN (hirt-s0)
+set -uo pipefail
+W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
+TASKS=${TASKS:-reach,button,push}; EPS=${EPS:-1000}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
+RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0 --set keep_last=8;rt1-s0:--variant rt1 --seed 0"}
+STEPS_FLAG=${STEPS:+--steps $STEPS}
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+T0=$(date +%s); el() { echo "[t=$(( $(date +%s) - T0 ))s] $*"; }
+names() { echo "$RUNS" | tr ';' '\n' | cut -d: -f1; }
+record() {
+  if [ -f "$W/demos/meta.json" ] && grep -q '"complete": true' "$W/demos/meta.json"; then el "demos kept"; return; fi
+  el record
+  python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 \
+    --out "$W/demos" --no-progress > "$W/logs/record.log" 2>&1
+  tail -2 "$W/logs/record.log"; el recorded
+}
+train() {
+  IFS=';' read -ra specs <<< "$RUNS"
+  for spec in "${specs[@]}"; do
+    n=${spec%%:*}; flags=${spec#*:}
+    [ -f "$W/runs/$n/trained" ] && continue
+    resume=""; [ -d "$W/runs/$n/checkpoints" ] && resume="--resume"
+    # shellcheck disable=SC2086
+    ( timeout "$1" python train.py --recipe gpu --data "$W/demos" --out "$W/runs/$n" $resume $STEPS_FLAG \
+        --no-progress --eval-episodes 0 $flags < /dev/null >> "$W/logs/$n.train.log" 2>&1 && touch "$W/runs/$n/trained" ) &
+  done
+  wait; el trained
+  for n in $(names); do echo "$n finished: $([ -f "$W/runs/$n/trained" ] && echo yes || echo no)"; done
+}
+evaluate() {
+  for n in $(names); do
+    [ -f "$W/runs/$n/trained" ] || { echo "$n: not trained to its last step yet"; continue; }
+    for seeds in reporting selection; do
+      [ -f "$W/evals/$n-$seeds/results.json" ] && continue
+      timeout "$1" python eval.py --ckpt "$W/runs/$n" --seeds $seeds --episodes "$EVAL_EPS" --batch-size "$EVAL_EPS" \
+        --intervals 1 --out "$W/evals/$n-$seeds" -q > "$W/logs/$n-$seeds.eval.log" 2>&1 &
+    done
+  done
+  wait; el evaluated
+  for f in "$W"/logs/*.eval.log; do [ -f "$f" ] && { echo "== $(basename "$f")"; tail -6 "$f"; }; done
+}
+curve() {
+  [ -f "$W/curve/learning_curve.json" ] || timeout "$1" python -m hirt_jax.experiments.learning_curve \
+    --run "$W/runs/$CURVE_RUN" --episodes "$EVAL_EPS" --out "$W/curve" \
+    --title "HiRT tiny, gpu recipe, $TASKS, $EPS demos/task" > "$W/logs/curve.log" 2>&1
+  tail -5 "$W/logs/curve.log"; el curve
+}
+pack() {
+  tar czf "$OUT/report.tgz" "$W/logs" "$W"/runs/*/metrics.jsonl "$W"/runs/*/config.json "$W/evals" "$W/curve" 2>/dev/null
+}
+nvidia-smi -L 2>/dev/null
+while [ $# -gt 0 ]; do
+  case $1 in
+    record) record; shift;;
+    train|eval|curve) [ $# -ge 2 ] || { echo "$1 needs a cap in seconds, e.g. '$1 300'"; exit 2; }
+      case $1 in train) train "$2";; eval) evaluate "$2";; curve) curve "$2";; esac; shift 2;;
+    *) echo "unknown phase '$1' (have: record, train CAP_S, eval CAP_S, curve CAP_S)"; exit 2;;
+  esac
+  pack
+done
+el done

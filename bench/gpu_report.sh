@@ -9,6 +9,14 @@
 #        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),
 #        STEPS (the recipe's), EVAL_EPS episodes per task (64), CURVE_RUN (hirt-s0)
 set -uo pipefail
+args=("$@")   # every phase checked before any work
+for ((i = 0; i < ${#args[@]}; i++)); do
+  case ${args[i]} in
+    record) ;;
+    train|eval|curve) [[ ${args[i+1]:-} =~ ^[0-9]+$ ]] || { echo "${args[i]} needs a cap in seconds, e.g. '${args[i]} 300'"; exit 2; }; i=$((i + 1));;
+    *) echo "unknown phase '${args[i]}' (have: record, train CAP_S, eval CAP_S, curve CAP_S)"; exit 2;;
+  esac
+done
 W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
 TASKS=${TASKS:-reach,button,push}; EPS=${EPS:-1000}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
 RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0 --set keep_last=8;rt1-s0:--variant rt1 --seed 0"}
@@ -61,9 +69,9 @@ nvidia-smi -L 2>/dev/null
 while [ $# -gt 0 ]; do
   case $1 in
     record) record; shift;;
-    train|eval|curve) [ $# -ge 2 ] || { echo "$1 needs a cap in seconds, e.g. '$1 300'"; exit 2; }
-      case $1 in train) train "$2";; eval) evaluate "$2";; curve) curve "$2";; esac; shift 2;;
-    *) echo "unknown phase '$1' (have: record, train CAP_S, eval CAP_S, curve CAP_S)"; exit 2;;
+    train) train "$2"; shift 2;;
+    eval) evaluate "$2"; shift 2;;
+    curve) curve "$2"; shift 2;;
   esac
   pack
 done

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hirt_jax import evaluate as E
 from envs_mjx.tasks.base import target_points
+from hirt_jax import evaluate as E
 from hirt_jax import rollout as R
 from test_rollout import FakeEnv
 

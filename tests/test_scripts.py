@@ -41,7 +41,11 @@ def test_gpu_report_refuses_a_phase_it_does_not_know_before_any_work(tmp_path):
 
     script = os.path.join(ROOT, "bench", "gpu_report.sh")
     env = {**os.environ, "W": str(tmp_path / "w")}
-    for args, msg in ((["bogus"], "unknown phase 'bogus'"), (["train"], "train needs a cap in seconds")):
+    for args, msg in (
+        (["bogus"], "unknown phase 'bogus'"),
+        (["train"], "train needs a cap in seconds"),
+        (["record", "eval", "100", "curve"], "curve needs a cap in seconds"),
+    ):
         r = subprocess.run(["bash", script, *args], capture_output=True, text=True, env=env, cwd=tmp_path)
         assert r.returncode == 2 and msg in r.stdout, (r.stdout, r.stderr)
     assert not (tmp_path / "w" / "demos").exists()

@@ -108,18 +108,14 @@ def test_failure_points_of_the_other_block_families():
 
 @pytest.mark.parametrize("task", sorted(_FAILURE_GEOMS))
 def test_failure_points_are_the_named_and_the_distractor_object(task):
-    import mujoco
-
+    from envs_mjx import panda
     from envs_mjx.env import EnvConfig, make_env
 
     env = make_env(task, "seen", EnvConfig(render=False))
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 3))
     target, distractors = env.failure_points(s.obs["state"])
     assert target.shape == (3, 3) and distractors.shape == (3, 1, 3)
-    named, other = (
-        mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, env.family.coloured_geoms[i])
-        for i in _FAILURE_GEOMS[task]
-    )
+    named, other = (panda.geom_id(env.mj_model, env.family.coloured_geoms[i]) for i in _FAILURE_GEOMS[task])
     xy = np.asarray(s.data.geom_xpos)[:, :, :2]
     for pt, near, far in ((np.asarray(target), named, other), (np.asarray(distractors[:, 0]), other, named)):
         d_near = np.linalg.norm(pt[:, :2] - xy[:, near], axis=-1)

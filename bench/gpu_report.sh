@@ -7,7 +7,8 @@
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push), EPS demos per task (1000),
 #        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),
-#        STEPS (the recipe's), EVAL_EPS episodes per task (64), CURVE_RUN (hirt-s0)
+#        STEPS (the recipe's), EVAL_EPS episodes per task (64), SEEDS seed ranges to evaluate on
+#        ("reporting selection"; a lever sweep: "selection"), CURVE_RUN (hirt-s0)
 set -uo pipefail
 args=("$@")   # every phase checked before any work
 for ((i = 0; i < ${#args[@]}; i++)); do
@@ -19,6 +20,7 @@ for ((i = 0; i < ${#args[@]}; i++)); do
 done
 W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
 TASKS=${TASKS:-reach,button,push}; EPS=${EPS:-1000}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
+SEEDS=${SEEDS:-reporting selection}
 RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0 --set keep_last=8;rt1-s0:--variant rt1 --seed 0"}
 STEPS_FLAG=${STEPS:+--steps $STEPS}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -47,7 +49,7 @@ train() {
 evaluate() {
   for n in $(names); do
     [ -f "$W/runs/$n/trained" ] || { echo "$n: not trained to its last step yet"; continue; }
-    for seeds in reporting selection; do
+    for seeds in $SEEDS; do
       [ -f "$W/evals/$n-$seeds/results.json" ] && continue
       timeout "$1" python eval.py --ckpt "$W/runs/$n" --seeds $seeds --episodes "$EVAL_EPS" --batch-size "$EVAL_EPS" \
         --intervals 1 --out "$W/evals/$n-$seeds" -q > "$W/logs/$n-$seeds.eval.log" 2>&1 &

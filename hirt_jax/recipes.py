@@ -108,15 +108,23 @@ RECIPES: dict[str, Recipe] = {
         Recipe(
             name="gpu",
             summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task, "
-            "8,000 steps x 64 (record ~2.5 min, train ~5 min on an H100)",
+            "the VLM base frozen without LoRA (its pooling and projection train at 1e-3), "
+            "8,000 steps x 256 (record ~2.5 min, train ~4 min)",
             tasks=("reach", "button", "push"),
             episodes_per_task=1000,
             image_size=64,
             record_batch=500,
-            model_sets=("policy.use_front=true",),
-            train_sets=("lr_policy=1e-3", "warmup_steps=200", "aug_shift=4", "val_every=1000", "log_every=100"),
+            model_sets=("policy.use_front=true", "lora.rank=0"),
+            train_sets=(
+                "lr_policy=1e-3",
+                "lr_vlm=1e-3",
+                "warmup_steps=200",
+                "aug_shift=4",
+                "val_every=1000",
+                "log_every=100",
+            ),
             steps=8000,
-            batch_size=64,
+            batch_size=256,
             eval_episodes=64,
             eval_intervals=(1, 2, 4, 6, 8),
         ),

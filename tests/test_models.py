@@ -267,6 +267,14 @@ def test_stem_stride_sets_the_feature_map_size():
         assert shape[1:3] == (side, side)
 
 
+def test_more_cells_than_the_spatial_table_names_the_setting_that_fits():
+    cfg, params = _model("hirt", policy__max_spatial_tokens=2)  # 32 px frames give a 2 x 2 map
+    img, tok, fr, fm = _inputs(cfg)
+    z = jnp.zeros((B, cfg.latent_dim))
+    with pytest.raises(ValueError, match=r"4 tokens per frame .* set policy.max_spatial_tokens=4"):
+        jax.eval_shape(functools.partial(policy_action, cfg), params, fr, fm, z)
+
+
 def test_spatial_softmax_finds_the_peak_and_keypoint_tokens_run():
     # A map with one hot cell: a keypoint whose channel reads it lands on that cell's (x, y).
     fmap = np.zeros((1, 5, 7, 2), np.float32)

@@ -113,7 +113,11 @@ class FastPolicy(nn.Module):
             fmap = SpatialSoftmax(p.keypoints, name="keypoints", **kw)(fmap)[:, None].astype(kw["dtype"])
         s = fmap.shape[1] * fmap.shape[2]  # tokens per view: h*w cells, or K keypoints
         if s * v > p.max_spatial_tokens:
-            raise ValueError(f"policy: {s * v} tokens per frame > max_spatial_tokens {p.max_spatial_tokens}")
+            raise ValueError(
+                f"policy: {s * v} tokens per frame ({v} view(s) of {fmap.shape[1]}x{fmap.shape[2]} cells or "
+                f"keypoints) > max_spatial_tokens {p.max_spatial_tokens}; set policy.max_spatial_tokens={s * v} "
+                "or a coarser feature map"
+            )
         d = p.token_dim
         x = nn.Dense(d, name="token_proj", **kw)(fmap.reshape(b, t, v * s, fmap.shape[-1]))  # [B, T, V*S, D]
         temb = self.param("temporal_embedding", nn.initializers.normal(0.02), (p.context_len, d), kw["param_dtype"])

@@ -67,12 +67,15 @@ class EnvConfig:
     ls_iterations: int = 6
     instructions: str = "train"  # which templates `instruction` draws (tasks.base.INSTRUCTION_SETS)
     object_speed: float = 1.0  # factor on the moving tasks' object speeds (0: the objects stand still)
+    front_view: str = "scene"  # the front camera's pose (panda.FRONT_VIEWS: "scene" or the closer "table")
 
     def __post_init__(self):
         if self.instructions not in INSTRUCTION_SETS:
             raise ValueError(
                 f"EnvConfig.instructions={self.instructions!r} must be one of {', '.join(INSTRUCTION_SETS)}"
             )
+        if self.front_view not in panda.FRONT_VIEWS:
+            raise ValueError(f"EnvConfig.front_view={self.front_view!r} must be one of {', '.join(panda.FRONT_VIEWS)}")
         if not (isinstance(self.image_size, int) and 8 <= self.image_size <= 1024):
             raise ValueError(f"EnvConfig.image_size={self.image_size!r} must be an int in [8, 1024]")
         if not (isinstance(self.n_substeps, int) and self.n_substeps >= 1):
@@ -98,11 +101,14 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name}={v!r} must be an int >= 1")
 
     def to_dict(self) -> dict:
-        """The fields as a dict for recordings' meta and hashes; `object_speed` at its default
-        is left out, so recordings made before it existed keep their hash."""
+        """The fields as a dict for recordings' meta and hashes; `object_speed` and
+        `front_view` at their defaults are left out, so recordings made before they existed
+        keep their hash."""
         d = dataclasses.asdict(self)
         if d["object_speed"] == 1.0:
             del d["object_speed"]
+        if d["front_view"] == "scene":
+            del d["front_view"]
         return d
 
 
@@ -137,7 +143,7 @@ class Env:
         self.family: TaskFamily = FAMILIES[self.args.family]()
         self.episode_length = int(cfg.episode_length or self.family.episode_length)
 
-        self.xml = panda.build_scene_xml(self.family.scene_xml())
+        self.xml = panda.build_scene_xml(self.family.scene_xml(), front_view=cfg.front_view)
         m = mujoco.MjModel.from_xml_string(self.xml)
         m.opt.timestep = cfg.ctrl_dt / cfg.n_substeps
         m.opt.iterations = cfg.solver_iterations

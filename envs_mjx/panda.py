@@ -36,6 +36,14 @@ SCENE_GEOMS = ("table", "floor", "backdrop")
 FRONT_CAM_POS = (1.05, 0.45, 0.72)
 FRONT_CAM_LOOKAT = (0.45, 0.0, 0.15)
 FRONT_CAM_FOVY = 58.0  # the renderer needs one fovy for all cameras (= wrist fovy in panda.xml)
+# Poses (position, look-at point; m) of the `front` camera, `EnvConfig.front_view`: "scene" sees
+# the robot, the table and the backdrop; "table" sits closer, so the workspace (x 0.38-0.66,
+# y -0.22-0.22) and the gripper above it fill the image and its objects get about 1.7 times
+# the pixels per side (the renderer's single fovy rules out zooming instead).
+FRONT_VIEWS = {
+    "scene": (FRONT_CAM_POS, FRONT_CAM_LOOKAT),
+    "table": ((0.92, 0.26, 0.48), (0.50, 0.0, 0.10)),
+}
 
 
 def _lookat_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
@@ -56,11 +64,15 @@ def _parse_fragment(fragment: str) -> list[ET.Element]:
     return list(root)
 
 
-def build_scene_xml(task_fragment: str = "", extra_xml: str = "") -> str:
+def build_scene_xml(task_fragment: str = "", extra_xml: str = "", front_view: str = "scene") -> str:
     """Full MJCF string: panda + table + cameras + `task_fragment` (children of <worldbody>).
 
     `extra_xml`: optional top-level MJCF sections (e.g. "<equality>...</equality>") from a task.
+    `front_view`: the `front` camera's pose, a key of FRONT_VIEWS.
     """
+    if front_view not in FRONT_VIEWS:
+        raise ValueError(f"unknown front view {front_view!r}; choose one of {', '.join(FRONT_VIEWS)}")
+    cam_pos, cam_lookat = FRONT_VIEWS[front_view]
     panda = ET.parse(ASSETS / "panda.xml").getroot()
     table = ET.parse(ASSETS / "table.xml").getroot()
     wb = panda.find("worldbody")
@@ -70,8 +82,8 @@ def build_scene_xml(task_fragment: str = "", extra_xml: str = "") -> str:
         "camera",
         name="front",
         mode="fixed",
-        pos=" ".join(map(str, FRONT_CAM_POS)),
-        xyaxes=_lookat_xyaxes(FRONT_CAM_POS, FRONT_CAM_LOOKAT),
+        pos=" ".join(map(str, cam_pos)),
+        xyaxes=_lookat_xyaxes(cam_pos, cam_lookat),
         fovy=str(FRONT_CAM_FOVY),
     )
     wb.insert(0, cam)

@@ -23,6 +23,7 @@ from envs_mjx import seeds
 from envs_mjx._paths import dir_problem
 from envs_mjx.console import add_verbosity_args, apply_verbosity
 from envs_mjx.env import EnvConfig
+from envs_mjx.panda import FRONT_VIEWS
 from envs_mjx.recording import export_gifs, record
 from envs_mjx.tasks import SPLITS, resolve_tasks
 
@@ -50,6 +51,13 @@ def main(argv=None) -> int:
         help="instruction set: 'train' (the families' templates, default) or 'colour' (the bare goal colour "
         "words: the target given); held-out paraphrases are never recorded",
     )
+    p.add_argument(
+        "--front-view",
+        default="scene",
+        choices=tuple(FRONT_VIEWS),
+        help="the front camera's pose: 'scene' (robot, table and backdrop; default) or 'table' (closer: "
+        "the workspace fills the image)",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_verbosity_args(p)
     a = p.parse_args(argv)
@@ -72,7 +80,7 @@ def main(argv=None) -> int:
             a.out,
             a.batch,
             a.seed_base,
-            EnvConfig(image_size=a.image_size, instructions=a.instructions),
+            EnvConfig(image_size=a.image_size, instructions=a.instructions, front_view=a.front_view),
             progress=not (a.no_progress or a.quiet),
             action_noise=a.action_noise,
             log=None if a.quiet else print,

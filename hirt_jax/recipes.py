@@ -1,7 +1,7 @@
 """Named training recipes: everything `python train.py --recipe NAME` does, in one place.
 
 A recipe names the demos it records when they are missing (tasks, episodes per task, image
-size, DART noise), the model (Models API, preset, variant, config overrides), the training
+size, DART noise, the front camera's pose), the model (Models API, preset, variant, config overrides), the training
 (steps, batch, TrainConfig overrides) and the final evaluation (episodes per task, VLM
 refresh intervals). `train.py` flags and `--set KEY=VALUE` override any part; Python code
 gets the same run from `get_recipe(name)` (see `Recipe.configs`).
@@ -41,6 +41,7 @@ class Recipe:
     episodes_per_task: int
     image_size: int
     action_noise: float = 0.0
+    front_view: str = "scene"  # envs_mjx.env.EnvConfig.front_view of the recorded demos
     record_batch: int = 64
     model_api: str = "hirt_jax.models"
     preset: str = "tiny"

@@ -102,3 +102,32 @@ def test_render_uses_per_env_colours():
     f = np.asarray(s.obs["front"]).astype(int)
     blue = (f[..., 2] > f[..., 0] + 60) & (f[..., 2] > f[..., 1] + 40)
     assert blue.reshape(2, -1).any(axis=1).all()
+
+
+def test_table_front_view_shows_the_objects_larger_and_keeps_the_wrist_view():
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    obs = {}
+    for view in ("scene", "table"):
+        env = make_env("reach/blue", "seen", EnvConfig(image_size=32, front_view=view))
+        obs[view] = jax.jit(jax.vmap(env.reset))(keys).obs
+    np.testing.assert_array_equal(obs["scene"]["wrist"], obs["table"]["wrist"])
+
+    def blue_pixels(front):
+        f = np.asarray(front).astype(int)
+        return int(((f[..., 2] > f[..., 0] + 60) & (f[..., 2] > f[..., 1] + 40)).sum())
+
+    assert blue_pixels(obs["table"]["front"]) > 2 * blue_pixels(obs["scene"]["front"]) > 0
+    assert "front_view" not in EnvConfig().to_dict()  # recordings at the default keep their hash
+    assert EnvConfig(front_view="table").to_dict()["front_view"] == "table"
+    with pytest.raises(ValueError, match="front_view='top' must be one of scene, table"):
+        EnvConfig(front_view="top")
+
+
+def test_a_checkpoints_front_view_reaches_its_evaluation_envs():
+    # A checkpoint's meta carries its demos' env_config (EnvConfig.to_dict); evaluation builds
+    # its envs from it, so a policy trained on the table view is evaluated on the table view.
+    from hirt_jax.evaluate import _default_env_factory
+
+    cfg = EnvConfig(image_size=16, render=False, front_view="table")
+    env = _default_env_factory(cfg.to_dict())("reach", "seen")
+    assert env.cfg == cfg and "0.92 0.26 0.48" in env.xml

@@ -71,7 +71,11 @@ def test_default_demos_of_another_recipe_setting_are_refused_and_kept(tmp_path):
     with pytest.raises(SystemExit, match=r"128 demos per task, not the cpu recipe's 256; move it aside .*--data"):
         ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
     assert json.loads((d / "meta.json").read_text()) == meta
-    for change, words in (({"image_size": 16}, "16 px demos"), ({"tasks": ["reach"]}, "demos of reach, not of")):
+    for change, words in (
+        ({"image_size": 16}, "16 px demos"),
+        ({"tasks": ["reach"]}, "demos of reach, not of"),
+        ({"env_config": {"front_view": "table"}}, "demos of the 'table' front view, not the cpu recipe's 'scene'"),
+    ):
         (d / "meta.json").write_text(json.dumps({**meta, "episodes_per_task": r.episodes_per_task, **change}))
         with pytest.raises(SystemExit, match=words):
             ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)

@@ -171,7 +171,7 @@ def check_args(args) -> tuple[int, ...]:
 
 def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episodes: int) -> str | None:
     """What differs between a demos dir's meta.json and the demos the recipe records (tasks,
-    episodes per task, image size, DART noise), as words, or None."""
+    episodes per task, image size, DART noise, front view), as words, or None."""
     if "tasks" not in meta and "episodes_per_task" not in meta:  # a meta from before these fields
         return None
     have_tasks = sorted(meta.get("tasks") or [])
@@ -184,6 +184,9 @@ def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episo
         return f"{meta.get('image_size')} px demos, not the {recipe.name} recipe's {recipe.image_size} px"
     if noise != recipe.action_noise:
         return f"demos with action noise {noise}, not the {recipe.name} recipe's {recipe.action_noise}"
+    view = (meta.get("env_config") or {}).get("front_view", "scene")  # absent at the default
+    if view != recipe.front_view:
+        return f"demos of the {view!r} front view, not the {recipe.name} recipe's {recipe.front_view!r}"
     return None
 
 
@@ -221,7 +224,7 @@ def ensure_demos(
         flush=True,
     )
     t0 = time.perf_counter()
-    cfg = EnvConfig(image_size=recipe.image_size)
+    cfg = EnvConfig(image_size=recipe.image_size, front_view=recipe.front_view)
     try:
         recording.record(
             tasks,

@@ -359,6 +359,11 @@ class Env:
         analysis (`TaskFamily.failure_points`), or None."""
         return self.family.failure_points(state)
 
+    def goal_points(self, state: dict):
+        """(object [..., 3], goal [..., 3], other goals [..., n, 3]) of obs["state"] for the
+        goal analysis (`TaskFamily.goal_points`), or None."""
+        return self.family.goal_points(state)
+
     def expert_episode(
         self, key: jax.Array, keep: Callable | None = None, n_steps: int | None = None, action_noise: float = 0.0
     ):

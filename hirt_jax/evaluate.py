@@ -932,7 +932,9 @@ class SettingOutcome:
     """The episodes of one setting, run (`run_setting`): success bool [E], steps int32 [E]
     (control ticks to success, else ticks counted), the closest approaches to the target and
     to any distractor (float32 [E] m; None for tasks without them), VLM / policy calls per
-    episode, the wall seconds of all chunks (GIF writing included) and of the first chunk."""
+    episode, the wall seconds of all chunks (GIF writing included) and of the first chunk, and
+    the object's distances to its goal and to the other goal at reset and at the end (float32
+    [E, 2] m each, `rollout.RolloutResult.goal_start`; None for tasks without goals)."""
 
     success: np.ndarray
     steps: np.ndarray
@@ -942,6 +944,8 @@ class SettingOutcome:
     policy_calls: int
     wall_s: float
     first_chunk_s: float
+    goal_start: np.ndarray | None = None
+    goal_end: np.ndarray | None = None
 
 
 def run_setting(
@@ -952,7 +956,7 @@ def run_setting(
     nv = plan.video_episodes
     run_v = rollouts[(tp.task, setting.program(nv))] if nv else None
     run = rollouts.get((tp.task, setting.program(0)))
-    succ, steps, near_t, near_d = [], [], [], []
+    succ, steps, near_t, near_d, goal_s, goal_e = [], [], [], [], [], []
     n_vlm = n_pol = 0
     t0 = time.perf_counter()
     first_s = 0.0
@@ -969,6 +973,9 @@ def run_setting(
         if res.near_target is not None:
             near_t.append(np.asarray(res.near_target)[:n_real])
             near_d.append(np.asarray(res.near_distractor)[:n_real])
+        if res.goal_start is not None:
+            goal_s.append(np.asarray(res.goal_start)[:n_real])
+            goal_e.append(np.asarray(res.goal_end)[:n_real])
         n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
         if fn is run_v:
             _write_setting_gifs(plan, tp, setting, res, min(nv, n_real))
@@ -981,6 +988,8 @@ def run_setting(
         n_pol,
         time.perf_counter() - t0,
         first_s,
+        np.concatenate(goal_s) if goal_s else None,
+        np.concatenate(goal_e) if goal_e else None,
     )
 
 
@@ -1055,6 +1064,9 @@ def setting_record(
         "failures": None
         if out.near_target is None
         else failure_counts(out.success, out.near_target, out.near_distractor),
+        "goal_failures": None
+        if out.goal_start is None
+        else goal_failure_counts(out.success, out.goal_start, out.goal_end),
     }
 
 
@@ -1479,6 +1491,30 @@ def failure_counts(
     }
 
 
+MOVED_M = 0.02  # an object "moved towards" a goal: it ended at least 2 cm closer to it
+
+
+def goal_failure_counts(
+    success: np.ndarray, goal_start: np.ndarray, goal_end: np.ndarray, moved: float = MOVED_M
+) -> dict:
+    """Where the failed episodes of an object-to-goal task left the object, from its (x, y)
+    distances to its named goal and to the nearest other goal at reset and at the end (m,
+    [E, 2] each): {"wrong_goal": ended nearer another goal than the named one, having moved
+    towards it, "short_of_goal": moved towards the named goal but not into it, "not_moved":
+    neither (the object stayed, or moved away from both), "final_goal_m": the median final
+    distance to the named goal over the failed episodes (None without any)}."""
+    fail = ~np.asarray(success, bool)
+    start, end = np.asarray(goal_start, np.float64), np.asarray(goal_end, np.float64)
+    to_other = (end[:, 1] < end[:, 0]) & (start[:, 1] - end[:, 1] >= moved)
+    to_goal = ~to_other & (start[:, 0] - end[:, 0] >= moved)
+    return {
+        "wrong_goal": int((fail & to_other).sum()),
+        "short_of_goal": int((fail & to_goal).sum()),
+        "not_moved": int((fail & ~to_other & ~to_goal).sum()),
+        "final_goal_m": float(np.median(end[fail, 0])) if fail.any() else None,
+    }
+
+
 def average_records(records: list[dict]) -> list[dict]:
     """Per (variant, split, interval, latency, latency_mode, VLM calls in flight): mean rate
     over tasks, with a Wilson CI on the pooled episodes."""
@@ -1545,6 +1581,16 @@ def format_table(records: list[dict]) -> str:
             f"{(f'{ms:.1f}' if ms is not None else '-'):>6s} "
             f"{_hz(r['hz_in_turn']):>9s} {_hz(r['hz_parallel']):>8s} {fails:>21s}"
         )
+    goals = [r for r in records if r.get("goal_failures")]
+    if goals:
+        lines.append("failed episodes' object (wrong goal / short of goal / not moved; median final distance to goal):")
+        for r in goals:
+            g = r["goal_failures"]
+            m = "-" if g["final_goal_m"] is None else f"{100 * g['final_goal_m']:.1f} cm"
+            lines.append(
+                f"  {r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} k={r['interval']} d={r['latency']}: "
+                f"{g['wrong_goal']}/{g['short_of_goal']}/{g['not_moved']}; {m}"
+            )
     return "\n".join(lines)
 
 
@@ -1581,6 +1627,10 @@ CSV_FIELDS = (
     "fail_wrong_object",
     "fail_near_not_finished",
     "fail_never_near",
+    "goal_wrong_goal",
+    "goal_short_of_goal",
+    "goal_not_moved",
+    "goal_final_goal_m",
 )
 
 
@@ -1599,7 +1649,13 @@ def write_outputs(records: list[dict], out_dir: str, plot: bool = True) -> dict:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in records + average_records(records):
-            w.writerow({**r, **{f"fail_{k}": v for k, v in (r.get("failures") or {}).items()}})
+            w.writerow(
+                {
+                    **r,
+                    **{f"fail_{k}": v for k, v in (r.get("failures") or {}).items()},
+                    **{f"goal_{k}": v for k, v in (r.get("goal_failures") or {}).items()},
+                }
+            )
     if plot:
         paths["png"] = os.path.join(out_dir, "success_vs_hz.png")
         plot_success_vs_hz(records, paths["png"])

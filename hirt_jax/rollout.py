@@ -369,7 +369,9 @@ class RolloutResult(NamedTuple):
     [N+1,V,H,W,3] frames of the first V envs (if record_frames=V > 0), o_0 .. o_N;
     near_target / near_distractor f32 [B]: the closest the end effector came to the target
     and to any distractor over the counted ticks (m; for envs whose `failure_points` name
-    them, else None): the failure analysis of `evaluate`."""
+    them, else None): the failure analysis of `evaluate`. goal_start / goal_end f32 [B, 2]:
+    the object's (x, y) distance to its named goal and to the nearest other goal at reset and
+    after the last counted tick (m; for envs whose `goal_points` name them, else None)."""
 
     success: jax.Array
     steps: jax.Array
@@ -380,6 +382,24 @@ class RolloutResult(NamedTuple):
     wrist: jax.Array | None = None
     near_target: jax.Array | None = None
     near_distractor: jax.Array | None = None
+    goal_start: jax.Array | None = None
+    goal_end: jax.Array | None = None
+
+
+# RolloutResult fields with a leading batch axis B (what `rollout` strips its padding from).
+BATCHED_FIELDS = ("success", "steps", "near_target", "near_distractor", "goal_start", "goal_end")
+
+
+def _goal_distances(st: dict | None, points: Callable | None):
+    """Privileged state [B, ...] -> f32 [B, 2]: the object's (x, y) distance to its named goal
+    and to the nearest other goal, or None when the env names no `goal_points`."""
+    pts = None if st is None or points is None else points(st)
+    if pts is None:
+        return None
+    obj, goal, others = pts
+    to_goal = jnp.linalg.norm(obj[:, :2] - goal[:, :2], axis=-1)
+    to_other = jnp.linalg.norm(obj[:, None, :2] - others[..., :2], axis=-1).min(-1)
+    return jnp.stack([to_goal, to_other], -1).astype(jnp.float32)
 
 
 def _distances(st: dict | None, points: Callable | None):
@@ -466,6 +486,8 @@ def rollout_from_state(
     zero_a = jnp.zeros(a_shape.shape, jnp.float32)
     points = getattr(env, "failure_points", None)
     near0 = _distances(state0.obs.get("state"), points)
+    goal_pts = getattr(env, "goal_points", None)
+    goal0 = _goal_distances(state0.obs.get("state"), goal_pts)
     carry = dict(
         state=state0,
         frames=frames,
@@ -480,6 +502,7 @@ def rollout_from_state(
         n_vlm=jnp.zeros((), jnp.int32),
         n_policy=jnp.zeros((), jnp.int32),
         near=near0,
+        goal=goal0,
     )
     step_env = jax.vmap(env.step)
 
@@ -517,6 +540,9 @@ def rollout_from_state(
         if near is not None:
             now = _distances(nst.obs.get("state"), points)
             near = tuple(jnp.where(counting, jnp.minimum(a, b), a) for a, b in zip(near, now))
+        goal = c["goal"]
+        if goal is not None:
+            goal = jnp.where(counting[:, None], _goal_distances(nst.obs.get("state"), goal_pts), goal)
         out = {}
         if record_actions:
             out["actions"] = applied
@@ -537,6 +563,7 @@ def rollout_from_state(
             n_vlm=n_vlm,
             n_policy=n_pol,
             near=near,
+            goal=goal,
         ), out
 
     c, ys = jax.lax.scan(tick, carry, schedule.xs() if xs is None else xs)
@@ -545,7 +572,9 @@ def rollout_from_state(
         front = jnp.concatenate([state0.obs["front"][None, :record_frames], ys["front"]], 0)
         wrist = jnp.concatenate([state0.obs["wrist"][None, :record_frames], ys["wrist"]], 0)
     near = c["near"] or (None, None)
-    return RolloutResult(c["success"], c["steps"], c["n_vlm"], c["n_policy"], ys.get("actions"), front, wrist, *near)
+    return RolloutResult(
+        c["success"], c["steps"], c["n_vlm"], c["n_policy"], ys.get("actions"), front, wrist, *near, goal0, c["goal"]
+    )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -721,9 +750,7 @@ def rollout(
     res = fn(keys, jnp.asarray(tokens))
     if pad:
         res = res._replace(
-            success=res.success[:B],
-            steps=res.steps[:B],
             actions=None if res.actions is None else res.actions[:, :B],
-            **{k: getattr(res, k)[:B] for k in ("near_target", "near_distractor") if getattr(res, k) is not None},
+            **{k: getattr(res, k)[:B] for k in BATCHED_FIELDS if getattr(res, k) is not None},
         )
     return res

@@ -519,3 +519,24 @@ def test_records_step_alone():
     assert r["hz_in_turn"] == pytest.approx(1e3 / 25) and r["hz_parallel"] == pytest.approx(1e3 / 15)
     assert r["env_steps_per_s"] == 4 * 8 / 2.0 and r["seed_first"] == int(plan.seeds[0])
     assert r["failures"] == {"wrong_object": 1, "near_not_finished": 1, "never_near": 0}
+    assert r["goal_failures"] is None and "wrong goal" not in E.format_table([r])
+    start = np.full((4, 2), 0.1, np.float32)
+    with_goals = dataclasses.replace(out, goal_start=start, goal_end=start - [0.05, 0.0])
+    r = E.setting_record(plan, tp, tp.settings[0], with_goals, sp, compile_s=5.0)
+    assert r["goal_failures"]["short_of_goal"] == 2 and "wrong goal" in E.format_table([r])
+
+
+def test_goal_failure_counts_say_where_the_object_was_left():
+    # (to the named goal, to the other goal) at reset and at the end, m; episode 0 succeeded.
+    start = np.array([[0.10, 0.10], [0.15, 0.08], [0.20, 0.12], [0.12, 0.12], [0.12, 0.12]])
+    end = np.array([[0.01, 0.15], [0.06, 0.16], [0.25, 0.03], [0.115, 0.125], [0.20, 0.20]])
+    success = np.array([True, False, False, False, False])
+    g = E.goal_failure_counts(success, start, end)
+    # 1: 9 cm closer to its goal (short); 2: ended at the other goal; 3: stayed; 4: pushed away
+    assert {k: g[k] for k in ("wrong_goal", "short_of_goal", "not_moved")} == {
+        "wrong_goal": 1,
+        "short_of_goal": 1,
+        "not_moved": 2,
+    }
+    assert g["final_goal_m"] == pytest.approx(np.median([0.06, 0.25, 0.115, 0.20]))
+    assert E.goal_failure_counts(np.ones(2, bool), start[:2], end[:2])["final_goal_m"] is None

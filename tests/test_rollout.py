@@ -391,3 +391,29 @@ def test_envs_without_privileged_state_roll_out_without_closest_approaches():
     assert res.near_target is None and res.near_distractor is None
     np.testing.assert_array_equal(res.steps, ref.steps)
     np.testing.assert_array_equal(res.success, ref.success)
+
+
+class GoalEnv(FakeEnv):
+    """FakeEnv whose moved point is an object to bring to `target` (the named goal), with the
+    mirrored point `-target` as the other goal."""
+
+    def goal_points(self, state):
+        return state["pos"], state["target"], -state["target"][:, None]
+
+
+def test_goal_distances_are_taken_at_reset_and_after_the_last_counted_tick():
+    env, keys = GoalEnv(episode_length=12), _keys(range(3))
+    still = lambda frames, mask, latent: jnp.zeros((frames.shape[0], 4))  # noqa: E731
+    sched = Schedule.ideal(12, 1)
+    res = rollout(env, null_vlm, EXPERT, keys, _tokens(3), sched, 1)
+    target = np.asarray(jax.vmap(env.reset)(keys).target)
+    r = np.linalg.norm(target[:, :2], axis=-1)
+    np.testing.assert_allclose(res.goal_start, np.stack([r, r], -1), rtol=1e-5)  # the object starts at 0
+    end = np.asarray(res.goal_end)
+    assert res.success.all() and (end[:, 0] < env.tol).all()
+    np.testing.assert_allclose(end[:, 1], 2 * r, atol=env.tol)  # at the goal: twice as far from its mirror
+    idle = rollout(env, null_vlm, still, keys, _tokens(3), sched, 1)
+    assert not idle.success.any()
+    np.testing.assert_allclose(idle.goal_end, idle.goal_start)  # nothing moved
+    plain = rollout(FakeEnv(episode_length=12), null_vlm, EXPERT, keys, _tokens(3), sched, 1)
+    assert plain.goal_start is None and plain.goal_end is None

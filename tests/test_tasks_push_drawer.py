@@ -121,3 +121,19 @@ def test_failure_points_are_the_named_and_the_distractor_object(task):
         d_near = np.linalg.norm(pt[:, :2] - xy[:, near], axis=-1)
         d_far = np.linalg.norm(pt[:, :2] - xy[:, far], axis=-1)
         assert (d_near < 0.06).all() and (d_near < d_far).all(), (task, d_near, d_far)
+
+
+@pytest.mark.parametrize("task", ["push", "pick_place"])
+def test_goal_points_are_the_block_its_named_goal_and_the_other_goal(task):
+    from envs_mjx import panda
+    from envs_mjx.env import EnvConfig, make_env
+
+    env = make_env(task, "seen", EnvConfig(render=False))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 3))
+    obj, goal, others = env.goal_points(s.obs["state"])
+    assert obj.shape == goal.shape == (3, 3) and others.shape == (3, 1, 3)
+    xy = np.asarray(s.data.geom_xpos)[:, :, :2]
+    block, named, other = (panda.geom_id(env.mj_model, env.family.coloured_geoms[i]) for i in (0, 1, 3))
+    for pt, gid in ((obj, block), (goal, named), (others[:, 0], other)):
+        np.testing.assert_allclose(np.asarray(pt)[:, :2], xy[:, gid], atol=1e-5)
+    assert FAMILIES["reach"]().goal_points({}) is None

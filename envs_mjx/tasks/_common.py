@@ -188,6 +188,15 @@ def block_points(block: jax.Array, distractor_xy: jax.Array) -> tuple[jax.Array,
     return block, d[..., None, :]
 
 
+def goal_triplet(obj: jax.Array, goal: jax.Array, distractor_xy: jax.Array):
+    """`TaskFamily.goal_points` of a one-object, two-goal task: the object [..., 3], its goal
+    [..., 3] and the other goal [..., 1, 3] on the table at `distractor_xy[..., 2:4]` (the
+    layout's (distractor object, distractor goal) pair)."""
+    other = distractor_xy[..., 2:4]
+    other = jnp.concatenate([other, jnp.zeros((*other.shape[:-1], 1), other.dtype)], -1)
+    return obj, goal, other[..., None, :]
+
+
 # Pick-and-place phase machine (expert state = (phase, timer) int32). Phases:
 APPROACH, DESCEND, CLOSE, CARRY, LOWER, RELEASE = range(6)
 _NO_LEAD = np.zeros(3, np.float32)  # a host constant: importing a task starts no jax backend

@@ -129,6 +129,12 @@ class TaskFamily:
         Default: the state's `target_pos` and `distractor_pos` (`target_points`)."""
         return target_points(state)
 
+    def goal_points(self, state: dict) -> tuple[jax.Array, jax.Array, jax.Array] | None:
+        """For families that move an object to a goal, the rollout's goal analysis: (the
+        object [..., 3], its named goal [..., 3], the other goals [..., n, 3]) in metres from
+        the privileged `state` (leading batch axes kept); None (the default) elsewhere."""
+        return None
+
     def expert_init(self) -> Any:
         return jnp.zeros((), jnp.int32)
 

@@ -81,6 +81,10 @@ class PickPlace(C.ObjectFamily, TaskFamily):
         """The block to pick, and the distractor block."""
         return C.block_points(state["block_pos"], state["distractor_xy"][..., :2])
 
+    def goal_points(self, state):
+        """The block, its named plate and the other one."""
+        return C.goal_triplet(state["block_pos"], state["plate_pos"], state["distractor_xy"])
+
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

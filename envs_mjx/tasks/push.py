@@ -148,6 +148,10 @@ class Push(C.ObjectFamily, TaskFamily):
         """The block to push, and the distractor block (the goals are reached through it)."""
         return C.block_points(state["block_pos"], state["distractor_xy"][..., :2])
 
+    def goal_points(self, state):
+        """The block, its named goal and the other one."""
+        return C.goal_triplet(state["block_pos"], state["goal_pos"], state["distractor_xy"])
+
     def expert_init(self):
         return (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

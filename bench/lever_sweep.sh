@@ -4,7 +4,8 @@
 # one line per run (steps, samples/s, validation losses, success and failure counts per task).
 #   usage: bash bench/lever_sweep.sh [LEVER_FILE]   (default bench/levers_reach_button.txt)
 #   each line of LEVER_FILE: NAME TRAIN.PY-FLAGS...  (added to --recipe $RECIPE)
-#   env: RECIPE (gpu), TASKS (reach,button), EPS demos per task (1000), STEPS (4000),
+#   env: RECIPE (gpu), TASKS (reach,button), EPS demos per task (1000), FRONT_VIEW of the demos
+#        (scene; table: envs_mjx.env.EnvConfig.front_view), STEPS (4000),
 #        TRAIN_S cap per run in seconds (270), RECORD_S / EVAL_S caps of those phases (170 / 150),
 #        EVAL_EPS episodes per task (64), OUT (out/levers)
 set -uo pipefail
@@ -17,7 +18,7 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo "[t=$(( $(date +%s) - T0 ))s] $*"; }
 nvidia-smi -L 2>/dev/null
 el record
-timeout "$RECORD_S" python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 \
+timeout "$RECORD_S" python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 --front-view "${FRONT_VIEW:-scene}" \
   --out "$WORK/demos" --no-progress > "$OUT/logs/record.log" 2>&1 || { tail -20 "$OUT/logs/record.log"; exit 1; }
 tail -1 "$OUT/logs/record.log"; el recorded
 while read -r name flags; do

@@ -49,3 +49,24 @@ def test_gpu_report_refuses_a_phase_it_does_not_know_before_any_work(tmp_path):
         r = subprocess.run(["bash", script, *args], capture_output=True, text=True, env=env, cwd=tmp_path)
         assert r.returncode == 2 and msg in r.stdout, (r.stdout, r.stderr)
     assert not (tmp_path / "w" / "demos").exists()
+
+
+LEVER_FILES = sorted(f for f in os.listdir(os.path.join(ROOT, "bench")) if f.startswith("levers_"))
+
+
+@pytest.mark.parametrize("levers", LEVER_FILES)
+def test_every_lever_line_is_a_valid_gpu_recipe_run(levers):
+    """Each line of a lever file (NAME FLAGS...) parses as train.py flags on the gpu recipe
+    and gives valid model and training configs, so a sweep's runs fail on none of them."""
+    import shlex
+
+    from hirt_jax import train_config as TC
+    from hirt_jax.cli.train import parse_args
+
+    with open(os.path.join(ROOT, "bench", levers)) as f:
+        lines = [ln.split(None, 1) for ln in f if ln.strip() and not ln.startswith("#")]
+    assert lines
+    for name, *flags in lines:
+        a = parse_args(["--recipe", "gpu", *shlex.split(flags[0] if flags else "")])
+        api = TC.model_api(a.model_api)
+        TC.make_configs(api, a.preset, a.variant, [*a.recipe_sets, *a.sets], steps=a.steps, batch_size=a.batch_size)

@@ -1500,9 +1500,10 @@ def goal_failure_counts(
     """Where the failed episodes of an object-to-goal task left the object, from its (x, y)
     distances to its named goal and to the nearest other goal at reset and at the end (m,
     [E, 2] each): {"wrong_goal": ended nearer another goal than the named one, having moved
-    towards it, "short_of_goal": moved towards the named goal but not into it, "not_moved":
-    neither (the object stayed, or moved away from both), "final_goal_m": the median final
-    distance to the named goal over the failed episodes (None without any)}."""
+    towards it, "short_of_goal": otherwise, moved towards the named goal but not into it,
+    "not_moved": neither (the object stayed, moved away from both goals, or moved towards the
+    other goal but ended nearer its own), "final_goal_m": the median final distance to the
+    named goal over the failed episodes (None without any)}."""
     fail = ~np.asarray(success, bool)
     start, end = np.asarray(goal_start, np.float64), np.asarray(goal_end, np.float64)
     to_other = (end[:, 1] < end[:, 0]) & (start[:, 1] - end[:, 1] >= moved)
@@ -1588,7 +1589,8 @@ def format_table(records: list[dict]) -> str:
             g = r["goal_failures"]
             m = "-" if g["final_goal_m"] is None else f"{100 * g['final_goal_m']:.1f} cm"
             lines.append(
-                f"  {r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} k={r['interval']} d={r['latency']}: "
+                f"  {r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} k={r['interval']} "
+                f"d={r['latency']} {r['latency_mode']}: "
                 f"{g['wrong_goal']}/{g['short_of_goal']}/{g['not_moved']}; {m}"
             )
     return "\n".join(lines)

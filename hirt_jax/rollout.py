@@ -9,7 +9,8 @@ The rollout joins an env and a model only through two pure functions:
 expert and becomes `expert_policy(env)` in `make_rollout`). `env` is anything with the Env API of
 docs/ARCHITECTURE.md: `reset(key) -> State`, `step(State, action[4]) -> State` for ONE env
 (the rollout vmaps them), `State.obs["front"|"wrist"]` uint8 [H,W,3], `State.success`,
-`State.done`; optionally `failure_points(obs["state"])`, the objects of the failure analysis.
+`State.done`; optionally `failure_points(obs["state"])`, the objects of the failure analysis,
+and `goal_points(obs["state"])`, the object and goals of the goal analysis.
 
 Semantics (exact; tested in tests/test_rollout.py)
 --------------------------------------------------

@@ -124,8 +124,8 @@ def test_table_front_view_shows_the_objects_larger_and_keeps_the_wrist_view():
 
 
 def test_a_checkpoints_front_view_reaches_its_evaluation_envs():
-    # A checkpoint's meta carries its demos' env_config (EnvConfig.to_dict); evaluation builds
-    # its envs from it, so a policy trained on the table view is evaluated on the table view.
+    # Evaluation builds its envs from a checkpoint's env_config (its demos' EnvConfig.to_dict),
+    # front view included.
     from hirt_jax.evaluate import _default_env_factory
 
     cfg = EnvConfig(image_size=16, render=False, front_view="table")

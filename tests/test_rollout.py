@@ -124,7 +124,7 @@ def feedback_policy(frames, mask, latent):
 import numpy as np
 import pytest
 
-from hirt_jax.rollout import EXPERT, Schedule, make_rollout, null_vlm, rollout
+from hirt_jax.rollout import BATCHED_FIELDS, EXPERT, Schedule, make_rollout, null_vlm, rollout
 
 T_CTX = 3
 B = 4
@@ -415,5 +415,14 @@ def test_goal_distances_are_taken_at_reset_and_after_the_last_counted_tick():
     idle = rollout(env, null_vlm, still, keys, _tokens(3), sched, 1)
     assert not idle.success.any()
     np.testing.assert_allclose(idle.goal_end, idle.goal_start)  # nothing moved
+    # Every episode succeeds at its first tick (tolerance 10 m) while the object keeps moving
+    # +x: the end distances are those after tick 1, not after the scan's last tick.
+    drift = lambda frames, mask, latent: jnp.tile(jnp.array([1.0, 0, 0, 0]), (frames.shape[0], 1))  # noqa: E731
+    moved = rollout(GoalEnv(episode_length=12, tol=10.0), null_vlm, drift, keys, _tokens(3), sched, 1)
+    assert moved.success.all() and (np.asarray(moved.steps) == 1).all()
+    after_one = np.array([env.max_delta, 0.0])
+    np.testing.assert_allclose(moved.goal_end[:, 0], np.linalg.norm(after_one - target[:, :2], axis=-1), rtol=1e-5)
+    batched = {f for f in res._fields if getattr(res, f) is not None and np.ndim(getattr(res, f)) >= 1}
+    assert batched - {"actions", "front", "wrist"} <= set(BATCHED_FIELDS)  # what `rollout` strips padding from
     plain = rollout(FakeEnv(episode_length=12), null_vlm, EXPERT, keys, _tokens(3), sched, 1)
     assert plain.goal_start is None and plain.goal_end is None

@@ -242,6 +242,8 @@ def record_demos(cfg: PaperConfig, out: str, runner: Runner, say=print) -> None:
         argv += ["--out", path, "--no-progress"]
         if r.action_noise:
             argv += ["--action-noise", str(r.action_noise)]
+        if r.front_view != "scene":
+            argv += ["--front-view", r.front_view]
         say(f"[paper] demos/{data}: {','.join(tasks)} x {eps}")
         runner(argv + list(cfg.record_args), os.path.join(out, "logs", f"record-{data}.log"))
 

@@ -33,15 +33,13 @@ TABLE_Z = 0.0
 # Scene geoms whose colour the split changes (see env.py).
 SCENE_GEOMS = ("table", "floor", "backdrop")
 
-FRONT_CAM_POS = (1.05, 0.45, 0.72)
-FRONT_CAM_LOOKAT = (0.45, 0.0, 0.15)
 FRONT_CAM_FOVY = 58.0  # the renderer needs one fovy for all cameras (= wrist fovy in panda.xml)
 # Poses (position, look-at point; m) of the `front` camera, `EnvConfig.front_view`: "scene" sees
 # the robot, the table and the backdrop; "table" sits closer, so the workspace (x 0.38-0.66,
 # y -0.22-0.22) and the gripper above it fill the image and its objects get about 1.7 times
 # the pixels per side (the renderer's single fovy rules out zooming instead).
 FRONT_VIEWS = {
-    "scene": (FRONT_CAM_POS, FRONT_CAM_LOOKAT),
+    "scene": ((1.05, 0.45, 0.72), (0.45, 0.0, 0.15)),
     "table": ((0.92, 0.26, 0.48), (0.50, 0.0, 0.10)),
 }
 

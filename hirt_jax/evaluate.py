@@ -956,7 +956,7 @@ def run_setting(
     nv = plan.video_episodes
     run_v = rollouts[(tp.task, setting.program(nv))] if nv else None
     run = rollouts.get((tp.task, setting.program(0)))
-    succ, steps, near_t, near_d, goal_s, goal_e = [], [], [], [], [], []
+    per_episode = {k: [] for k in R.BATCHED_FIELDS}  # each chunk's [n_real] arrays, None-free
     n_vlm = n_pol = 0
     t0 = time.perf_counter()
     first_s = 0.0
@@ -968,28 +968,18 @@ def run_setting(
         )
         if c == 0:
             first_s = time.perf_counter() - tc  # first chunk (compiled beforehand)
-        succ.append(np.asarray(res.success)[:n_real])
-        steps.append(np.asarray(res.steps)[:n_real])
-        if res.near_target is not None:
-            near_t.append(np.asarray(res.near_target)[:n_real])
-            near_d.append(np.asarray(res.near_distractor)[:n_real])
-        if res.goal_start is not None:
-            goal_s.append(np.asarray(res.goal_start)[:n_real])
-            goal_e.append(np.asarray(res.goal_end)[:n_real])
+        for k, chunks in per_episode.items():
+            if getattr(res, k) is not None:
+                chunks.append(np.asarray(getattr(res, k))[:n_real])
         n_vlm, n_pol = int(res.n_vlm), int(res.n_policy)
         if fn is run_v:
             _write_setting_gifs(plan, tp, setting, res, min(nv, n_real))
     return SettingOutcome(
-        np.concatenate(succ),
-        np.concatenate(steps),
-        np.concatenate(near_t) if near_t else None,
-        np.concatenate(near_d) if near_d else None,
-        n_vlm,
-        n_pol,
-        time.perf_counter() - t0,
-        first_s,
-        np.concatenate(goal_s) if goal_s else None,
-        np.concatenate(goal_e) if goal_e else None,
+        **{k: np.concatenate(v) if v else None for k, v in per_episode.items()},
+        vlm_calls=n_vlm,
+        policy_calls=n_pol,
+        wall_s=time.perf_counter() - t0,
+        first_chunk_s=first_s,
     )
 
 

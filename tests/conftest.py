@@ -8,6 +8,14 @@ from envs_mjx import runtime  # noqa: E402
 
 runtime.setup()
 
+# The suite compiles far more programs than it runs for long: on the CPU, XLA's backend
+# optimisations off cut its compile time by about a sixth (the programs compute the same
+# functions; results may differ by float rounding, which no test depends on). A user's own
+# choice in $XLA_FLAGS wins; accelerators are left as they are.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "") and not runtime._accelerator_expected():
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
 # Persistent compilation cache for the whole test session, through environment variables so
 # that subprocesses (CLI tests) inherit it and jax is not imported here. An identical
 # program compiled twice (in this process, a subprocess or a later run) is then loaded from

@@ -29,9 +29,9 @@ def test_vlm_two_streams_default_and_masks():
     img, lm, qf = _inputs()
     f = jax.jit(functools.partial(vlm_latent, cfg))
     z_default = f(params, img, lm)
-    # None -> the LM ids feed the Q-Former too
-    np.testing.assert_array_equal(z_default, f(params, img, lm, lm))
-    np.testing.assert_array_equal(z_default, f(params, img, lm, None))
+    # None -> the LM ids feed the Q-Former too (two programs: equal to float rounding)
+    np.testing.assert_allclose(z_default, f(params, img, lm, lm), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(z_default, f(params, img, lm, None), rtol=1e-5, atol=1e-6)
     z = f(params, img, lm, qf)
     assert z.shape == (2, cfg.latent_dim) and np.isfinite(z).all()
     assert not np.allclose(z, z_default, atol=1e-6)  # the Q-Former stream is used

@@ -49,6 +49,13 @@ def _model(variant="hirt", **kw):
 
 
 @functools.lru_cache(maxsize=None)
+def _abstract(variant="hirt", **kw):
+    """(config, init_params' tree of ShapeDtypeStructs): for tests of structure, no compile."""
+    cfg = get_config("tiny", variant, **kw)
+    return cfg, jax.eval_shape(functools.partial(init_params, cfg), jax.random.PRNGKey(0))
+
+
+@functools.lru_cache(maxsize=None)
 def _fns(cfg):
     return jax.jit(functools.partial(vlm_latent, cfg)), jax.jit(functools.partial(policy_action, cfg))
 
@@ -268,7 +275,7 @@ def test_stem_stride_sets_the_feature_map_size():
 
 
 def test_more_cells_than_the_spatial_table_names_the_setting_that_fits():
-    cfg, params = _model("hirt", policy__max_spatial_tokens=2)  # 32 px frames give a 2 x 2 map
+    cfg, params = _abstract("hirt", policy__max_spatial_tokens=2)  # 32 px frames give a 2 x 2 map
     img, tok, fr, fm = _inputs(cfg)
     z = jnp.zeros((B, cfg.latent_dim))
     with pytest.raises(ValueError, match=r"4 tokens per frame .* set policy.max_spatial_tokens=4"):
@@ -308,7 +315,7 @@ def test_latent_query_adds_a_latent_projection_to_the_map_probe():
     np.testing.assert_allclose(_fns(cfg)[1](zeroed, fr, fm, z)[0], _fns(cfg0)[1](plain, fr, fm, z)[0], atol=1e-5)
     assert not np.allclose(_fns(cfg)[1](params, fr, fm, z)[0], _fns(cfg0)[1](plain, fr, fm, z)[0], atol=1e-5)
     for variant in ("hirt-cd", "rt1"):
-        assert "query_proj" not in _model(variant, policy__latent_query=True)[1]["policy"]
+        assert "query_proj" not in _abstract(variant, policy__latent_query=True)[1]["policy"]
 
 
 def test_lora_at_init_equals_base():
@@ -408,7 +415,7 @@ def test_gradients_only_where_mask_allows():
     assert not np.array_equal(f0[("vlm", "map", "probe")], f1[("vlm", "map", "probe")])
     assert not np.array_equal(f0[("policy", "head_out", "kernel")], f1[("policy", "head_out", "kernel")])
     # rt1's text encoder is fully trainable
-    cfg_rt1, p_rt1 = _model("rt1")
+    cfg_rt1, p_rt1 = _abstract("rt1")
     assert all(jax.tree_util.tree_leaves(trainable_mask(cfg_rt1, p_rt1)))
 
 

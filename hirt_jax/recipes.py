@@ -3,8 +3,8 @@
 A recipe names the demos it records when they are missing (tasks, episodes per task, image
 size, DART noise, the front camera's pose), the model (Models API, preset, variant, config
 overrides), the training (steps, batch, TrainConfig overrides) and the final evaluation
-(episodes per task, VLM refresh intervals). `train.py` flags and `--set KEY=VALUE` override any part; Python code
-gets the same run from `get_recipe(name)` (see `Recipe.configs`).
+(episodes per task, VLM refresh intervals). `train.py` flags and `--set KEY=VALUE` override
+any part; Python code gets the same run from `get_recipe(name)` (see `Recipe.configs`).
 
     from hirt_jax import recipes, train_config
     r = recipes.get_recipe("cpu")

@@ -13,8 +13,9 @@ runtime.setup()
 # functions; results may differ by float rounding, which no test depends on). A user's own
 # choice in $XLA_FLAGS wins; accelerators are left as they are.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "") and not runtime._accelerator_expected():
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+_flags = os.environ.get("XLA_FLAGS", "")
+if "--xla_backend_optimization_level" not in _flags and not runtime._accelerator_expected():
+    os.environ["XLA_FLAGS"] = f"{_flags} {TEST_XLA_FLAGS}".strip()
 
 # Persistent compilation cache for the whole test session, through environment variables so
 # that subprocesses (CLI tests) inherit it and jax is not imported here. An identical

@@ -7,6 +7,8 @@ A training sample is built around a target step `t` of one episode:
 - `image`      uint8 [H, W, 3]     the VLM's front image at step `vlm_t`
 - `tokens`     int32 [L]           the episode's instruction tokens
 - `action`     float32 [4]         the demo action at t (dx, dy, dz, grip), *unnormalised*
+- `action_chunk` float32 [C, 4], `chunk_mask` bool [C]  the actions at t .. t+C-1 and which of
+                                   them lie inside the episode (models with C > 1 action chunks)
 Asynchronous sampling (paper, "Asynchronous Operation and Sampling"): `vlm_t` is drawn
 uniformly from the valid part of the window, max(t-T+1, 0) .. t; with
 `async_sampling=False` (variant hirt-as) `vlm_t = t`.
@@ -171,6 +173,20 @@ def aux_targets(demos: Any, steps: np.ndarray) -> np.ndarray:
     return ((pos - mean) / std).astype(np.float32)
 
 
+def action_chunks(demos: Any, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 [N, C, 4], bool [N, C]): each step's actions at t .. t+C-1 of its episode, and
+    which of them exist (slots past the episode's last step repeat it, masked False)."""
+    off, ln = np.asarray(demos.ep_offset, np.int64), np.asarray(demos.ep_length, np.int64)
+    n = len(demos.action)
+    end = np.zeros(n, np.int64)  # one past each step's episode's last step
+    for o, l in zip(off, ln):
+        end[o : o + l] = o + l
+    want = np.arange(n)[:, None] + np.arange(chunk)[None, :]
+    mask = want < end[:, None]
+    idx = np.minimum(want, end[:, None] - 1)
+    return np.asarray(demos.action, np.float32)[idx], mask
+
+
 def demos_image_size(demos: Any) -> int:
     return int(np.shape(demos.wrist)[1])
 
@@ -333,8 +349,9 @@ def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",))
     views: the policy's per-step inputs, stacked on the last axis as the rollout's
     `policy_image` does: ("wrist",) -> frames [B,T,H,W,3]; ("wrist", "front") -> [B,T,H,W,6]
     (the models' `use_front` layout); ("state",) -> [B,T,F]. Also returns frame_mask [B,T],
-    image [B,H,W,3], tokens [B,L], action [B,4], and aux_target [B,3] when arrays hold it
-    (`aux_targets`)."""
+    image [B,H,W,3], tokens [B,L], action [B,4], aux_target [B,3] when arrays hold it
+    (`aux_targets`), and action_chunk [B,C,4] / chunk_mask [B,C] when they hold those
+    (`action_chunks`)."""
     take = lambda a, i: xp.take(a, i, axis=0)
     frames = [take(arrays[v], idx["frame_idx"]) for v in views]
     frames = frames[0] if len(frames) == 1 else xp.concatenate(frames, axis=-1)
@@ -347,6 +364,9 @@ def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",))
     }
     if "aux_target" in arrays:
         out["aux_target"] = take(arrays["aux_target"], idx["step_idx"])
+    for k in ("action_chunk", "chunk_mask"):
+        if k in arrays:
+            out[k] = take(arrays[k], idx["step_idx"])
     return out
 
 

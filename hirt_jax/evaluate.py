@@ -274,13 +274,14 @@ class Agent:
     """What the rollout needs from a checkpoint (or the expert): vlm_fn(image uint8
     [B,H,W,3], tokens int32 [B,L]) -> latent [B,D]; policy: policy_fn(frames [B,T,...],
     mask bool [B,T], latent [B,D]) -> action float32 [B,4] (Δxyz m per control tick, gripper
-    0/1), a `rollout.Policy`, or `rollout.EXPERT` for the env's scripted expert; context: T
+    0/1), a `rollout.ChunkedPolicy` (a model predicting action chunks), a `rollout.Policy`,
+    or `rollout.EXPERT` for the env's scripted expert; context: T
     frames; tokenize(texts, max_text_len) -> int32 [N, max_text_len]; views: the policy's
     per-tick input (cameras, or ("state",))."""
 
     name: str
     vlm_fn: Callable
-    policy: Callable | R.Policy | R.ExpertPolicy  # R.EXPERT: the env's scripted expert
+    policy: Callable | R.ChunkedPolicy | R.Policy | R.ExpertPolicy  # R.EXPERT: the env's scripted expert
     context: int
     max_text_len: int
     tokenize: Callable
@@ -298,7 +299,9 @@ class Agent:
 
 def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     """Checkpoint -> Agent whose vlm_fn / policy_fn are Partials bound to its params (policy
-    de-normalises: Δxyz = out * std + mean, grip = 1 if logit > 0 else 0)."""
+    de-normalises: Δxyz = out * std + mean, grip = 1 if logit > 0 else 0); a model predicting
+    action chunks (config `action_chunk` > 1) acts through a `rollout.ChunkedPolicy` with the
+    config's `chunk_decay`."""
     from hirt_jax import checkpoint, train_config
 
     if not os.path.exists(ckpt_path):
@@ -311,6 +314,10 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     mean = jnp.asarray(stats["mean"], jnp.float32)
     std = jnp.asarray(stats["std"], jnp.float32)
     vlm_fn, policy_fn = _bound_model_fns(api.vlm_latent, api.policy_action, cfg, params, mean, std)
+    chunk = int(getattr(cfg, "action_chunk", 1))
+    if chunk > 1:
+        chunk_fn = Partial(_ChunkApply(api.policy_chunk, cfg), params, mean, std)
+        policy_fn = R.ChunkedPolicy(chunk_fn, chunk, float(getattr(cfg, "chunk_decay", 0.0)))
 
     name = f"{meta.get('variant', 'hirt')}"
     return Agent(
@@ -353,6 +360,20 @@ class _PolicyApply:
         dxyz, logit = self.policy_action(self.cfg, params, frames, mask, latent)
         grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
         return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[:, None]], -1)
+
+
+@dataclasses.dataclass(frozen=True)
+class _ChunkApply:
+    """policy_chunk(cfg, params, frames, mask, latent) de-normalised to the env's actions
+    f32 [B, C, 4], as `_PolicyApply`."""
+
+    policy_chunk: Callable
+    cfg: Any
+
+    def __call__(self, params, mean, std, frames, mask, latent):
+        dxyz, logit = self.policy_chunk(self.cfg, params, frames, mask, latent)
+        grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
+        return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[..., None]], -1)
 
 
 def _bound_model_fns(vlm_latent, policy_action, cfg, params, mean, std):

@@ -5,8 +5,9 @@ The rollout joins an env and a model only through two pure functions:
     vlm_fn(image uint8 [B,H,W,3], tokens int32 [B,L]) -> latent float32 [B,D]
     policy_fn(frames uint8 [B,T,H,W,3], frame_mask bool [B,T], latent [B,D]) -> action f32 [B,4]
 
-(or a stateful `Policy`; `EXPERT`, an `ExpertPolicy`, stands for the env's own scripted
-expert and becomes `expert_policy(env)` in `make_rollout`). `env` is anything with the Env API of
+(or a `ChunkedPolicy` of learned action chunks, or a stateful `Policy`; `EXPERT`, an
+`ExpertPolicy`, stands for the env's own scripted expert and becomes `expert_policy(env)` in
+`make_rollout`). `env` is anything with the Env API of
 docs/ARCHITECTURE.md: `reset(key) -> State`, `step(State, action[4]) -> State` for ONE env
 (the rollout vmaps them), `State.obs["front"|"wrist"]` uint8 [H,W,3], `State.success`,
 `State.done`; optionally `failure_points(obs["state"])`, the objects of the failure analysis,
@@ -313,6 +314,50 @@ def from_policy_fn(policy_fn: PolicyFn) -> Policy:
     )
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ChunkedPolicy:
+    """A learned policy predicting the actions of its call's tick and the next C - 1 ticks,
+    executed by temporal ensembling (ACT, Zhao et al. 2023): each call's action is the mean of
+    every live chunk's prediction for it (this call's and the previous C - 1 calls'), the one
+    made a ticks ago weighted exp(-decay * a); the gripper closes where that mean of the
+    chunks' 0/1 commands exceeds 1/2. decay = 0: a plain mean; large: this call's chunk alone.
+
+    chunk_fn(frames, frame_mask, latent) -> actions f32 [B, C, 4] (env units), a Partial whose
+    leaves are the weights, so the rollout takes them as arguments (`as_jit_arg`). Called
+    directly it is a stateless policy_fn: the first action of a fresh chunk [B, 4]. The
+    ensemble moves one slot per policy call: ticks and calls coincide in the ideal schedules
+    and wherever a policy call takes one tick."""
+
+    chunk_fn: Partial
+    horizon: int = dataclasses.field(metadata=dict(static=True))
+    decay: float = dataclasses.field(default=0.0, metadata=dict(static=True))
+
+    def __call__(self, frames, frame_mask, latent):
+        return self.chunk_fn(frames, frame_mask, latent)[:, 0]
+
+    def as_policy(self) -> Policy:
+        """The ensemble as a `Policy`: carry = (weighted sums of the predictions for this and
+        the next C - 1 calls f32 [B, C, 4], their weights f32 [B, C])."""
+        c = self.horizon
+        w = jnp.exp(-self.decay * jnp.arange(c, dtype=jnp.float32))  # by age at use: slot j is j calls ahead
+
+        def init(state):
+            b = state.success.shape[0]
+            return jnp.zeros((b, c, 4), jnp.float32), jnp.zeros((b, c), jnp.float32)
+
+        def act(carry, state, frames, mask, latent):
+            acc, wsum = carry
+            chunk = self.chunk_fn(frames, mask, latent).astype(jnp.float32)
+            acc, wsum = acc + w[None, :, None] * chunk, wsum + w[None]
+            a = acc[:, 0] / wsum[:, :1]
+            action = jnp.concatenate([a[:, :3], (a[:, 3:] > 0.5).astype(jnp.float32)], -1)
+            shift = lambda x: jnp.concatenate([x[:, 1:], jnp.zeros_like(x[:, :1])], 1)  # noqa: E731
+            return action, (shift(acc), shift(wsum))
+
+        return Policy(init, act)
+
+
 @dataclasses.dataclass(frozen=True)
 class ExpertPolicy:
     """The scripted expert of whichever env a rollout is built for: `make_rollout(env, ...,
@@ -350,7 +395,7 @@ def as_jit_arg(fn: Callable | None) -> Partial | None:
     function merely closes over are baked into the program as constants: for the `base`
     preset's 1.8 GB of weights XLA then compiles for minutes and holds a second copy.
     Bind params with `Partial(apply_fn, params)`; a plain function becomes a leafless Partial."""
-    if fn is None or isinstance(fn, Partial):
+    if fn is None or isinstance(fn, (Partial, ChunkedPolicy)):
         return fn
     return Partial(fn)
 
@@ -674,9 +719,10 @@ def make_rollout(
 
     vlm_fn(image uint8 [B,H,W,3], tokens int32 [B,L]) -> latent [B,D]; policy: a stateless
     policy_fn(frames [B,T,...], frame_mask bool [B,T], latent [B,D]) -> action float32 [B,4]
-    (Δxyz in m per control tick, gripper), a stateful `Policy`, or `EXPERT` (the env's scripted
-    expert); context: T >= 1 frames of history; record_actions / record_frames: see
-    `RolloutResult`; views: the cameras (or ("state",)) of the policy's per-tick input.
+    (Δxyz in m per control tick, gripper), a `ChunkedPolicy` (learned action chunks, ensembled),
+    a stateful `Policy`, or `EXPERT` (the env's scripted expert); context: T >= 1 frames of
+    history; record_actions / record_frames: see `RolloutResult`; views: the cameras (or
+    ("state",)) of the policy's per-tick input.
     The conds stay real conditionals (their predicates are unbatched scanned scalars).
 
     With shard=True and several local devices, B is split over a 1-D Mesh ("batch") of all
@@ -693,7 +739,10 @@ def make_rollout(
 
     def run(keys, tokens, xs, zero_action, fns):
         vlm_p, pol_p = fns
-        pol = policy if pol_p is None else from_policy_fn(pol_p)
+        if pol_p is None:
+            pol = policy
+        else:
+            pol = pol_p.as_policy() if isinstance(pol_p, ChunkedPolicy) else from_policy_fn(pol_p)
         state0 = jax.vmap(env.reset)(keys)
         return rollout_from_state(
             env,

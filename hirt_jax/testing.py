@@ -5,6 +5,7 @@ benchmarks: pure jnp, a few thousand parameters, compiled in seconds. `model_api
     latent = vlm_latent(cfg, params, image, tokens)            # uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]
     dxyz, grip = policy_action(cfg, params, frames, mask, latent)
                                                                # uint8 [B,T,H,W,3], bool [B,T] -> f32 [B,3], [B]
+    dxyz, grip = policy_chunk(cfg, params, frames, mask, latent)   # -> f32 [B,C,3], [B,C], C = action_chunk
 
 Images are mean-pooled to 4 x 4 (any H, W divisible by 4); the instruction is a masked mean
 of byte embeddings. The embedding table is the frozen "base VLM" (`trainable_mask`).
@@ -31,15 +32,19 @@ class ToyConfig:
     hidden: int = 64
     max_text_len: int = 32
     compute_dtype: str = "float32"
+    action_chunk: int = 1  # actions predicted per call (HiRTConfig.action_chunk)
+    chunk_decay: float = 0.0
     policy_inputs = ("wrist",)  # the wrist camera only
     aux_target = False  # no auxiliary target head
     vlm_every_step = False  # the VLM runs every k-th step (as HiRT's, but vanilla-vla's)
 
     def __post_init__(self):
-        for name in ("context_len", "latent_dim", "hidden", "max_text_len"):
+        for name in ("context_len", "latent_dim", "hidden", "max_text_len", "action_chunk"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: want an integer >= 1")
+        if not (isinstance(self.chunk_decay, (int, float)) and 0 <= self.chunk_decay < float("inf")):
+            raise ValueError(f"chunk_decay={self.chunk_decay!r}: want a finite number >= 0")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"compute_dtype={self.compute_dtype!r}; choose float32, bfloat16 or float16")
 
@@ -69,8 +74,8 @@ def init_params(cfg: ToyConfig, key):
         "policy": {
             "w1": n(k[2], (2 * feat + cfg.latent_dim, cfg.hidden)),
             "b1": jnp.zeros(cfg.hidden),
-            "w2": n(k[3], (cfg.hidden, 4), 0.1),
-            "b2": jnp.zeros(4),
+            "w2": n(k[3], (cfg.hidden, 4 * cfg.action_chunk), 0.1),
+            "b2": jnp.zeros(4 * cfg.action_chunk),
         },
     }
 
@@ -92,13 +97,18 @@ def vlm_latent(cfg, params, image, tokens):
 
 
 def policy_action(cfg, params, frames, frame_mask, latent):
+    dxyz, grip = policy_chunk(cfg, params, frames, frame_mask, latent)
+    return dxyz[:, 0], grip[:, 0]
+
+
+def policy_chunk(cfg, params, frames, frame_mask, latent):
     p = params["policy"]
     f = _pool(frames).astype(p["w1"].dtype)  # [B, T, 48]
     m = frame_mask[..., None].astype(f.dtype)
     mean = (f * m).sum(1) / jnp.maximum(m.sum(1), 1)
     h = jax.nn.gelu(jnp.concatenate([f[:, -1], mean, latent.astype(f.dtype)], -1) @ p["w1"] + p["b1"])
-    out = h @ p["w2"] + p["b2"]
-    return out[:, :3], out[:, 3]
+    out = (h @ p["w2"] + p["b2"]).reshape(-1, cfg.action_chunk, 4)
+    return out[..., :3], out[..., 3]
 
 
 def trainable_mask(cfg, params):

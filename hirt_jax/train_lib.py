@@ -83,12 +83,19 @@ def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict, aux_weight:
     """Returns (loss scalar f32, {'mse', 'bce'} (+ 'aux')). batch: frames uint8 [B,T,H,W,3],
     frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32 [B,4];
     with aux_weight > 0 also aux_target f32 [B,3] (normalised target position), and the loss
-    adds aux_weight * its squared error summed over the axes. The reported mse + bce is the
-    behaviour-cloning loss alone, comparable across runs."""
+    adds aux_weight * its squared error summed over the axes. With action_chunk f32 [B,C,4] and
+    chunk_mask bool [B,C] (a model predicting C actions), the behaviour-cloning loss is the
+    mean over the chunk's steps inside their episodes ('chunk' in the metrics). The reported
+    mse + bce is the behaviour-cloning loss of the current tick's action alone, comparable
+    across runs."""
     p = params if dtype == "float32" else cast_floating(params, jnp.dtype(dtype))
     mse, bce, aux = bc_terms(api, mcfg, stats, p, batch, with_aux=aux_weight > 0)
-    metrics = {"mse": jnp.mean(mse), "bce": jnp.mean(bce)}
-    loss = jnp.mean(mse + bce)
+    metrics = {"mse": jnp.mean(mse[:, 0]), "bce": jnp.mean(bce[:, 0])}
+    if "chunk_mask" in batch:
+        w = batch["chunk_mask"].astype(jnp.float32)
+        loss = metrics["chunk"] = jnp.sum((mse + bce) * w) / jnp.maximum(jnp.sum(w), 1.0)
+    else:
+        loss = jnp.mean(mse + bce)
     if aux_weight > 0:
         metrics["aux"] = jnp.mean(jnp.sum((aux - batch["aux_target"]) ** 2, -1))
         loss = loss + aux_weight * metrics["aux"]
@@ -96,18 +103,25 @@ def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict, aux_weight:
 
 
 def bc_terms(api, mcfg, stats: dict, params, batch: dict, with_aux: bool = False):
-    """Per sample of `batch` (see `loss_fn`): (squared error of the normalised Δxyz summed over
-    the axes f32 [B], the gripper's binary cross-entropy f32 [B], the aux target prediction
+    """Per sample of `batch` (see `loss_fn`) and per predicted tick (C = 1, or the chunk's C
+    with `action_chunk` in the batch): (squared error of the normalised Δxyz summed over the
+    axes f32 [B, C], the gripper's binary cross-entropy f32 [B, C], the aux target prediction
     f32 [B, 3] with `with_aux`, else None)."""
     latent = api.vlm_latent(mcfg, params, batch["image"], batch["tokens"])
     aux = None
-    if with_aux:
-        dxyz, logit, aux = api.policy_action_aux(mcfg, params, batch["frames"], batch["frame_mask"], latent)
+    frames, mask = batch["frames"], batch["frame_mask"]
+    if "action_chunk" in batch:
+        dxyz, logit = api.policy_chunk(mcfg, params, frames, mask, latent)
+        action = batch["action_chunk"]
     else:
-        dxyz, logit = api.policy_action(mcfg, params, batch["frames"], batch["frame_mask"], latent)
-    target = D.normalise_action(batch["action"], stats)
+        if with_aux:
+            dxyz, logit, aux = api.policy_action_aux(mcfg, params, frames, mask, latent)
+        else:
+            dxyz, logit = api.policy_action(mcfg, params, frames, mask, latent)
+        dxyz, logit, action = dxyz[:, None], logit[:, None], batch["action"][:, None]
+    target = D.normalise_action(action, stats)
     mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
-    grip = (batch["action"][:, 3] > 0.5).astype(jnp.float32)
+    grip = (action[..., 3] > 0.5).astype(jnp.float32)
     return mse, optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip), aux
 
 
@@ -307,6 +321,13 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
                 f"the demos' state-policy features are {width} wide but the model's state_dim is {want}; "
                 f"pass --set state_dim={width}"
             )
+    chunk = int(getattr(mcfg, "action_chunk", 1))
+    if chunk > 1:
+        if api.policy_chunk is None:
+            raise TrainError(f"model API {api.name} predicts one action a tick; drop policy.action_chunk={chunk}")
+        if tcfg.aux_target_weight > 0:
+            raise TrainError("the auxiliary target loss and action chunks do not combine; set aux_target_weight=0")
+        arrays["action_chunk"], arrays["chunk_mask"] = D.action_chunks(demos, chunk)
     if tcfg.aux_target_weight > 0:
         if api.policy_action_aux is None or not mcfg.aux_target:
             raise TrainError(

@@ -31,6 +31,7 @@ MAY_BE_ZERO = (
     "policy.num_layers",
     "policy.se_ratio",
     "policy.keypoints",
+    "policy.chunk_decay",
     "vit.depth",
     "qformer.num_layers",
     "lm.depth",
@@ -141,6 +142,12 @@ class PolicyConfig:
     # The MAP head's probe plus a projection of the latent (hirt/ic/as), so the pooling's
     # attention over the visual tokens depends on the instruction; False: a learned constant.
     latent_query: bool = False
+    # Action chunking (ACT, Zhao et al. 2023; beyond the paper): the head predicts the next H
+    # actions and the rollout executes their temporal ensemble (`rollout.ChunkedPolicy`: at
+    # each tick the mean of every live chunk's prediction for it, weighted exp(-chunk_decay *
+    # age in ticks)). 1: the paper's single action.
+    action_chunk: int = 1
+    chunk_decay: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -198,6 +205,16 @@ class HiRTConfig:
     def aux_target(self) -> bool:
         """True when the policy has the auxiliary target head (`policy.aux_target`)."""
         return self.policy.aux_target
+
+    @property
+    def action_chunk(self) -> int:
+        """H, the actions one policy call predicts (`policy.action_chunk`)."""
+        return self.policy.action_chunk
+
+    @property
+    def chunk_decay(self) -> float:
+        """The chunk ensemble's weight decay per tick of age (`policy.chunk_decay`)."""
+        return self.policy.chunk_decay
 
     @property
     def num_views(self) -> int:

@@ -6,6 +6,8 @@
   latent = vlm_latent(cfg, params, image, tokens, qformer_tokens)   # + Q-Former ids int32 [B,Lq]
   dxyz, grip = policy_action(cfg, params, frames, frame_mask, latent)
                                                            # uint8 [B,T,H,W,3V], bool [B,T], [B,Dz] -> f32 [B,3], [B]
+  dxyz, grip = policy_chunk(cfg, params, frames, frame_mask, latent)
+                                                           # the next C = cfg.action_chunk actions: f32 [B,C,3], [B,C]
   dxyz, grip, target = policy_action_aux(cfg, params, frames, frame_mask, latent)
                                                            # + aux target head f32 [B,3] (training only)
   mask = trainable_mask(cfg, params)                       # same tree, bool (False = frozen)
@@ -36,7 +38,7 @@ Params = Any
 
 
 class HiRT(nn.Module):
-    """Whole model; ``__call__(image, tokens, frames, frame_mask) -> (dxyz, grip_logit)``."""
+    """Whole model; ``__call__(image, tokens, frames, frame_mask) -> (dxyz [B,C,3], grip_logit [B,C])``."""
 
     cfg: HiRTConfig
 
@@ -131,8 +133,18 @@ def policy_action(
 ) -> tuple[jax.Array, jax.Array]:
     """frames uint8 [B,T,H,W,3V] (T <= cfg.context_len; V = 2 with use_front: [wrist, front]
     on channels), frame_mask bool [B,T] (False = padded frame), latent [B, latent_dim]
-    -> (dxyz f32 [B,3], grip_logit f32 [B]) in normalised action units.
+    -> (dxyz f32 [B,3], grip_logit f32 [B]) in normalised action units: the current tick's
+    action (with `policy.action_chunk` > 1, the first of the chunk `policy_chunk` predicts).
     vanilla-vla: frames and frame_mask are ignored."""
+    dxyz, grip = policy_chunk(cfg, params, frames, frame_mask, latent)
+    return dxyz[:, 0], grip[:, 0]
+
+
+def policy_chunk(
+    cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """policy_action's inputs -> the actions of this tick and the next C - 1 ticks,
+    C = cfg.action_chunk: (dxyz f32 [B,C,3], grip_logit f32 [B,C]), normalised units."""
     return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent, method=HiRT.act)
 
 
@@ -142,7 +154,10 @@ def policy_action_aux(
     """policy_action plus the auxiliary target head (``policy.aux_target``): -> (dxyz f32 [B,3],
     grip_logit f32 [B], target f32 [B,3] in the trainer's normalised target units). Training
     only; ValueError when the config has no aux head."""
-    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent, True, method=HiRT.act)
+    dxyz, grip, aux = HiRT(cfg).apply(
+        {"params": {"policy": params["policy"]}}, frames, frame_mask, latent, True, method=HiRT.act
+    )
+    return dxyz[:, 0], grip[:, 0], aux
 
 
 def trainable_mask(cfg: HiRTConfig, params: Params) -> Params:

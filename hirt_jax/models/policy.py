@@ -5,7 +5,7 @@ tokens (the feature map's cells, or its spatial-softmax keypoints with `policy.k
 + temporal/spatial(/view) position embeddings -> transformer layers (self-attn over
 valid frames' tokens, + cross-attn to W_h z for hirt/hirt-ic/hirt-as) -> MAP head whose
 probe (+ W_q z with `policy.latent_query`) attends to [prefix W_p z (hirt/ic/as only),
-visual tokens] -> MLP -> (dxyz, grip_logit).
+visual tokens] -> MLP -> (dxyz, grip_logit) for each of the next `policy.action_chunk` ticks.
 
 Outputs are *unbounded linear* in normalised action units: training targets are
 normalised by train_lib's dataset statistics (roughly zero-mean unit-variance), so a tanh
@@ -47,18 +47,19 @@ class PolicyLayer(nn.Module):
         return x + h
 
 
-def _action_mlp(x, hidden, kw):
+def _action_mlp(x, hidden, chunk, kw):
     x = nn.LayerNorm(name="head_ln", **kw)(x)
     x = gelu(nn.Dense(hidden, name="head_fc1", **kw)(x))
-    out = nn.Dense(4, name="head_out", **kw)(x).astype(jnp.float32)
-    return out[:, :3], out[:, 3]
+    out = nn.Dense(4 * chunk, name="head_out", **kw)(x).astype(jnp.float32).reshape(-1, chunk, 4)
+    return out[..., :3], out[..., 3]
 
 
 def _heads(x, cfg, kw, with_aux):
-    """Action (dxyz, grip_logit) from the pooled feature x [B, D]; with `with_aux` also the
+    """The action chunk (dxyz [B, C, 3], grip_logit [B, C]; C = `policy.action_chunk`, the
+    next C ticks' actions) from the pooled feature x [B, D]; with `with_aux` also the
     auxiliary target prediction f32 [B, 3]. The aux head exists whenever the config asks for
     it, so init creates it; policy_action never evaluates it (XLA drops the unused output)."""
-    out = _action_mlp(x, cfg.policy.head_hidden, kw)
+    out = _action_mlp(x, cfg.policy.head_hidden, cfg.policy.action_chunk, kw)
     if cfg.policy.aux_target:
         aux = nn.Dense(3, name="aux_target", **kw)(nn.LayerNorm(name="aux_ln", **kw)(x))
         if with_aux:
@@ -90,8 +91,8 @@ class SpatialSoftmax(nn.Module):
 
 
 class FastPolicy(nn.Module):
-    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, 3], [B]) f32
-    (+ the aux target prediction [B, 3] with `with_aux`)."""
+    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, C, 3],
+    [B, C]) f32, C = `policy.action_chunk` (+ the aux target prediction [B, 3] with `with_aux`)."""
 
     cfg: HiRTConfig
 
@@ -142,7 +143,7 @@ class FastPolicy(nn.Module):
 
 
 class LatentActionHead(nn.Module):
-    """vanilla-vla: (frames, frame_mask ignored; latent [B, Dz]) -> ([B, 3], [B]) f32."""
+    """vanilla-vla: (frames, frame_mask ignored; latent [B, Dz]) -> ([B, C, 3], [B, C]) f32."""
 
     cfg: HiRTConfig
 

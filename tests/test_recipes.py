@@ -58,7 +58,7 @@ def test_every_variant_trains_under_the_pixel_recipes(name):
 
 def test_default_demos_of_another_recipe_setting_are_refused_and_kept(tmp_path):
     # A demos/<recipe> dir recorded by an earlier setting of the recipe (here: 128 demos per
-    # task where the recipe now records 256) is neither trained on silently nor overwritten.
+    # task where the recipe now records more) is neither trained on silently nor overwritten.
     import json
 
     from hirt_jax.cli.train import ensure_demos
@@ -68,7 +68,8 @@ def test_default_demos_of_another_recipe_setting_are_refused_and_kept(tmp_path):
     d.mkdir()
     meta = {"complete": True, "tasks": list(r.tasks), "episodes_per_task": 128, "image_size": r.image_size}
     (d / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(SystemExit, match=r"128 demos per task, not the cpu recipe's 256; move it aside .*--data"):
+    want = rf"128 demos per task, not the cpu recipe's {r.episodes_per_task}; move it aside .*--data"
+    with pytest.raises(SystemExit, match=want):
         ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
     assert json.loads((d / "meta.json").read_text()) == meta
     for change, words in (

@@ -316,7 +316,7 @@ def load_agent(ckpt_path: str, which: str = "best") -> Agent:
     vlm_fn, policy_fn = _bound_model_fns(api.vlm_latent, api.policy_action, cfg, params, mean, std)
     chunk = int(getattr(cfg, "action_chunk", 1))
     if chunk > 1:
-        chunk_fn = Partial(_ChunkApply(api.policy_chunk, cfg), params, mean, std)
+        chunk_fn = Partial(_PolicyApply(api.policy_chunk, cfg), params, mean, std)
         policy_fn = R.ChunkedPolicy(chunk_fn, chunk, float(getattr(cfg, "chunk_decay", 0.0)))
 
     name = f"{meta.get('variant', 'hirt')}"
@@ -350,28 +350,15 @@ class _VlmApply:
 
 @dataclasses.dataclass(frozen=True)
 class _PolicyApply:
-    """policy_action(cfg, params, frames, mask, latent) de-normalised to the env's action;
-    equal for equal configs, as `_VlmApply`."""
+    """policy_action(cfg, params, frames, mask, latent) de-normalised to the env's action
+    f32 [B, 4] (or policy_chunk's to the chunk's actions f32 [B, C, 4]); equal for equal
+    configs, as `_VlmApply`."""
 
     policy_action: Callable
     cfg: Any
 
     def __call__(self, params, mean, std, frames, mask, latent):
         dxyz, logit = self.policy_action(self.cfg, params, frames, mask, latent)
-        grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
-        return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[:, None]], -1)
-
-
-@dataclasses.dataclass(frozen=True)
-class _ChunkApply:
-    """policy_chunk(cfg, params, frames, mask, latent) de-normalised to the env's actions
-    f32 [B, C, 4], as `_PolicyApply`."""
-
-    policy_chunk: Callable
-    cfg: Any
-
-    def __call__(self, params, mean, std, frames, mask, latent):
-        dxyz, logit = self.policy_chunk(self.cfg, params, frames, mask, latent)
         grip = (logit.astype(jnp.float32) > 0).astype(jnp.float32)
         return jnp.concatenate([dxyz.astype(jnp.float32) * std + mean, grip[..., None]], -1)
 

@@ -142,7 +142,7 @@ class PolicyConfig:
     # The MAP head's probe plus a projection of the latent (hirt/ic/as), so the pooling's
     # attention over the visual tokens depends on the instruction; False: a learned constant.
     latent_query: bool = False
-    # Action chunking (ACT, Zhao et al. 2023; beyond the paper): the head predicts the next H
+    # Action chunking (ACT, Zhao et al. 2023; beyond the paper): the head predicts the next C
     # actions and the rollout executes their temporal ensemble (`rollout.ChunkedPolicy`: at
     # each tick the mean of every live chunk's prediction for it, weighted exp(-chunk_decay *
     # age in ticks)). 1: the paper's single action.
@@ -208,7 +208,7 @@ class HiRTConfig:
 
     @property
     def action_chunk(self) -> int:
-        """H, the actions one policy call predicts (`policy.action_chunk`)."""
+        """C, the actions one policy call predicts (`policy.action_chunk`)."""
         return self.policy.action_chunk
 
     @property

@@ -6,7 +6,8 @@
 # in $W; results are packed into $OUT/report.tgz after every phase.
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push), EPS demos per task (1000),
-#        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view),
+#        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view), ACTION_NOISE
+#        DART noise std (m) of the demos (0),
 #        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),
 #        STEPS (the recipe's), EVAL_EPS episodes per task (64), SEEDS seed ranges to evaluate on
 #        ("reporting selection"; a lever sweep: "selection"), CURVE_RUN (hirt-s0)
@@ -30,7 +31,7 @@ names() { echo "$RUNS" | tr ';' '\n' | cut -d: -f1; }
 record() {
   if [ -f "$W/demos/meta.json" ] && grep -q '"complete": true' "$W/demos/meta.json"; then el "demos kept"; return; fi
   el record
-  python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 --front-view "${FRONT_VIEW:-scene}" \
+  python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 --front-view "${FRONT_VIEW:-scene}" --action-noise "${ACTION_NOISE:-0}" \
     --out "$W/demos" --no-progress > "$W/logs/record.log" 2>&1
   tail -2 "$W/logs/record.log"; el recorded
 }

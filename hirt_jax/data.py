@@ -122,6 +122,10 @@ GOAL_KEY_SETS = (
     ("handle_pos", "drawer_q"),
     ("block_pos", "block_vel"),
 )
+# The auxiliary target (`aux_targets`): the position where a task's motion ends, the first of
+# these a task's privileged state holds (the named disc, button or ball; push's goal;
+# pick_place's plate; the drawers' handle; dynamic_pick's moving block).
+AUX_TARGET_KEYS = ("target_pos", "goal_pos", "plate_pos", "handle_pos", "block_pos")
 
 
 def state_keys(available) -> tuple[str, ...]:
@@ -133,9 +137,18 @@ def state_keys(available) -> tuple[str, ...]:
     raise DataError(f"no state-policy goal features among the privileged state keys {sorted(available)}")
 
 
-def policy_state(demos: Any, keys: tuple[str, ...] | None = None) -> np.ndarray:
-    """float32 [N, F]: the `keys` (default: each task's `state_keys`) of every step's
-    privileged state, cut out of the flattened `demos.state` with each episode's layout
+def aux_target_key(available) -> tuple[str]:
+    """The auxiliary target of a task whose privileged state has the keys `available`: the
+    first of `AUX_TARGET_KEYS` it holds."""
+    for k in AUX_TARGET_KEYS:
+        if k in available:
+            return (k,)
+    raise DataError(f"no auxiliary target among the privileged state keys {sorted(available)}")
+
+
+def policy_state(demos: Any, keys: tuple[str, ...] | Callable | None = None) -> np.ndarray:
+    """float32 [N, F]: the `keys` (default: each task's `state_keys`; a function of a task's
+    available keys picks them per task) of every step's privileged state, cut out of the flattened `demos.state` with each episode's layout
     (`meta["state_layout"][task]`, as `envs_mjx.record` writes it). Raises DataError when a
     task's layout lacks a key, or when the tasks' features differ in width."""
     layouts = (getattr(demos, "meta", {}) or {}).get("state_layout") or {}
@@ -148,7 +161,7 @@ def policy_state(demos: Any, keys: tuple[str, ...] | None = None) -> np.ndarray:
         for k, n in layouts[task]:
             offs[k] = (o, o + int(n))
             o += int(n)
-        task_keys = state_keys(offs) if keys is None else keys
+        task_keys = state_keys(offs) if keys is None else keys(offs) if callable(keys) else keys
         missing = [k for k in task_keys if k not in offs]
         if missing:
             raise DataError(f"task {task!r} has no privileged {missing[0]!r} for the state policy")
@@ -166,9 +179,10 @@ def policy_state(demos: Any, keys: tuple[str, ...] | None = None) -> np.ndarray:
 
 
 def aux_targets(demos: Any, steps: np.ndarray) -> np.ndarray:
-    """float32 [N, 3]: every step's privileged target position, standardised per axis by its
-    mean and std over `steps` (the training steps): the auxiliary target loss's labels."""
-    pos = policy_state(demos, ("target_pos",))
+    """float32 [N, 3]: every step's auxiliary target position (each task's `aux_target_key`),
+    standardised per axis by its mean and std over `steps` (the training steps; an axis that
+    never varies, such as a goal disc's height, stays 0): the auxiliary target loss's labels."""
+    pos = policy_state(demos, aux_target_key)
     mean, std = pos[steps].mean(0), np.maximum(pos[steps].std(0), 1e-6)
     return ((pos - mean) / std).astype(np.float32)
 

@@ -65,7 +65,8 @@ class TrainConfig:
     aug_shift: int = 0  # random shift in pixels (0 = off)
     aug_jitter: float = 0.0  # colour jitter strength (0 = off)
     # Weight of the auxiliary target loss: MSE of the policy's aux head (policy.aux_target)
-    # against the demos' privileged target position, normalised per axis (0 = off).
+    # against the demos' privileged target position (`data.aux_target_key` per task: push's
+    # goal, pick_place's plate, ...), normalised per axis (0 = off).
     aux_target_weight: float = 0.0
     # Exponential moving average of the weights (decay per step, 0 = off): validation, the
     # best checkpoint and inference use the average; training steps the raw weights. The

@@ -44,6 +44,36 @@ def test_aux_targets_are_the_standardised_target_positions():
     np.testing.assert_allclose(aux * tgt[train].std(0) + tgt[train].mean(0), tgt, atol=1e-5)
 
 
+def test_aux_targets_take_each_tasks_own_target_push_its_goal():
+    """reach episodes label the named disc (target_pos), push episodes the goal disc (goal_pos),
+    never the block; one standardisation over the pooled training steps."""
+    n, length = 6, 5
+    base = D.synthetic_demos(n, length, 16, seed=1, tasks=("reach/red", "push/red/green"))
+    rng = np.random.default_rng(1)
+    goal = np.repeat(rng.uniform(0.3, 0.6, (n, 3)), length, 0).astype(np.float32)
+    block = rng.uniform(-1, 1, (n * length, 3)).astype(np.float32)
+    layout = {
+        "reach/red": [["ee_pos", 3], ["finger_width", 1], ["target_pos", 3], ["distractor_pos", 3]],
+        "push/red/green": [["block_pos", 3], ["ee_pos", 3], ["finger_width", 1], ["goal_pos", 3]],
+    }
+    state = np.zeros((n * length, 10), np.float32)
+    for e, (o, ln) in enumerate(zip(base.ep_offset, base.ep_length)):
+        if str(base.ep_task[e]).startswith("reach"):
+            state[o : o + ln, 4:7] = goal[o : o + ln]
+            state[o : o + ln, 7:] = block[o : o + ln]  # the distractor: never the label
+        else:
+            state[o : o + ln, :3] = block[o : o + ln]
+            state[o : o + ln, 7:] = goal[o : o + ln]
+    demos = dataclasses.replace(base, state=state, meta={**base.meta, "state_layout": layout})
+    assert {str(t).split("/")[0] for t in base.ep_task} == {"reach", "push"}
+    train = np.arange(len(goal))
+    aux = D.aux_targets(demos, train)
+    np.testing.assert_allclose(aux * goal.std(0) + goal.mean(0), goal, atol=1e-5)
+    assert D.aux_target_key({"ee_pos": 3, "block_pos": 3, "plate_pos": 3}) == ("plate_pos",)
+    with pytest.raises(D.DataError, match="no auxiliary target"):
+        D.aux_target_key({"ee_pos": 3, "finger_width": 1})
+
+
 def test_aux_head_only_with_the_flag_and_never_changes_the_action():
     cfg = M.get_config("tiny", "hirt", **M.parse_sets(SMALL))
     cfg_aux = M.get_config("tiny", "hirt", **M.parse_sets([*SMALL, "policy.aux_target=true"]))

@@ -132,7 +132,8 @@ class PolicyConfig:
     context_len: int = 6  # T frames
     use_front: bool = False  # frames carry [wrist, front] stacked on the channel axis
     max_spatial_tokens: int = 64  # size of the learned spatial position table
-    # A linear head on the pooled feature that predicts the target's position (training
+    # A linear head on the pooled feature that predicts the task's target position
+    # (`data.aux_targets`: the named disc or button, push's goal, pick_place's plate; training
     # only: the loss term is train_lib's aux_target_weight; the rollout never reads it).
     aux_target: bool = False
     # Spatial-softmax keypoints (Levine et al. 2016): K > 0 replaces the feature map's h*w cell

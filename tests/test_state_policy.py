@@ -2,6 +2,8 @@
 
 import dataclasses
 
+import jax
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -132,3 +134,23 @@ def test_mixed_feature_widths_and_wrong_state_dim_are_refused(tmp_path):
     )
     with pytest.raises(TC.TrainError, match="--set state_dim=7"):
         TL.train(str(tmp_path / "run"), TC.model_api("hirt_jax.models.state_policy"), mcfg, tcfg, d)
+
+
+def test_goal_grid_rounds_the_goal_features_only_and_the_policy_sees_nothing_finer():
+    from hirt_jax.models import state_policy as SP
+
+    cfg = SP.get_config(goal_grid_m=0.02, state_dim=10)
+    s = jnp.array([[0.513, -0.127, 0.251, 0.04, 0.509, 0.131, 0.02, 0.462, -0.071, 0.0]])
+    got = np.asarray(SP.perceived_state(cfg, s))
+    np.testing.assert_allclose(got[0, :4], np.asarray(s)[0, :4])  # gripper exact
+    np.testing.assert_allclose(got[0, 4:], [0.50, 0.14, 0.02, 0.46, -0.08, 0.0], atol=1e-6)
+    p = SP.init_params(cfg, jax.random.PRNGKey(0))
+    z = jnp.zeros((1, cfg.latent_dim))
+    act = jax.jit(lambda f: SP.policy_action(cfg, p, f, jnp.ones((1, 1), bool), z))
+    same_cell = s.at[0, 4].add(-0.004).at[0, 7].add(-0.003)  # the block and goal moved within their cells
+    np.testing.assert_array_equal(act(s[:, None])[0], act(same_cell[:, None])[0])
+    assert not np.allclose(act(s[:, None])[0], act(s.at[0, 4].add(0.02)[:, None])[0])  # the next cell
+    exact = SP.get_config(state_dim=10)
+    np.testing.assert_array_equal(SP.perceived_state(exact, s), s)
+    with pytest.raises(ValueError, match="goal_grid_m"):
+        SP.get_config(goal_grid_m=-0.01)

@@ -39,6 +39,10 @@ class StatePolicyConfig:
     max_text_len: int = 64
     context_len: int = 1
     compute_dtype: str = "float32"
+    # The goal features (every feature after ee_pos and finger_width) rounded to a grid of
+    # this many metres, in training and rollout alike (0 = exact): a stand-in for a
+    # perception that localises the objects only this well; the gripper stays exact.
+    goal_grid_m: float = 0.0
 
     async_sampling = True
     aux_target = False
@@ -49,6 +53,8 @@ class StatePolicyConfig:
         for name in ("hidden", "depth", "latent_dim", "state_dim", "max_text_len", "context_len"):
             if getattr(self, name) < 1:
                 raise ValueError(f"StatePolicyConfig.{name}={getattr(self, name)} must be >= 1")
+        if not 0.0 <= self.goal_grid_m < 1.0:
+            raise ValueError(f"StatePolicyConfig.goal_grid_m={self.goal_grid_m} must be in [0, 1) m")
         if self.compute_dtype != "float32":
             raise ValueError("StatePolicyConfig.compute_dtype: only float32")
         return self
@@ -109,8 +115,18 @@ def policy_action(
     """frames f32 [B, T, state_dim] (the newest step last), frame_mask ignored (the newest
     step is always valid) -> (dxyz f32 [B, 3] normalised, grip logit f32 [B])."""
     del frame_mask
-    out = _MLP(cfg.hidden, cfg.depth).apply({"params": params["policy"]}, frames[:, -1].astype(jnp.float32), latent)
+    out = _MLP(cfg.hidden, cfg.depth).apply({"params": params["policy"]}, perceived_state(cfg, frames[:, -1]), latent)
     return out[:, :3], out[:, 3]
+
+
+def perceived_state(cfg: StatePolicyConfig, state: jax.Array) -> jax.Array:
+    """f32 [B, state_dim] -> the same with the goal features (after ee_pos 3 and finger_width
+    1) rounded to the `goal_grid_m` grid (unchanged when it is 0)."""
+    state = state.astype(jnp.float32)
+    if cfg.goal_grid_m == 0:
+        return state
+    g = cfg.goal_grid_m
+    return jnp.concatenate([state[:, :4], jnp.round(state[:, 4:] / g) * g], -1)
 
 
 def trainable_mask(cfg: StatePolicyConfig, params: Any) -> dict:

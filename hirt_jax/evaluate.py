@@ -942,7 +942,8 @@ class SettingOutcome:
     to any distractor (float32 [E] m; None for tasks without them), VLM / policy calls per
     episode, the wall seconds of all chunks (GIF writing included) and of the first chunk, and
     the object's distances to its goal and to the other goal at reset and at the end (float32
-    [E, 2] m each, `rollout.RolloutResult.goal_start`; None for tasks without goals)."""
+    [E, 2] m each, `rollout.RolloutResult.goal_start`) and the closest it came to its goal
+    (float32 [E] m); None for tasks without goals."""
 
     success: np.ndarray
     steps: np.ndarray
@@ -954,6 +955,7 @@ class SettingOutcome:
     first_chunk_s: float
     goal_start: np.ndarray | None = None
     goal_end: np.ndarray | None = None
+    goal_closest: np.ndarray | None = None
 
 
 def run_setting(
@@ -1064,7 +1066,7 @@ def setting_record(
         else failure_counts(out.success, out.near_target, out.near_distractor),
         "goal_failures": None
         if out.goal_start is None
-        else goal_failure_counts(out.success, out.goal_start, out.goal_end),
+        else goal_failure_counts(out.success, out.goal_start, out.goal_end, out.goal_closest),
     }
 
 
@@ -1493,7 +1495,11 @@ MOVED_M = 0.02  # an object "moved towards" a goal: it ended at least 2 cm close
 
 
 def goal_failure_counts(
-    success: np.ndarray, goal_start: np.ndarray, goal_end: np.ndarray, moved: float = MOVED_M
+    success: np.ndarray,
+    goal_start: np.ndarray,
+    goal_end: np.ndarray,
+    goal_closest: np.ndarray | None = None,
+    moved: float = MOVED_M,
 ) -> dict:
     """Where the failed episodes of an object-to-goal task left the object, from its (x, y)
     distances to its named goal and to the nearest other goal at reset and at the end (m,
@@ -1501,17 +1507,25 @@ def goal_failure_counts(
     towards it, "short_of_goal": otherwise, moved towards the named goal but not into it,
     "not_moved": neither (the object stayed, moved away from both goals, or moved towards the
     other goal but ended nearer its own), "final_goal_m": the median final distance to the
-    named goal over the failed episodes (None without any)}."""
+    named goal over the failed episodes (None without any)}. With `goal_closest` (the closest
+    the object came to its named goal, m [E]) also "closest_goal_m", its median over the failed
+    episodes, and "came_towards": the failed episodes whose object was at some tick `moved`
+    or more closer to the named goal than at reset (whatever became of it after)."""
     fail = ~np.asarray(success, bool)
     start, end = np.asarray(goal_start, np.float64), np.asarray(goal_end, np.float64)
     to_other = (end[:, 1] < end[:, 0]) & (start[:, 1] - end[:, 1] >= moved)
     to_goal = ~to_other & (start[:, 0] - end[:, 0] >= moved)
-    return {
+    out = {
         "wrong_goal": int((fail & to_other).sum()),
         "short_of_goal": int((fail & to_goal).sum()),
         "not_moved": int((fail & ~to_other & ~to_goal).sum()),
         "final_goal_m": float(np.median(end[fail, 0])) if fail.any() else None,
     }
+    if goal_closest is not None:
+        closest = np.asarray(goal_closest, np.float64)
+        out["closest_goal_m"] = float(np.median(closest[fail])) if fail.any() else None
+        out["came_towards"] = int((fail & (start[:, 0] - closest >= moved)).sum())
+    return out
 
 
 def average_records(records: list[dict]) -> list[dict]:
@@ -1582,14 +1596,20 @@ def format_table(records: list[dict]) -> str:
         )
     goals = [r for r in records if r.get("goal_failures")]
     if goals:
-        lines.append("failed episodes' object (wrong goal / short of goal / not moved; median final distance to goal):")
+        lines.append(
+            "failed episodes' object (wrong goal / short of goal / not moved; median final distance to goal; "
+            "median closest distance, and how many came 2 cm closer at some tick):"
+        )
+        cm = lambda v: "-" if v is None else f"{100 * v:.1f} cm"  # noqa: E731
         for r in goals:
             g = r["goal_failures"]
-            m = "-" if g["final_goal_m"] is None else f"{100 * g['final_goal_m']:.1f} cm"
+            closest = ""
+            if "came_towards" in g:
+                closest = f"; closest {cm(g['closest_goal_m'])}, {g['came_towards']} came closer"
             lines.append(
                 f"  {r['variant'][:12]:12s} {r['task'][:22]:22s} {r['split']:12s} k={r['interval']} "
                 f"d={r['latency']} {r['latency_mode']}: "
-                f"{g['wrong_goal']}/{g['short_of_goal']}/{g['not_moved']}; {m}"
+                f"{g['wrong_goal']}/{g['short_of_goal']}/{g['not_moved']}; {cm(g['final_goal_m'])}{closest}"
             )
     return "\n".join(lines)
 
@@ -1631,6 +1651,8 @@ CSV_FIELDS = (
     "goal_short_of_goal",
     "goal_not_moved",
     "goal_final_goal_m",
+    "goal_closest_goal_m",
+    "goal_came_towards",
 )
 
 

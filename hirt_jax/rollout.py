@@ -417,7 +417,9 @@ class RolloutResult(NamedTuple):
     and to any distractor over the counted ticks (m; for envs whose `failure_points` name
     them, else None): the failure analysis of `evaluate`. goal_start / goal_end f32 [B, 2]:
     the object's (x, y) distance to its named goal and to the nearest other goal at reset and
-    after the last counted tick (m; for envs whose `goal_points` name them, else None)."""
+    after the last counted tick (m; for envs whose `goal_points` name them, else None);
+    goal_closest f32 [B]: the closest the object came to its named goal over the counted
+    ticks, reset included (m; None with them)."""
 
     success: jax.Array
     steps: jax.Array
@@ -430,10 +432,11 @@ class RolloutResult(NamedTuple):
     near_distractor: jax.Array | None = None
     goal_start: jax.Array | None = None
     goal_end: jax.Array | None = None
+    goal_closest: jax.Array | None = None
 
 
 # RolloutResult fields with a leading batch axis B (what `rollout` strips its padding from).
-BATCHED_FIELDS = ("success", "steps", "near_target", "near_distractor", "goal_start", "goal_end")
+BATCHED_FIELDS = ("success", "steps", "near_target", "near_distractor", "goal_start", "goal_end", "goal_closest")
 
 
 def _goal_distances(st: dict | None, points: Callable | None):
@@ -549,6 +552,7 @@ def rollout_from_state(
         n_policy=jnp.zeros((), jnp.int32),
         near=near0,
         goal=goal0,
+        goal_closest=None if goal0 is None else goal0[:, 0],
     )
     step_env = jax.vmap(env.step)
 
@@ -586,9 +590,10 @@ def rollout_from_state(
         if near is not None:
             now = _distances(nst.obs.get("state"), points)
             near = tuple(jnp.where(counting, jnp.minimum(a, b), a) for a, b in zip(near, now))
-        goal = c["goal"]
+        goal, goal_closest = c["goal"], c["goal_closest"]
         if goal is not None:
             goal = jnp.where(counting[:, None], _goal_distances(nst.obs.get("state"), goal_pts), goal)
+            goal_closest = jnp.minimum(goal_closest, goal[:, 0])  # goal holds after the last counted tick
         out = {}
         if record_actions:
             out["actions"] = applied
@@ -610,6 +615,7 @@ def rollout_from_state(
             n_policy=n_pol,
             near=near,
             goal=goal,
+            goal_closest=goal_closest,
         ), out
 
     c, ys = jax.lax.scan(tick, carry, schedule.xs() if xs is None else xs)
@@ -619,7 +625,17 @@ def rollout_from_state(
         wrist = jnp.concatenate([state0.obs["wrist"][None, :record_frames], ys["wrist"]], 0)
     near = c["near"] or (None, None)
     return RolloutResult(
-        c["success"], c["steps"], c["n_vlm"], c["n_policy"], ys.get("actions"), front, wrist, *near, goal0, c["goal"]
+        c["success"],
+        c["steps"],
+        c["n_vlm"],
+        c["n_policy"],
+        ys.get("actions"),
+        front,
+        wrist,
+        *near,
+        goal0,
+        c["goal"],
+        c["goal_closest"],
     )
 
 

@@ -524,6 +524,10 @@ def test_records_step_alone():
     with_goals = dataclasses.replace(out, goal_start=start, goal_end=start - [0.05, 0.0])
     r = E.setting_record(plan, tp, tp.settings[0], with_goals, sp, compile_s=5.0)
     assert r["goal_failures"]["short_of_goal"] == 2 and "wrong goal" in E.format_table([r])
+    assert "came closer" not in E.format_table([r])
+    closest = dataclasses.replace(with_goals, goal_closest=np.array([0.0, 0.02, 0.0, 0.05], np.float32))
+    r = E.setting_record(plan, tp, tp.settings[0], closest, sp, compile_s=5.0)
+    assert r["goal_failures"]["came_towards"] == 2 and "2 came closer" in E.format_table([r])
 
 
 def test_goal_failure_counts_say_where_the_object_was_left():
@@ -539,4 +543,10 @@ def test_goal_failure_counts_say_where_the_object_was_left():
         "not_moved": 2,
     }
     assert g["final_goal_m"] == pytest.approx(np.median([0.06, 0.25, 0.115, 0.20]))
+    assert "closest_goal_m" not in g and "came_towards" not in g
+    # With the closest approaches: 1 and 4 came 9-10 cm closer at some tick (4 went on past it).
+    closest = np.array([0.0, 0.05, 0.20, 0.115, 0.03])
+    g = E.goal_failure_counts(success, start, end, closest)
+    assert g["came_towards"] == 2 and g["closest_goal_m"] == pytest.approx(np.median([0.05, 0.20, 0.115, 0.03]))
+    assert g["not_moved"] == 2  # the end-state counts are unchanged
     assert E.goal_failure_counts(np.ones(2, bool), start[:2], end[:2])["final_goal_m"] is None

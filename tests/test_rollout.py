@@ -422,7 +422,17 @@ def test_goal_distances_are_taken_at_reset_and_after_the_last_counted_tick():
     assert moved.success.all() and (np.asarray(moved.steps) == 1).all()
     after_one = np.array([env.max_delta, 0.0])
     np.testing.assert_allclose(moved.goal_end[:, 0], np.linalg.norm(after_one - target[:, :2], axis=-1), rtol=1e-5)
+    # The closest approach: the reset distance when nothing moves, at most the end distance,
+    # and, for an object driven past its goal (never a success), the minimum along its path.
+    np.testing.assert_allclose(idle.goal_closest, idle.goal_start[:, 0])
+    assert (np.asarray(res.goal_closest) <= end[:, 0] + 1e-7).all()
+    past = rollout(GoalEnv(episode_length=12, tol=0.0), null_vlm, drift, keys, _tokens(3), sched, 1)
+    assert not past.success.any()
+    xs = env.max_delta * np.arange(13)  # reset and 12 ticks of +x at max_delta
+    ref = np.hypot(xs[None, :] - target[:, :1], target[:, 1:2]).min(1)
+    np.testing.assert_allclose(past.goal_closest, ref, rtol=1e-5, atol=1e-7)
+    assert (np.asarray(past.goal_closest) < np.asarray(past.goal_end)[:, 0] - 1e-3).any()  # went past
     batched = {f for f in res._fields if getattr(res, f) is not None and np.ndim(getattr(res, f)) >= 1}
     assert batched - {"actions", "front", "wrist"} <= set(BATCHED_FIELDS)  # what `rollout` strips padding from
     plain = rollout(FakeEnv(episode_length=12), null_vlm, EXPERT, keys, _tokens(3), sched, 1)
-    assert plain.goal_start is None and plain.goal_end is None
+    assert plain.goal_start is None and plain.goal_end is None and plain.goal_closest is None

@@ -150,8 +150,8 @@ def policy_state(demos: Any, keys: tuple[str, ...] | Callable | None = None) -> 
     """float32 [N, F]: the `keys` (default: each task's `state_keys`; a function of a task's
     available keys picks them per task) of every step's privileged state, cut out of the
     flattened `demos.state` with each episode's layout (`meta["state_layout"][task]`, as
-    `envs_mjx.record` writes it). Raises DataError when a
-    task's layout lacks a key, or when the tasks' features differ in width."""
+    `envs_mjx.record` writes it). Raises DataError when a task's layout lacks a key, or when
+    the tasks' features differ in width."""
     layouts = (getattr(demos, "meta", {}) or {}).get("state_layout") or {}
     state = np.asarray(demos.state, np.float32)
     cols: dict[str, np.ndarray] = {}

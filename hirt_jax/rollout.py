@@ -419,7 +419,7 @@ class RolloutResult(NamedTuple):
     the object's (x, y) distance to its named goal and to the nearest other goal at reset and
     after the last counted tick (m; for envs whose `goal_points` name them, else None);
     goal_closest f32 [B]: the closest the object came to its named goal over the counted
-    ticks, reset included (m; None with them)."""
+    ticks, reset included (m; None where goal_start is)."""
 
     success: jax.Array
     steps: jax.Array

@@ -142,7 +142,8 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
     """The Models API of docs/ARCHITECTURE.md as a namespace: name, get_config(preset,
     variant, **overrides), config_from_dict(d), init_params, vlm_latent, policy_action,
     trainable_mask, tokenize, policy_action_aux (None where the module has no auxiliary
-    target head) and policy_chunk (None where its policies predict one action a tick). "toy"
+    target head), policy_chunk (None where its policies predict one action a tick) and
+    policy_logits (None where no policy has a binned head). "toy"
     is a tiny pure-jnp stand-in with the same contract (hirt_jax.testing). A name outside
     MODEL_APIS raises TrainError."""
     if not isinstance(name, str) or name not in MODEL_APIS:
@@ -166,6 +167,7 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
         tokenize=tokenize,
         policy_action_aux=getattr(m, "policy_action_aux", None),
         policy_chunk=getattr(m, "policy_chunk", None),
+        policy_logits=getattr(m, "policy_logits", None),
     )
 
 

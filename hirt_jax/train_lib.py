@@ -24,7 +24,7 @@ import json
 import math
 import os
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -80,49 +80,72 @@ def freeze(params, trainable):
 
 
 def loss_fn(api, mcfg, dtype: str, stats: dict, params, batch: dict, aux_weight: float = 0.0):
-    """Returns (loss scalar f32, {'mse', 'bce'} (+ 'aux')). batch: frames uint8 [B,T,H,W,3],
-    frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32 [B,4];
-    with aux_weight > 0 also aux_target f32 [B,3] (normalised target position), and the loss
-    adds aux_weight * its squared error summed over the axes. With action_chunk f32 [B,C,4] and
-    chunk_mask bool [B,C] (a model predicting C actions), the behaviour-cloning loss is the
-    mean over the chunk's steps inside their episodes ('chunk' in the metrics). The reported
-    mse + bce is the behaviour-cloning loss of the current tick's action alone, comparable
+    """Returns (loss scalar f32, {'mse', 'bce'} (+ 'aux', 'chunk', 'ce')). batch: frames uint8
+    [B,T,H,W,3], frame_mask bool [B,T], image uint8 [B,H,W,3], tokens int32 [B,L], action f32
+    [B,4]; with aux_weight > 0 also aux_target f32 [B,3] (normalised target position), and the
+    loss adds aux_weight * its squared error summed over the axes. With action_chunk f32
+    [B,C,4] and chunk_mask bool [B,C] (a model predicting C actions), the behaviour-cloning
+    loss is the mean over the chunk's steps inside their episodes ('chunk' in the metrics).
+    A binned head (`policy.action_bins`) fits Δxyz by the bins' cross-entropy ('ce', the current
+    tick's) instead of the squared error. The reported mse + bce is the behaviour-cloning loss
+    of the current tick's action alone (for a binned head, of its most likely bins), comparable
     across runs."""
     p = params if dtype == "float32" else cast_floating(params, jnp.dtype(dtype))
-    mse, bce, aux = bc_terms(api, mcfg, stats, p, batch, with_aux=aux_weight > 0)
-    metrics = {"mse": jnp.mean(mse[:, 0]), "bce": jnp.mean(bce[:, 0])}
+    t = bc_terms(api, mcfg, stats, p, batch, with_aux=aux_weight > 0)
+    metrics = {"mse": jnp.mean(t.mse[:, 0]), "bce": jnp.mean(t.bce[:, 0])}
+    if t.ce is not None:
+        metrics["ce"] = jnp.mean(t.ce[:, 0])
+    fit = t.mse if t.ce is None else t.ce
     if "chunk_mask" in batch:
         w = batch["chunk_mask"].astype(jnp.float32)
-        loss = metrics["chunk"] = jnp.sum((mse + bce) * w) / jnp.maximum(jnp.sum(w), 1.0)
+        loss = metrics["chunk"] = jnp.sum((fit + t.bce) * w) / jnp.maximum(jnp.sum(w), 1.0)
     else:
-        loss = jnp.mean(mse + bce)
+        loss = jnp.mean(fit + t.bce)
     if aux_weight > 0:
-        metrics["aux"] = jnp.mean(jnp.sum((aux - batch["aux_target"]) ** 2, -1))
+        metrics["aux"] = jnp.mean(jnp.sum((t.aux - batch["aux_target"]) ** 2, -1))
         loss = loss + aux_weight * metrics["aux"]
     return loss, metrics
 
 
-def bc_terms(api, mcfg, stats: dict, params, batch: dict, with_aux: bool = False):
-    """Per sample of `batch` (see `loss_fn`) and per predicted tick (C = 1, or the chunk's C
-    with `action_chunk` in the batch): (squared error of the normalised Δxyz summed over the
-    axes f32 [B, C], the gripper's binary cross-entropy f32 [B, C], the aux target prediction
-    f32 [B, 3] with `with_aux`, else None)."""
+class BCTerms(NamedTuple):
+    """Per sample and predicted tick, f32 [B, C]: the squared error of the normalised Δxyz
+    summed over the axes (`mse`), the gripper's binary cross-entropy (`bce`), the binned
+    head's cross-entropy summed over the axes (`ce`, None for a regression head); and the aux
+    target prediction f32 [B, 3] (`aux`, None unless asked for)."""
+
+    mse: jax.Array
+    bce: jax.Array
+    ce: jax.Array | None = None
+    aux: jax.Array | None = None
+
+
+def bc_terms(api, mcfg, stats: dict, params, batch: dict, with_aux: bool = False) -> BCTerms:
+    """The behaviour-cloning terms of `batch` (see `loss_fn`) per sample and per predicted
+    tick (C = 1, or the chunk's C with `action_chunk` in the batch)."""
     latent = api.vlm_latent(mcfg, params, batch["image"], batch["tokens"])
-    aux = None
+    aux = ce = None
     frames, mask = batch["frames"], batch["frame_mask"]
-    if "action_chunk" in batch:
+    chunked = "action_chunk" in batch
+    action = batch["action_chunk"] if chunked else batch["action"][:, None]
+    target = D.normalise_action(action, stats)
+    if getattr(mcfg, "action_bins", 0):
+        logits, logit, centres = api.policy_logits(mcfg, params, frames, mask, latent)
+        if not chunked:
+            logits, logit = logits[:, :1], logit[:, :1]
+        labels = jnp.argmin(jnp.abs(target[..., None] - centres), -1)  # the nearest bin; the end bins beyond
+        ce = jnp.sum(optax.softmax_cross_entropy_with_integer_labels(logits.astype(jnp.float32), labels), -1)
+        dxyz = centres[jnp.argmax(logits, -1)]
+    elif chunked:
         dxyz, logit = api.policy_chunk(mcfg, params, frames, mask, latent)
-        action = batch["action_chunk"]
     else:
         if with_aux:
             dxyz, logit, aux = api.policy_action_aux(mcfg, params, frames, mask, latent)
         else:
             dxyz, logit = api.policy_action(mcfg, params, frames, mask, latent)
-        dxyz, logit, action = dxyz[:, None], logit[:, None], batch["action"][:, None]
-    target = D.normalise_action(action, stats)
+        dxyz, logit = dxyz[:, None], logit[:, None]
     mse = jnp.sum((dxyz.astype(jnp.float32) - target) ** 2, -1)
     grip = (action[..., 3] > 0.5).astype(jnp.float32)
-    return mse, optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip), aux
+    return BCTerms(mse, optax.sigmoid_binary_cross_entropy(logit.astype(jnp.float32), grip), ce, aux)
 
 
 def _bc_loss(out):
@@ -322,6 +345,8 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
                 f"pass --set state_dim={width}"
             )
     chunk = int(getattr(mcfg, "action_chunk", 1))
+    if getattr(mcfg, "action_bins", 0) and api.policy_logits is None:
+        raise TrainError(f"model API {api.name} has no binned action head; drop policy.action_bins")
     if chunk > 1:
         if api.policy_chunk is None:
             raise TrainError(f"model API {api.name} predicts one action a tick; drop policy.action_chunk={chunk}")

@@ -68,8 +68,8 @@ def step_losses(api, cfg, params, stats: dict, arrays: dict, tables: dict, steps
 
     @jax.jit
     def losses(batch):
-        mse, bce, _ = TL.bc_terms(api, cfg, stats, params, batch)
-        return mse[:, 0] + bce[:, 0]
+        t = TL.bc_terms(api, cfg, stats, params, batch)
+        return t.mse[:, 0] + t.bce[:, 0]
 
     out = []
     for i in range(0, len(steps), chunk):

@@ -32,6 +32,7 @@ MAY_BE_ZERO = (
     "policy.se_ratio",
     "policy.keypoints",
     "policy.chunk_decay",
+    "policy.action_bins",
     "vit.depth",
     "qformer.num_layers",
     "lm.depth",
@@ -149,6 +150,13 @@ class PolicyConfig:
     # age in ticks)). 1: the paper's single action.
     action_chunk: int = 1
     chunk_decay: float = 0.0
+    # A binned Δxyz head (beyond the paper, whose head regresses it with an MSE loss): K > 0
+    # predicts, per axis, logits over K bins spanning [-action_bin_range, action_bin_range]
+    # normalised units (targets outside fall in the end bins), trained by cross-entropy; the
+    # action is the most likely bin's centre, so a multimodal choice is not averaged. 0: the
+    # paper's regression.
+    action_bins: int = 0
+    action_bin_range: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -213,6 +221,11 @@ class HiRTConfig:
         return self.policy.action_chunk
 
     @property
+    def action_bins(self) -> int:
+        """K of the binned Δxyz head (`policy.action_bins`), 0 for the paper's regression head."""
+        return self.policy.action_bins
+
+    @property
     def chunk_decay(self) -> float:
         """The chunk ensemble's weight decay per tick of age (`policy.chunk_decay`)."""
         return self.policy.chunk_decay
@@ -274,6 +287,10 @@ class HiRTConfig:
         for s in p.stages:
             if len(s) != 5 or min(s) < 1:
                 err(f"policy stage {s}: want (expand, kernel, stride, out_channels, repeats) >= 1")
+        if p.action_bins == 1:
+            err("policy.action_bins=1: use 0 (regression) or at least 2 bins")
+        if p.action_bins and p.aux_target:
+            err("policy.action_bins with policy.aux_target: the binned head has no auxiliary target path; drop one")
         return self
 
 

@@ -10,6 +10,8 @@
                                                            # the next C = cfg.action_chunk actions: f32 [B,C,3], [B,C]
   dxyz, grip, target = policy_action_aux(cfg, params, frames, frame_mask, latent)
                                                            # + aux target head f32 [B,3] (training only)
+  logits, grip, centres = policy_logits(cfg, params, frames, frame_mask, latent)
+                                                           # binned head: f32 [B,C,3,K], [B,C], bin values [K]
   mask = trainable_mask(cfg, params)                       # same tree, bool (False = frozen)
 
 ``cfg`` is hashable/static: ``jax.jit(functools.partial(vlm_latent, cfg))``. Each function
@@ -31,7 +33,7 @@ from flax import traverse_util
 
 from hirt_jax.models.config import HiRTConfig
 from hirt_jax.models.layers import LORA_LEAVES
-from hirt_jax.models.policy import FastPolicy, LatentActionHead
+from hirt_jax.models.policy import FastPolicy, LatentActionHead, bin_centres, decode_bins
 from hirt_jax.models.vlm import TextEncoder, VLMLatent
 
 Params = Any
@@ -144,8 +146,24 @@ def policy_chunk(
     cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """policy_action's inputs -> the actions of this tick and the next C - 1 ticks,
-    C = cfg.action_chunk: (dxyz f32 [B,C,3], grip_logit f32 [B,C]), normalised units."""
-    return HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent, method=HiRT.act)
+    C = cfg.action_chunk: (dxyz f32 [B,C,3], grip_logit f32 [B,C]), normalised units (with
+    `policy.action_bins`, each axis's most likely bin centre)."""
+    dxyz, grip = HiRT(cfg).apply({"params": {"policy": params["policy"]}}, frames, frame_mask, latent, method=HiRT.act)
+    return (decode_bins(cfg.policy, dxyz) if cfg.policy.action_bins else dxyz), grip
+
+
+def policy_logits(
+    cfg: HiRTConfig, params: Params, frames: jax.Array, frame_mask: jax.Array, latent: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """policy_action's inputs -> the binned head's raw outputs (``policy.action_bins`` K > 0):
+    (Δxyz bin logits f32 [B,C,3,K], grip_logit f32 [B,C], the bins' Δxyz values f32 [K] in
+    normalised units). Training only; ValueError without bins."""
+    if not cfg.policy.action_bins:
+        raise ValueError("policy_logits: the policy regresses its action (set policy.action_bins=K)")
+    logits, grip = HiRT(cfg).apply(
+        {"params": {"policy": params["policy"]}}, frames, frame_mask, latent, method=HiRT.act
+    )
+    return logits, grip, bin_centres(cfg.policy)
 
 
 def policy_action_aux(

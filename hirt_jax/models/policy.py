@@ -47,19 +47,33 @@ class PolicyLayer(nn.Module):
         return x + h
 
 
-def _action_mlp(x, hidden, chunk, kw):
+def _action_mlp(x, hidden, chunk, bins, kw):
+    """-> (dxyz [B, C, 3], or its bin logits [B, C, 3, K] with K = bins > 0; grip logit [B, C])."""
+    per = 3 * max(bins, 1) + 1  # 4 without bins: the regression head's parameter tree
     x = nn.LayerNorm(name="head_ln", **kw)(x)
     x = gelu(nn.Dense(hidden, name="head_fc1", **kw)(x))
-    out = nn.Dense(4 * chunk, name="head_out", **kw)(x).astype(jnp.float32).reshape(-1, chunk, 4)
-    return out[..., :3], out[..., 3]
+    out = nn.Dense(per * chunk, name="head_out", **kw)(x).astype(jnp.float32).reshape(-1, chunk, per)
+    dxyz = out[..., :3] if not bins else out[..., :-1].reshape(-1, chunk, 3, bins)
+    return dxyz, out[..., -1]
+
+
+def bin_centres(p) -> jax.Array:
+    """The binned head's Δxyz values f32 [K] (normalised units) of a PolicyConfig with K bins."""
+    return jnp.linspace(-p.action_bin_range, p.action_bin_range, p.action_bins, dtype=jnp.float32)
+
+
+def decode_bins(p, logits: jax.Array) -> jax.Array:
+    """Bin logits f32 [..., 3, K] -> Δxyz f32 [..., 3]: the most likely bin's centre per axis."""
+    return bin_centres(p)[jnp.argmax(logits, axis=-1)]
 
 
 def _heads(x, cfg, kw, with_aux):
-    """The action chunk (dxyz [B, C, 3], grip_logit [B, C]; C = `policy.action_chunk`, the
-    next C ticks' actions) from the pooled feature x [B, D]; with `with_aux` also the
-    auxiliary target prediction f32 [B, 3]. The aux head exists whenever the config asks for
-    it, so init creates it; policy_action never evaluates it (XLA drops the unused output)."""
-    out = _action_mlp(x, cfg.policy.head_hidden, cfg.policy.action_chunk, kw)
+    """The action chunk (dxyz [B, C, 3], or its bin logits [B, C, 3, K] with
+    `policy.action_bins` K > 0; grip_logit [B, C]; C = `policy.action_chunk`, the next C
+    ticks' actions) from the pooled feature x [B, D]; with `with_aux` also the auxiliary
+    target prediction f32 [B, 3]. The aux head exists whenever the config asks for it, so init
+    creates it; policy_action never evaluates it (XLA drops the unused output)."""
+    out = _action_mlp(x, cfg.policy.head_hidden, cfg.policy.action_chunk, cfg.policy.action_bins, kw)
     if cfg.policy.aux_target:
         aux = nn.Dense(3, name="aux_target", **kw)(nn.LayerNorm(name="aux_ln", **kw)(x))
         if with_aux:
@@ -91,8 +105,9 @@ class SpatialSoftmax(nn.Module):
 
 
 class FastPolicy(nn.Module):
-    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, C, 3],
-    [B, C]) f32, C = `policy.action_chunk` (+ the aux target prediction [B, 3] with `with_aux`)."""
+    """(frames uint8 [B, T, H, W, 3V], frame_mask bool [B, T], latent [B, Dz]) -> ([B, C, 3]
+    (bin logits [B, C, 3, K] with `policy.action_bins`), [B, C]) f32, C = `policy.action_chunk`
+    (+ the aux target prediction [B, 3] with `with_aux`)."""
 
     cfg: HiRTConfig
 
@@ -143,7 +158,7 @@ class FastPolicy(nn.Module):
 
 
 class LatentActionHead(nn.Module):
-    """vanilla-vla: (frames, frame_mask ignored; latent [B, Dz]) -> ([B, C, 3], [B, C]) f32."""
+    """vanilla-vla: (frames, frame_mask ignored; latent [B, Dz]) -> FastPolicy's outputs."""
 
     cfg: HiRTConfig
 

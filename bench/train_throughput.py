@@ -118,7 +118,7 @@ def bench(
         data = s.arrays_dev if path == "device" else _first_batch(s)
         t0 = time.perf_counter()
         lowered = jax.jit(s.step_fn, donate_argnums=(0,)).lower(state, data, jnp.int32(0))
-        step_fn = lowered.compile()
+        step_fn = lowered.compile(compiler_options=TL.model_compiler_options())
         res[f"{path}_compile_s"] = round(time.perf_counter() - t0, 1)
         log(f"{path}: train step compiled in {res[f'{path}_compile_s']} s, at {el()}")
         flops = program_flops(lowered, step_fn)

@@ -227,6 +227,17 @@ def train_batch(key, data: dict, step, mcfg, tcfg: TrainConfig, on_device: bool,
 _FN_CACHE: dict = {}
 # XLA options for run-once programs (init): compile time matters, run time does not.
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# envs_mjx.runtime turns XLA:CPU's fusion emitters off process-wide, for MJX's sake; the train
+# and validation steps hold no MJX, and with the emitters on they run and compile about twice
+# as fast (the `cpu` recipe's step: 205 -> 116 ms a step, compile 63 -> 26 s; jax 0.10.2).
+_CPU_MODEL_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
+
+
+def model_compiler_options() -> dict | None:
+    """Per-program XLA options of the train and validation steps on this process's default
+    backend (XLA:CPU's fusion emitters on; None elsewhere): pass to `jax.jit(...,
+    compiler_options=...)` or `Lowered.compile(compiler_options=...)`."""
+    return dict(_CPU_MODEL_OPTIONS) if jax.default_backend() == "cpu" else None
 
 
 def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict:
@@ -294,14 +305,16 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
             compiled = lowered.compile()
         return compiled(pkey)
 
+    opts = model_compiler_options()
     fns = {
         "tx": tx,
-        "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl)),
+        "step": jax.jit(step_fn, donate_argnums=(0,), out_shardings=(repl, repl), compiler_options=opts),
         "eval": jax.jit(
             lambda params, batch, stats: _bc_loss(
                 loss_fn(api, mcfg, dtype, stats, params, batch, tcfg.aux_target_weight)
             ),
             out_shardings=repl,
+            compiler_options=opts,
         ),
         "init": init_fn,
     }

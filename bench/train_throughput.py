@@ -117,11 +117,12 @@ def bench(
         state = TL.init_state(s)
         data = s.arrays_dev if path == "device" else _first_batch(s)
         t0 = time.perf_counter()
-        lowered = jax.jit(s.step_fn, donate_argnums=(0,)).lower(state, data, jnp.int32(0))
-        step_fn = lowered.compile(compiler_options=TL.model_compiler_options())
+        lowered = s.step_jit.lower(state, data, jnp.int32(0), s.stats_dev)  # the training's program and options
+        compiled = lowered.compile(compiler_options=TL.model_compiler_options())
+        step_fn = lambda st, d, i: compiled(st, d, i, s.stats_dev)  # noqa: E731
         res[f"{path}_compile_s"] = round(time.perf_counter() - t0, 1)
         log(f"{path}: train step compiled in {res[f'{path}_compile_s']} s, at {el()}")
-        flops = program_flops(lowered, step_fn)
+        flops = program_flops(lowered, compiled)
         if path == "device":
 
             def one(i):

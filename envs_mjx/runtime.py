@@ -9,9 +9,11 @@ checked. Library code never sets up the process; a program that uses the package
 calls `runtime.setup()` the same way before it imports jax.
 
 XLA flags. On CPU, jax >= 0.7.1 runs MJX about 20x slower with XLA:CPU's fusion emitters on
-(`mjx.step` of a 9-dof Panda: 12 ms instead of 0.5 ms). Turning them off restores the speed
-and barely changes convolution speed. The flag is appended to whatever the user already set
-in $XLA_FLAGS, never replacing it, and left out where an accelerator will be used.
+(`mjx.step` of a 9-dof Panda: 12 ms instead of 0.5 ms). Turning them off restores the speed.
+The flag is appended to whatever the user already set in $XLA_FLAGS, never replacing it, and
+left out where an accelerator will be used. Programs without MJX turn the emitters back on for
+themselves where that pays: the train and validation steps compile with
+`hirt_jax.train_lib.model_compiler_options()` (faster to compile, a little faster to run).
 
 Noise filters (`install_filters`, run by `setup`, before MJX or Orbax load), nothing else:
 - MJX's `Failed to import warp: No module named 'warp'` and `Failed to import mujoco_warp:

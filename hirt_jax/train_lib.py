@@ -175,6 +175,10 @@ class Setup:
     key: jax.Array  # PRNGKey(seed), uint32 [2]
     data_bytes: int
     init_fn: Any  # key -> {'params', 'opt_state'} (replicated)
+    # step_fn is step_jit(state, data_or_batch, step, stats_dev): the jitted step itself, for
+    # ahead-of-time lowering (its FLOPs; a jit of step_fn would nest its compiler options)
+    step_jit: Any = None
+    stats_dev: dict | None = None
 
 
 def make_mesh() -> Mesh:
@@ -228,8 +232,8 @@ _FN_CACHE: dict = {}
 # XLA options for run-once programs (init): compile time matters, run time does not.
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 # envs_mjx.runtime turns XLA:CPU's fusion emitters off process-wide, for MJX's sake; the train
-# and validation steps hold no MJX, and with the emitters on they run and compile about twice
-# as fast (the `cpu` recipe's step: 205 -> 116 ms a step, compile 63 -> 26 s; jax 0.10.2).
+# and validation steps hold no MJX and compile faster and run a little faster with them on
+# (the `cpu` recipe's step on 2 cores, jax 0.10.2: compile 42 -> 26 s, 117 -> 109 ms a step).
 _CPU_MODEL_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
 
 
@@ -419,6 +423,8 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
         key,
         nbytes,
         fns["init"],
+        step_jit,
+        stats_dev,
     )
 
 

@@ -365,12 +365,22 @@ class Env:
         return self.family.goal_points(state)
 
     def expert_episode(
-        self, key: jax.Array, keep: Callable | None = None, n_steps: int | None = None, action_noise: float = 0.0
+        self,
+        key: jax.Array,
+        keep: Callable | None = None,
+        n_steps: int | None = None,
+        action_noise: float = 0.0,
+        until_done: bool = False,
     ):
         """One whole episode of the scripted expert from `reset(key)`, in one lax.scan (vmap
         over keys). Returns (final State, what `keep` kept of each step, stacked): `keep(s,
         a, s2)` gets the state before the step, the expert's action and the state after it
         (None: nothing is kept). n_steps: default `episode_length`.
+
+        until_done: a lax.while_loop that stops at the step the episode is done (under vmap:
+        once every episode of the batch is), instead of stepping the frozen state to n_steps.
+        The final State and the steps kept up to `done` are the same; the later steps are
+        zeros (`done` False there) instead of copies of the frozen state.
 
         action_noise > 0 (metres): DART-style noise injection (Laskey et al., 2017). The env
         executes the expert's Δxyz plus Gaussian noise of this std per axis (gripper
@@ -380,8 +390,7 @@ class Env:
         n = int(n_steps or self.episode_length)
         k_noise = jax.random.fold_in(key, 1)  # reset keeps `key`: noise 0 = the same episode
 
-        def body(carry, t):
-            s, es = carry
+        def tick(s, es, t):
             a, es = self.expert(s.obs["state"], es)
             a = jnp.asarray(a, jnp.float32)
             executed = a
@@ -389,9 +398,26 @@ class Env:
                 eps = jax.random.normal(jax.random.fold_in(k_noise, t), (3,), jnp.float32)
                 executed = a.at[:3].add(action_noise * eps)
             s2 = self.step(s, executed)
-            return (s2, es), (None if keep is None else keep(s, a, s2))
+            return s2, es, (None if keep is None else keep(s, a, s2))
 
-        (s, _), kept = jax.lax.scan(body, (self.reset(key), self.expert_init()), jnp.arange(n))
+        s0, es0 = self.reset(key), self.expert_init()
+        if not until_done:
+
+            def body(carry, t):
+                s2, es, kept = tick(*carry, t)
+                return (s2, es), kept
+
+            (s, _), kept = jax.lax.scan(body, (s0, es0), jnp.arange(n))
+            return s, kept
+
+        def loop_body(carry):
+            t, s, es, buf = carry
+            s2, es, kept = tick(s, es, t)
+            return t + 1, s2, es, jax.tree_util.tree_map(lambda b, v: b.at[t].set(v), buf, kept)
+
+        spec = jax.eval_shape(lambda s, es: tick(s, es, 0)[2], s0, es0)
+        buf = jax.tree_util.tree_map(lambda v: jnp.zeros((n, *v.shape), v.dtype), spec)
+        _, s, _, kept = jax.lax.while_loop(lambda c: (c[0] < n) & ~c[1].done, loop_body, (jnp.int32(0), s0, es0, buf))
         return s, kept
 
 

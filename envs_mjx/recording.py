@@ -67,7 +67,7 @@ def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
         }
 
     def episode(key):
-        s, traj = env.expert_episode(key, keep, action_noise=action_noise)
+        s, traj = env.expert_episode(key, keep, action_noise=action_noise, until_done=True)
         length = jnp.where(traj["done"].any(), jnp.argmax(traj["done"]) + 1, env.episode_length)
         return traj, length.astype(jnp.int32), s.success, s.info["task"]
 

@@ -31,7 +31,7 @@ def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int,
     env = make_env(task, split, cfg or EnvConfig(render=False))
 
     def outcome(key):  # one expert episode -> (success bool [], length int32 [])
-        s, _ = env.expert_episode(key)
+        s, _ = env.expert_episode(key, until_done=True)
         return s.success, s.step_count
 
     run = jax.jit(jax.vmap(outcome))

@@ -3,14 +3,15 @@ the command line is `python -m envs_mjx.record` (envs_mjx/record.py).
 
     meta = record(["reach/red", "button"], episodes_per_task=50, split="seen", out=DIR)
 
-Per task, attempts run in batches of `batch` envs (one jitted vmap+scan per batch); attempt
-i uses seed `seed_base + i` (default `seeds.DEMO_SEED_BASE`; evaluation uses the disjoint
-ranges from `seeds.EVAL_SEED_BASE` on). Successful episodes are kept, cut at the step the task
-succeeded, until the task has `episodes_per_task` of them. Batch j of task k is shard
-`shard-{k * 1000 + j:05d}.h5`, written to a temp file and renamed, and meta.json is
-rewritten (also atomically) after every shard: a killed run leaves only whole shards and a
-rerun of the same command skips them. The same command gives the same bytes (no timestamps
-in the HDF5 files, deterministic seeds and batch composition).
+Per task, attempts run in batches of `batch` envs (one jitted vmap of a loop that ends when
+the batch's last episode is done); attempt i uses seed `seed_base + i` (default
+`seeds.DEMO_SEED_BASE`; evaluation uses the disjoint ranges from `seeds.EVAL_SEED_BASE` on).
+Successful episodes are kept, cut at the step the task succeeded, until the task has
+`episodes_per_task` of them. Batch j of task k is shard `shard-{k * 1000 + j:05d}.h5`,
+written to a temp file and renamed, and meta.json is rewritten (also atomically) after every
+shard: a killed run leaves only whole shards and a rerun of the same command skips them. The
+same command gives the same bytes (no timestamps in the HDF5 files, deterministic seeds and
+batch composition).
 
 Step t of an episode stores the observation before action t: front/wrist frames, the
 flattened privileged state (keys sorted; layout in meta["state_layout"], zero-padded to

@@ -10,6 +10,7 @@ table.
   python bench/train_throughput.py                       # tiny HiRT, batch 16, 64 px
   python bench/train_throughput.py --model toy --steps 50
   python bench/train_throughput.py --preset base --set compute_dtype=bfloat16 --batch-size 64
+  python bench/train_throughput.py --no-model-options   # the step as the process's XLA flags compile it
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ def bench(
     sets=(),
     paths=("device", "host"),
     peak_tflops: float | None = None,
+    model_options: bool = True,
     log=lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True),
 ) -> dict:
     """The measurements of one model and batch as a JSON-ready dict; `log` gets a line per
@@ -83,6 +85,7 @@ def bench(
         "platform": jax.devices()[0].platform,
     }
     res["sets"] = list(sets)
+    res["model_compiler_options"] = TL.model_compiler_options() if model_options else None
     peak = peak_tflops or bf16_peak_tflops(jax.devices()[0].device_kind)
     res["peak_tflops_bf16"] = peak
     for path in paths:
@@ -118,7 +121,7 @@ def bench(
         data = s.arrays_dev if path == "device" else _first_batch(s)
         t0 = time.perf_counter()
         lowered = s.step_jit.lower(state, data, jnp.int32(0), s.stats_dev)  # the training's program and options
-        compiled = lowered.compile(compiler_options=TL.model_compiler_options())
+        compiled = lowered.compile(compiler_options=TL.model_compiler_options() if model_options else None)
         step_fn = lambda st, d, i: compiled(st, d, i, s.stats_dev)  # noqa: E731
         res[f"{path}_compile_s"] = round(time.perf_counter() - t0, 1)
         log(f"{path}: train step compiled in {res[f'{path}_compile_s']} s, at {el()}")
@@ -184,6 +187,11 @@ def main(argv=None):
     p.add_argument(
         "--peak-tflops", type=float, default=None, help="the device's peak TFLOP/s for MFU (default: known GPUs)"
     )
+    p.add_argument(
+        "--no-model-options",
+        action="store_true",
+        help="compile the train step without train_lib.model_compiler_options (the process's XLA flags alone)",
+    )
     a = p.parse_args(argv)
     r = bench(
         a.model,
@@ -197,6 +205,7 @@ def main(argv=None):
         a.sets,
         tuple(a.paths),
         a.peak_tflops,
+        not a.no_model_options,
     )
     print(json.dumps(r))
     hdr = f"{'data only (samples/s)':>22} {'train step (samples/s)':>23} {'step ms':>9} {'GFLOP/step':>11} {'MFU':>7}"

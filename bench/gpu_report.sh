@@ -10,7 +10,9 @@
 #        DART noise std (m) of the demos (0),
 #        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),
 #        STEPS (the recipe's), EVAL_EPS episodes per task (64), SEEDS seed ranges to evaluate on
-#        ("reporting selection"; a lever sweep: "selection"), CURVE_RUN (hirt-s0)
+#        ("reporting selection"; a lever sweep: "selection"), SPLITS scene splits to evaluate on
+#        ("seen"; e.g. "seen unseen-scene unseen-combo"), EVAL_PROCS worker processes per
+#        evaluation (eval.py's default), CURVE_RUN (hirt-s0)
 set -uo pipefail
 args=("$@")   # every phase checked before any work
 for ((i = 0; i < ${#args[@]}; i++)); do
@@ -22,7 +24,7 @@ for ((i = 0; i < ${#args[@]}; i++)); do
 done
 W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
 TASKS=${TASKS:-reach,button,push}; EPS=${EPS:-1000}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
-SEEDS=${SEEDS:-reporting selection}
+SEEDS=${SEEDS:-reporting selection}; SPLITS=${SPLITS:-seen}
 RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0 --set keep_last=8;rt1-s0:--variant rt1 --seed 0"}
 STEPS_FLAG=${STEPS:+--steps $STEPS}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -52,13 +54,17 @@ evaluate() {
   for n in $(names); do
     [ -f "$W/runs/$n/trained" ] || { echo "$n: not trained to its last step yet"; continue; }
     for seeds in $SEEDS; do
-      [ -f "$W/evals/$n-$seeds/results.json" ] && continue
-      timeout "$1" python eval.py --ckpt "$W/runs/$n" --seeds $seeds --episodes "$EVAL_EPS" --batch-size "$EVAL_EPS" \
-        --intervals 1 --out "$W/evals/$n-$seeds" -q > "$W/logs/$n-$seeds.eval.log" 2>&1 &
+      for split in $SPLITS; do
+        e=$n-$seeds; [ "$split" = seen ] || e=$e-$split
+        [ -f "$W/evals/$e/results.json" ] && continue
+        timeout "$1" python eval.py --ckpt "$W/runs/$n" --seeds $seeds --split "$split" --episodes "$EVAL_EPS" \
+          --batch-size "$EVAL_EPS" --intervals 1 ${EVAL_PROCS:+--processes $EVAL_PROCS} --out "$W/evals/$e" \
+          > "$W/logs/$e.eval.log" 2>&1 &
+      done
     done
   done
   wait; el evaluated
-  for f in "$W"/logs/*.eval.log; do [ -f "$f" ] && { echo "== $(basename "$f")"; tail -6 "$f"; }; done
+  for f in "$W"/logs/*.eval.log; do [ -f "$f" ] && { echo "== $(basename "$f")"; tail -14 "$f"; }; done
 }
 curve() {
   [ -f "$W/curve/learning_curve.json" ] || timeout "$1" python -m hirt_jax.experiments.learning_curve \

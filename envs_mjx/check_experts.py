@@ -30,11 +30,11 @@ from envs_mjx.tasks import SPLITS, resolve_tasks
 def check_task(task: str, split: str, episodes: int, batch: int, seed_base: int, cfg: EnvConfig | None = None) -> dict:
     env = make_env(task, split, cfg or EnvConfig(render=False))
 
-    def outcome(key):  # one expert episode -> (success bool [], length int32 [])
-        s, _ = env.expert_episode(key, until_done=True)
+    def outcome(keys):  # expert episodes -> (success bool [B], length int32 [B])
+        s, _ = env.expert_batch(keys, until_done=True)
         return s.success, s.step_count
 
-    run = jax.jit(jax.vmap(outcome))
+    run = jax.jit(outcome)
     succ, length = [], []
     t0 = time.time()
     for start in range(0, episodes, batch):

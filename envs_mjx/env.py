@@ -370,17 +370,12 @@ class Env:
         keep: Callable | None = None,
         n_steps: int | None = None,
         action_noise: float = 0.0,
-        until_done: bool = False,
     ):
         """One whole episode of the scripted expert from `reset(key)`, in one lax.scan (vmap
-        over keys). Returns (final State, what `keep` kept of each step, stacked): `keep(s,
-        a, s2)` gets the state before the step, the expert's action and the state after it
-        (None: nothing is kept). n_steps: default `episode_length`.
-
-        until_done: a lax.while_loop that stops at the step the episode is done (under vmap:
-        once every episode of the batch is), instead of stepping the frozen state to n_steps.
-        The final State and the steps kept up to `done` are the same; the later steps are
-        zeros (`done` False there) instead of copies of the frozen state.
+        over keys, or `expert_batch`). Returns (final State, what `keep` kept of each step,
+        stacked [n_steps, ...]): `keep(s, a, s2)` gets the state before the step, the
+        expert's action and the state after it (None: nothing is kept). n_steps: default
+        `episode_length`; a done episode's state stays frozen to the end.
 
         action_noise > 0 (metres): DART-style noise injection (Laskey et al., 2017). The env
         executes the expert's Δxyz plus Gaussian noise of this std per axis (gripper
@@ -388,6 +383,54 @@ class Env:
         expert then corrects the drift, so the episode covers states slightly off the
         expert's own path: the states a learned policy reaches after small errors."""
         n = int(n_steps or self.episode_length)
+        tick = self._expert_tick(key, keep, action_noise)
+
+        def body(carry, t):
+            s2, es, kept = tick(*carry, t)
+            return (s2, es), kept
+
+        (s, _), kept = jax.lax.scan(body, (self.reset(key), self.expert_init()), jnp.arange(n))
+        return s, kept
+
+    def expert_batch(
+        self,
+        keys: jax.Array,
+        keep: Callable | None = None,
+        n_steps: int | None = None,
+        action_noise: float = 0.0,
+        until_done: bool = False,
+    ):
+        """`expert_episode` of each key of uint32 [B, 2]: (final State [B], kept [B, n_steps,
+        ...]).
+
+        until_done: one lax.while_loop over the whole batch that stops once every episode is
+        done, instead of stepping frozen states to n_steps. The final State and every
+        episode's steps up to its `done` are the same; the steps after the batch's last done
+        are zeros. The loop's step count is one scalar, so each step's kept values are written
+        in place (a vmap of per-episode while loops would carry a per-episode count and
+        select the whole kept buffer at every step)."""
+        if not until_done:
+            return jax.vmap(lambda k: self.expert_episode(k, keep, n_steps, action_noise))(keys)
+        n = int(n_steps or self.episode_length)
+        ticks = jax.vmap(lambda k, s, es, t: self._expert_tick(k, keep, action_noise)(s, es, t), (0, 0, 0, None))
+        s0 = jax.vmap(self.reset)(keys)
+        es0 = jax.vmap(lambda _: self.expert_init())(keys)
+        spec = jax.eval_shape(lambda s, es: ticks(keys, s, es, 0)[2], s0, es0)
+        buf = jax.tree_util.tree_map(lambda v: jnp.zeros((v.shape[0], n, *v.shape[1:]), v.dtype), spec)
+
+        def body(carry):
+            t, s, es, buf = carry
+            s2, es, kept = ticks(keys, s, es, t)
+            buf = jax.tree_util.tree_map(lambda b, v: jax.lax.dynamic_update_index_in_dim(b, v, t, 1), buf, kept)
+            return t + 1, s2, es, buf
+
+        carry = (jnp.int32(0), s0, es0, buf)
+        _, s, _, kept = jax.lax.while_loop(lambda c: (c[0] < n) & ~jnp.all(c[1].done), body, carry)
+        return s, kept
+
+    def _expert_tick(self, key: jax.Array, keep: Callable | None, action_noise: float) -> Callable:
+        """(s, expert state, t) -> (s2, expert state, kept) of one expert step of the episode
+        of `key` (its DART noise drawn from `key` and t)."""
         k_noise = jax.random.fold_in(key, 1)  # reset keeps `key`: noise 0 = the same episode
 
         def tick(s, es, t):
@@ -400,25 +443,7 @@ class Env:
             s2 = self.step(s, executed)
             return s2, es, (None if keep is None else keep(s, a, s2))
 
-        s0, es0 = self.reset(key), self.expert_init()
-        if not until_done:
-
-            def body(carry, t):
-                s2, es, kept = tick(*carry, t)
-                return (s2, es), kept
-
-            (s, _), kept = jax.lax.scan(body, (s0, es0), jnp.arange(n))
-            return s, kept
-
-        def loop_body(carry):
-            t, s, es, buf = carry
-            s2, es, kept = tick(s, es, t)
-            return t + 1, s2, es, jax.tree_util.tree_map(lambda b, v: b.at[t].set(v), buf, kept)
-
-        spec = jax.eval_shape(lambda s, es: tick(s, es, 0)[2], s0, es0)
-        buf = jax.tree_util.tree_map(lambda v: jnp.zeros((n, *v.shape), v.dtype), spec)
-        _, s, _, kept = jax.lax.while_loop(lambda c: (c[0] < n) & ~c[1].done, loop_body, (jnp.int32(0), s0, es0, buf))
-        return s, kept
+        return tick
 
 
 def make_env(task: str, split: str = "seen", cfg: EnvConfig | None = None) -> Env:

@@ -26,6 +26,7 @@ import os
 import re
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -54,9 +55,10 @@ def flatten_state(st: dict, dim: int) -> jax.Array:
 
 
 def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
-    """jit(vmap(episode)): keys [B, 2] -> dict of per-step arrays [B, T, ...], length [B],
-    success [B], and the task info (for instructions). action_noise > 0 (metres): DART noise
-    on the executed Δxyz, the stored labels stay the expert's (`Env.expert_episode`)."""
+    """jit of keys [B, 2] -> dict of per-step arrays [B, T, ...], length [B], success [B],
+    and the task info (for instructions); a batch stops at its last episode's done
+    (`Env.expert_batch(until_done=True)`). action_noise > 0 (metres): DART noise on the
+    executed Δxyz, the stored labels stay the expert's (`Env.expert_episode`)."""
 
     def keep(s, a, s2):
         return {
@@ -67,12 +69,13 @@ def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
             "done": s2.done,
         }
 
-    def episode(key):
-        s, traj = env.expert_episode(key, keep, action_noise=action_noise, until_done=True)
-        length = jnp.where(traj["done"].any(), jnp.argmax(traj["done"]) + 1, env.episode_length)
+    def episodes(keys):
+        s, traj = env.expert_batch(keys, keep, action_noise=action_noise, until_done=True)
+        done = traj["done"]
+        length = jnp.where(done.any(1), jnp.argmax(done, 1) + 1, env.episode_length)
         return traj, length.astype(jnp.int32), s.success, s.info["task"]
 
-    return jax.jit(jax.vmap(episode))
+    return jax.jit(episodes)
 
 
 # Built once per process and setup: a second `record` call of the same setup (a resume, a
@@ -116,6 +119,52 @@ def existing_shards(out: str, config_hash: str, image_size: int, state_dim: int)
                     f"cannot resume into {out!r}: {e}; delete {name} to re-record it or use a new --out"
                 ) from None
     return found
+
+
+def _needs_recording(k: int, done: dict, episodes_per_task: int, batch: int, max_attempts: int) -> bool:
+    """Whether task number k has a shard left to record (the record loop's walk over its
+    shards, on the finished ones only)."""
+    got = 0
+    for j in range(SHARDS_PER_TASK):
+        if got >= episodes_per_task or j * batch >= max_attempts:
+            return False
+        name = ds.SHARD_FMT.format(k * SHARDS_PER_TASK + j)
+        if name not in done:
+            return True
+        got += done[name][0]
+    return False
+
+
+def compile_batch_fns(
+    tasks: list[str],
+    split: str,
+    cfg: EnvConfig,
+    state_dim: int,
+    action_noise: float,
+    batch: int,
+    workers=None,
+    log=print,
+) -> dict:
+    """{task: the compiled `make_batch_fn` program for keys [batch, 2]}, compiled `workers`
+    threads at a time (default: min(tasks, CPU count, 8)): tracing holds the GIL, XLA's
+    compilation runs outside it, so tasks' compilations overlap."""
+    if not tasks:
+        return {}
+    keys = ds.episode_keys(np.arange(batch))
+    n = max(1, min(len(tasks), workers or min(os.cpu_count() or 1, 8)))
+    t0 = time.perf_counter()
+
+    def compile_one(task):
+        return _cached_batch_fn(task, split, cfg, state_dim, action_noise).lower(keys).compile()
+
+    if n == 1:
+        out = {t: compile_one(t) for t in tasks}
+    else:
+        with ThreadPoolExecutor(n) as ex:
+            out = dict(zip(tasks, ex.map(compile_one, tasks)))
+    if log:
+        log(f"compiled the expert programs of {len(tasks)} task(s) in {time.perf_counter() - t0:.0f} s ({n} at a time)")
+    return out
 
 
 def record(
@@ -188,9 +237,11 @@ def record(
     done = existing_shards(out, meta["config_hash"], cfg.image_size, state_dim)
     shards: list[str] = []
     meta.update(shards=shards, n_steps=0, n_episodes=0, complete=False)
+    todo = [t for k, t in enumerate(tasks) if _needs_recording(k, done, episodes_per_task, batch, max_attempts)]
+    fns = compile_batch_fns(todo, split, cfg, state_dim, float(action_noise), batch, log=log)
     bar = progress_bar(total=episodes_per_task * len(tasks), desc="record", unit="ep", enabled=progress, log=log)
     for k, task in enumerate(tasks):
-        env, fn, got, t0 = envs[task], None, 0, time.time()
+        env, fn, got, t0 = envs[task], fns.get(task), 0, time.time()
         for j in range(SHARDS_PER_TASK):
             if got >= episodes_per_task or j * batch >= max_attempts:
                 break
@@ -199,7 +250,6 @@ def record(
             if name in done:  # finished by an earlier run
                 n_ep, n_st = done[name]
             else:
-                fn = fn or _cached_batch_fn(task, split, cfg, state_dim, float(action_noise))
                 seeds = seed_base + j * batch + np.arange(batch)
                 traj, length, success, tinfo = jax.device_get(fn(ds.episode_keys(seeds)))
                 eps = []

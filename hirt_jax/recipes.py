@@ -58,6 +58,16 @@ class Recipe:
         """Where `train.py --recipe NAME` records (and finds) this recipe's demos."""
         return os.path.join("demos", self.name)
 
+    def data_dir_for(self, tasks, all_tasks=()) -> str:
+        """Where `train.py --recipe NAME --tasks ...` records its demos: `data_dir` for the
+        recipe's own tasks, else demos/NAME-all (every family of `all_tasks`) or
+        demos/NAME-<the tasks, sorted, joined by '+'>."""
+        tasks = sorted(tasks)
+        if tasks == sorted(self.tasks):
+            return self.data_dir
+        tag = "all" if all_tasks and tasks == sorted(all_tasks) else "+".join(t.replace("/", "-") for t in tasks)
+        return os.path.join("demos", f"{self.name}-{tag}")
+
     def model_sets_for(self, variant: str) -> tuple[str, ...]:
         """The recipe's model overrides that apply to `variant` (`VARIANT_FIELDS` left out)."""
         fixed = VARIANT_FIELDS.get(variant, ())

@@ -85,3 +85,22 @@ def test_default_demos_of_another_recipe_setting_are_refused_and_kept(tmp_path):
     ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
     (d / "meta.json").write_text(json.dumps(meta))
     ensure_demos(str(d), False, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
+
+
+def test_train_cli_tasks_all_resolves_every_family_into_its_own_demos_dir(tmp_path):
+    """`--recipe gpu --tasks all` records every family, into demos/gpu-all (never into the
+    recipe's own demos/gpu); a task that does not exist is refused before any work."""
+    from envs_mjx.tasks import FAMILIES
+    from hirt_jax.cli.train import check_args, parse_args
+
+    a = parse_args(["--recipe", "gpu", "--tasks", "all", "--eval-episodes", "0", "--out", str(tmp_path / "run")])
+    check_args(a)
+    assert a.task_list == sorted(FAMILIES)
+    r = RC.get_recipe("gpu")
+    assert r.data_dir_for(a.task_list, a.all_tasks) == os.path.join("demos", "gpu-all")
+    assert r.data_dir_for(["push", "reach", "button"], a.all_tasks) == r.data_dir
+    assert r.data_dir_for(["pick_place/red/green"], a.all_tasks) == os.path.join("demos", "gpu-pick_place-red-green")
+    bad = parse_args(["--tasks", "reach,lift", "--eval-episodes", "0", "--out", str(tmp_path / "run")])
+    with pytest.raises(SystemExit, match="--tasks: .*lift"):
+        check_args(bad)
+    assert not (tmp_path / "run").exists()

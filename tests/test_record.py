@@ -55,24 +55,27 @@ def test_action_noise_keeps_clean_labels(tmp_path):
         record(["dynamic_reach"], 2, "seen", str(tmp_path / "x"), cfg=cfg, action_noise=0.5)
 
 
-def test_until_done_keeps_the_full_scans_steps_and_stops_at_done():
-    """The recorder's while loop (`until_done`) keeps what the fixed-length scan keeps up to
-    each episode's done step, zeros after it, and ends in the same state."""
+def test_until_done_keeps_the_full_scans_steps_and_stops_at_the_batchs_last_done():
+    """The recorder's batched while loop (`expert_batch(until_done=True)`) keeps what the
+    fixed-length scan keeps up to each episode's done step, ends in the same state, and
+    stops at the batch's last done (zeros after it)."""
     import jax
 
     from envs_mjx.env import make_env
 
     env = make_env("dynamic_reach", "seen", EnvConfig(image_size=16))
     keep = lambda s, a, s2: {"action": a, "ee": s.obs["state"]["ee_pos"], "done": s2.done}  # noqa: E731
-    keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    run = lambda until: jax.jit(jax.vmap(lambda k: env.expert_episode(k, keep, until_done=until)))(keys)  # noqa: E731
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    run = lambda until: jax.jit(lambda k: env.expert_batch(k, keep, until_done=until))(keys)  # noqa: E731
     (s_scan, k_scan), (s_loop, k_loop) = run(False), run(True)
     np.testing.assert_array_equal(s_scan.step_count, s_loop.step_count)
     np.testing.assert_array_equal(s_scan.success, s_loop.success)
     assert bool(s_loop.success.all())
-    for b in range(2):
-        n = int(np.argmax(np.asarray(k_scan["done"][b]))) + 1  # the step the episode ended
-        assert n < env.episode_length and int(np.argmax(np.asarray(k_loop["done"][b]))) + 1 == n
+    ends = [int(np.argmax(np.asarray(k_scan["done"][b]))) + 1 for b in range(3)]  # the steps the episodes ended
+    assert len(set(ends)) > 1 and max(ends) < env.episode_length
+    for b, n in enumerate(ends):
+        assert int(np.argmax(np.asarray(k_loop["done"][b]))) + 1 == n
         for f in ("action", "ee"):
             np.testing.assert_allclose(k_loop[f][b, :n], k_scan[f][b, :n], atol=1e-5)
-        assert not np.asarray(k_loop["action"][b, n:]).any()  # never stepped past done
+    assert not np.asarray(k_loop["ee"][:, max(ends) :]).any()  # never stepped past the last done
+    assert np.asarray(k_loop["ee"][:, max(ends) - 1]).all()

@@ -51,7 +51,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--tasks",
         default=None,
-        help="comma-separated tasks to record when the default data is missing (default: the recipe's)",
+        help="'all' or comma-separated tasks to record when the default data is missing (default: the recipe's; "
+        "other tasks than the recipe's go to demos/<recipe>-all or demos/<recipe>-<tasks>)",
     )
     p.add_argument(
         "--episodes",
@@ -150,6 +151,17 @@ def check_args(args) -> tuple[int, ...]:
             _fail(f"{flag} {v}: want an integer >= 1")
     if args.eval_episodes < 0:
         _fail(f"--eval-episodes {args.eval_episodes}: want an integer >= 1, or 0 to skip the final evaluation")
+    args.task_list = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    try:
+        from envs_mjx.tasks import FAMILIES, resolve_tasks
+    except ImportError:  # no simulator: --data names the demos, the list stays as given
+        args.all_tasks = ()
+    else:
+        try:
+            args.task_list = resolve_tasks(args.tasks)
+        except ValueError as e:
+            _fail(f"--tasks: {e}")
+        args.all_tasks = tuple(sorted(FAMILIES))
     out = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")
     if problem := dir_problem(out):
         _fail(f"--out {out}: {problem}")
@@ -360,8 +372,8 @@ def run(argv=None) -> dict:
         and os.listdir(os.path.join(run_dir, "checkpoints"))
     ):
         _fail(f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
-    data = args.data or args.recipe_obj.data_dir
-    tasks = [t for t in args.tasks.split(",") if t]
+    tasks = args.task_list
+    data = args.data or args.recipe_obj.data_dir_for(tasks, args.all_tasks)
     t_rec = time.perf_counter()
     progress = not (args.no_progress or args.quiet)
     ensure_demos(data, args.data is None, args.recipe_obj, tasks, args.episodes, log=say, progress=progress)

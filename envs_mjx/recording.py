@@ -250,6 +250,7 @@ def record(
             if name in done:  # finished by an earlier run
                 n_ep, n_st = done[name]
             else:
+                fn = fn or compile_batch_fns([task], split, cfg, state_dim, float(action_noise), batch, log=log)[task]
                 seeds = seed_base + j * batch + np.arange(batch)
                 traj, length, success, tinfo = jax.device_get(fn(ds.episode_keys(seeds)))
                 eps = []

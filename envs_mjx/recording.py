@@ -157,11 +157,8 @@ def compile_batch_fns(
     def compile_one(task):
         return _cached_batch_fn(task, split, cfg, state_dim, action_noise).lower(keys).compile()
 
-    if n == 1:
-        out = {t: compile_one(t) for t in tasks}
-    else:
-        with ThreadPoolExecutor(n) as ex:
-            out = dict(zip(tasks, ex.map(compile_one, tasks)))
+    with ThreadPoolExecutor(n) as ex:
+        out = dict(zip(tasks, ex.map(compile_one, tasks)))
     if log:
         log(f"compiled the expert programs of {len(tasks)} task(s) in {time.perf_counter() - t0:.0f} s ({n} at a time)")
     return out
@@ -241,7 +238,7 @@ def record(
     fns = compile_batch_fns(todo, split, cfg, state_dim, float(action_noise), batch, log=log)
     bar = progress_bar(total=episodes_per_task * len(tasks), desc="record", unit="ep", enabled=progress, log=log)
     for k, task in enumerate(tasks):
-        env, fn, got, t0 = envs[task], fns.get(task), 0, time.time()
+        env, got, t0 = envs[task], 0, time.time()
         for j in range(SHARDS_PER_TASK):
             if got >= episodes_per_task or j * batch >= max_attempts:
                 break
@@ -250,9 +247,8 @@ def record(
             if name in done:  # finished by an earlier run
                 n_ep, n_st = done[name]
             else:
-                fn = fn or compile_batch_fns([task], split, cfg, state_dim, float(action_noise), batch, log=log)[task]
                 seeds = seed_base + j * batch + np.arange(batch)
-                traj, length, success, tinfo = jax.device_get(fn(ds.episode_keys(seeds)))
+                traj, length, success, tinfo = jax.device_get(fns[task](ds.episode_keys(seeds)))
                 eps = []
                 for i in np.flatnonzero(success)[: episodes_per_task - got]:
                     L = int(length[i])

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import dataset as ds
+from envs_mjx import runtime
 from envs_mjx._paths import dir_problem
 from envs_mjx.console import progress_bar
 from envs_mjx.env import EnvConfig, make_env
@@ -151,7 +152,7 @@ def compile_batch_fns(
     if not tasks:
         return {}
     keys = ds.episode_keys(np.arange(batch))
-    n = max(1, min(len(tasks), workers or min(os.cpu_count() or 1, 8)))
+    n = runtime.compile_workers(len(tasks), workers)
     t0 = time.perf_counter()
 
     def compile_one(task):

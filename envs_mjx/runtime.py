@@ -174,6 +174,24 @@ def install_filters() -> None:
         pass
 
 
+# ----------------------------------------------------------------------------- worker counts
+MAX_COMPILE_WORKERS = 8  # default bound on concurrent compiles (host memory of big presets)
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def compile_workers(n_jobs: int, workers: int | None = None) -> int:
+    """Threads for n_jobs concurrent compiles: `workers`, by default min(CPU count,
+    MAX_COMPILE_WORKERS); at most n_jobs, at least 1."""
+    return max(1, min(n_jobs, workers or min(cpu_count(), MAX_COMPILE_WORKERS)))
+
+
 # ----------------------------------------------------------------------------- compilation cache
 
 

@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
+from envs_mjx import runtime
 from envs_mjx.tasks import INSTRUCTION_SETS, SPLITS
 from hirt_jax import rollout as R
 from hirt_jax import speed
@@ -863,21 +864,13 @@ def plan_evaluation(
         )
 
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(_n_workers(len(job.tasks), st.compile_workers)) as ex:
+    with ThreadPoolExecutor(runtime.compile_workers(len(job.tasks), st.compile_workers)) as ex:
         tasks = tuple(ex.map(plan_task, job.tasks))
     log(f"[eval] planned {len(job.tasks)} task(s) in {time.perf_counter() - t0:.1f}s")
     return EvalPlan(agent, st, seeds, keys, batch, n_video, vids, tasks, job.is_baseline)
 
 
 # ----------------------------------------------------------------------------- compile
-MAX_COMPILE_WORKERS = 8  # default bound on concurrent compiles (host memory of big presets)
-
-
-def _n_workers(n_jobs: int, workers: int | None) -> int:
-    """Threads for n_jobs: `workers`, default min(CPU count, MAX_COMPILE_WORKERS), at most n_jobs."""
-    return max(1, min(n_jobs, workers or min(os.cpu_count() or 1, MAX_COMPILE_WORKERS)))
-
-
 def compile_rollouts(
     plan: EvalPlan, workers: int | None = None, log: Callable = print
 ) -> tuple[dict[tuple[str, ProgramKey], R.Rollout], float]:
@@ -906,7 +899,7 @@ def compile_rollouts(
 def _compile_all(jobs: list[tuple[R.Rollout, jax.Array]], keys, workers: int | None, log: Callable) -> float:
     """`Rollout.precompile(keys, tokens)` of every (rollout, tokens) job, `workers` threads at
     a time (lowering traces in Python, XLA compiles outside the GIL); returns the wall seconds."""
-    n = _n_workers(len(jobs), workers)
+    n = runtime.compile_workers(len(jobs), workers)
     options = R.rollout_compiler_options()
     log(
         f"[eval] compiling {len(jobs)} rollout program(s), {n} at a time"
@@ -1354,13 +1347,6 @@ def _import_object(path: str):
     return obj
 
 
-def _cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
 def _gpu_preallocated() -> bool:
     """True when this process runs on a GPU that JAX preallocates (most of its memory is then
     this process's, and worker processes would share what is left)."""
@@ -1377,7 +1363,7 @@ def _n_processes(processes: int | None, n_tasks: int, rebuildable: bool, user_fa
     if processes is None:
         if not rebuildable or user_factory is not None or _gpu_preallocated():
             return 1
-        return max(1, min(n_tasks, _cpu_count() // 2, MAX_COMPILE_WORKERS))
+        return max(1, min(n_tasks, runtime.cpu_count() // 2, runtime.MAX_COMPILE_WORKERS))
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise EvalError(f"processes must be an integer >= 1, got {processes!r}")
     if processes > 1 and n_tasks > 1:

@@ -101,3 +101,15 @@ def test_cache_is_pruned_oldest_first(tmp_path):
         "jit_c-3-cache",
     ]
     assert prune(tmp_path, 1000) == 0
+
+
+def test_compile_workers_bounds_threads_by_jobs_cpus_and_cap(monkeypatch):
+    from envs_mjx import runtime
+
+    monkeypatch.setattr(runtime, "cpu_count", lambda: 16)
+    assert runtime.compile_workers(3) == 3  # no more threads than jobs
+    assert runtime.compile_workers(20) == runtime.MAX_COMPILE_WORKERS  # the cap on a big host
+    assert runtime.compile_workers(20, workers=12) == 12  # an explicit count wins over the cap
+    assert runtime.compile_workers(0) == 1
+    monkeypatch.setattr(runtime, "cpu_count", lambda: 2)
+    assert runtime.compile_workers(8) == 2  # the host's CPUs

@@ -3,7 +3,10 @@
 # under ten minutes can run one or several): record the recipe's demos once, train the runs of
 # RUNS side by side (a killed run continues from its latest checkpoint on the next call),
 # evaluate each on reporting and selection seeds, draw one run's learning curve. State lives
-# in $W; results are packed into $OUT/report.tgz after every phase.
+# in $W; results are packed into $OUT/report.tgz after every phase, and each trained run's
+# best checkpoint into $OUT/ckpt-RUN.tgz (`hirt_jax.checkpoint.pack_run`, a few MB), so that
+# another machine can evaluate it: name the folder holding those files in CKPTS, and a run
+# missing from $W is unpacked from there (as trained) before the first phase.
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push), EPS demos per task (1000),
 #        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view), ACTION_NOISE
@@ -12,7 +15,7 @@
 #        STEPS (the recipe's), EVAL_EPS episodes per task (64), SEEDS seed ranges to evaluate on
 #        ("reporting selection"; a lever sweep: "selection"), SPLITS scene splits to evaluate on
 #        ("seen"; e.g. "seen unseen-scene unseen-combo"), EVAL_PROCS worker processes per
-#        evaluation (eval.py's default), CURVE_RUN (hirt-s0)
+#        evaluation (eval.py's default), CURVE_RUN (hirt-s0), CKPTS (none)
 set -uo pipefail
 args=("$@")   # every phase checked before any work
 for ((i = 0; i < ${#args[@]}; i++)); do
@@ -72,10 +75,24 @@ curve() {
     --title "HiRT tiny, gpu recipe, $TASKS, $EPS demos/task" > "$W/logs/curve.log" 2>&1
   tail -5 "$W/logs/curve.log"; el curve
 }
+py_ckpt() { python -c "import sys; from envs_mjx import runtime; runtime.setup(); from hirt_jax import checkpoint as C; print(getattr(C, sys.argv[1])(*sys.argv[2:]))" "$@"; }
+restore() {
+  for n in $(names); do
+    if [ ! -d "$W/runs/$n" ] && [ -n "${CKPTS:-}" ] && [ -f "$CKPTS/ckpt-$n.tgz" ]; then
+      py_ckpt unpack_run "$CKPTS/ckpt-$n.tgz" "$W/runs" > /dev/null && touch "$W/runs/$n/trained" && el "$n unpacked from $CKPTS"
+    fi
+  done
+}
 pack() {
+  for n in $(names); do
+    if [ -f "$W/runs/$n/trained" ] && [ ! -f "$OUT/ckpt-$n.tgz" ]; then
+      echo "$n: best step $(py_ckpt pack_run "$W/runs/$n" "$OUT/ckpt-$n.tgz") packed into $OUT/ckpt-$n.tgz"
+    fi
+  done
   tar czf "$OUT/report.tgz" "$W/logs" "$W"/runs/*/metrics.jsonl "$W"/runs/*/config.json "$W/evals" "$W/curve" 2>/dev/null
 }
 nvidia-smi -L 2>/dev/null
+restore
 while [ $# -gt 0 ]; do
   case $1 in
     record) record; shift;;

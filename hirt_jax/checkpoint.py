@@ -19,7 +19,10 @@ interrupted save or deletion, ignored by readers and moved to the trash by the n
 Every failure to read a checkpoint is a `CheckpointError` with a one-line message.
 
 `load_policy(path)` restores a self-describing policy from a run dir, its checkpoints dir or
-one step dir: (cfg, params, norm_stats, meta).
+one step dir: (cfg, params, norm_stats, meta). `pack_run(run_dir, out)` writes one step of a
+run (its best, by default) with the run's config.json and metrics.jsonl into a .tgz small
+enough to copy off a machine (a tiny-preset step is a few MB), which `unpack_run` turns back
+into a run dir that `load_policy` and `eval.py --ckpt` read.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from __future__ import annotations
 import functools
 import os
 import shutil
+import tarfile
 from typing import Any
 
 import jax
@@ -352,3 +356,65 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
         return cfg, params, stats, meta
     finally:
         mngr.close()
+
+
+RUN_FILES = ("config.json", "metrics.jsonl")  # a run's files packed beside its checkpoint
+
+
+def pack_run(run_dir: str, out_path: str, which: str = "best") -> int:
+    """Writes RUN_DIR's `which` step ('best' or 'latest', as in `load_policy`) and its
+    `RUN_FILES` into the gzipped tar `out_path`, under the run's directory name, atomically
+    (a temporary file renamed). Returns the step packed. Raises CheckpointError (one line)."""
+    if which not in ("best", "latest"):
+        raise CheckpointError(f"which={which!r}; choose best or latest")
+    run_dir = os.path.abspath(run_dir)
+    directory = os.path.join(run_dir, "checkpoints")
+    steps = committed_steps(directory)
+    if not steps:
+        raise CheckpointError(f"no checkpoints in {directory!r}; pack a run dir that training has written")
+    mngr = _manager(directory, read_only=True)
+    try:
+        step = _pick_step(mngr, steps, which)
+    finally:
+        mngr.close()
+    name = os.path.basename(run_dir)
+    tmp = out_path + ".tmp"
+    with tarfile.open(tmp, "w:gz") as t:
+        for f in RUN_FILES:
+            if os.path.isfile(os.path.join(run_dir, f)):
+                t.add(os.path.join(run_dir, f), arcname=f"{name}/{f}")
+        t.add(os.path.join(directory, str(step)), arcname=f"{name}/checkpoints/{step}")
+    os.replace(tmp, out_path)
+    return step
+
+
+def unpack_run(archive: str, parent_dir: str) -> str:
+    """Extracts a `pack_run` archive under `parent_dir` and returns the run dir. Refuses
+    (CheckpointError) an archive with anything but one run's files and checkpoint steps, and
+    a run dir that exists already (nothing is overwritten)."""
+    try:
+        t = tarfile.open(archive, "r:gz")
+    except (OSError, tarfile.TarError) as e:
+        raise CheckpointError(f"{archive}: not a packed run ({_first_line(e)})") from None
+    with t:
+        members = t.getmembers()
+        names = {m.name.split("/", 1)[0] for m in members}
+        if len(names) != 1:
+            raise CheckpointError(f"{archive}: holds {len(names)} top-level entries; a packed run holds one run dir")
+        (name,) = names
+        for m in members:
+            parts = m.name.split("/")
+            ok_path = (
+                ".." not in parts
+                and not m.name.startswith("/")
+                and (len(parts) == 1 or parts[1] in RUN_FILES or (parts[1] == "checkpoints" and len(parts) > 2))
+            )
+            if not ok_path or not (m.isfile() or m.isdir()):
+                raise CheckpointError(f"{archive}: unexpected entry {m.name!r}; pack runs with checkpoint.pack_run")
+        run_dir = os.path.join(os.path.abspath(parent_dir), name)
+        if os.path.exists(run_dir):
+            raise CheckpointError(f"{run_dir} exists; unpack into another directory or remove it first")
+        os.makedirs(parent_dir, exist_ok=True)
+        # Every member was checked above; the "data" filter (Python >= 3.11.4) checks again.
+        t.extractall(parent_dir, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
+    return run_dir

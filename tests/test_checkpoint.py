@@ -126,3 +126,30 @@ def test_loading_a_policy_imports_no_training_code():
             mod.__name__,
             names,
         )
+
+
+def test_pack_run_carries_the_best_step_and_unpacks_to_a_loadable_run(tmp_path):
+    mcfg, tcfg = _cfg()
+    run = tmp_path / "run-a"
+    TL.train(str(run), API, mcfg, tcfg, DEMOS, progress=False)  # checkpoints at steps 4 and 8
+    best = C.load_policy(str(run))
+    step = C.pack_run(str(run), str(tmp_path / "a.tgz"))
+    assert step == best[3]["step"]
+    out = C.unpack_run(str(tmp_path / "a.tgz"), str(tmp_path / "elsewhere"))
+    assert os.path.basename(out) == "run-a" and os.path.isfile(os.path.join(out, "metrics.jsonl"))
+    assert C.committed_steps(os.path.join(out, "checkpoints")) == [step]
+    got = C.load_policy(out)
+    assert got[0] == mcfg and got[3]["step"] == step
+    _equal(got[1], best[1])
+    assert C.pack_run(str(run), str(tmp_path / "l.tgz"), which="latest") == 8
+    with pytest.raises(C.CheckpointError, match="exists"):
+        C.unpack_run(str(tmp_path / "a.tgz"), str(tmp_path / "elsewhere"))
+    with pytest.raises(C.CheckpointError, match="no checkpoints"):
+        C.pack_run(str(tmp_path / "empty"), str(tmp_path / "e.tgz"))
+    import tarfile
+
+    with tarfile.open(tmp_path / "bad.tgz", "w:gz") as t:
+        t.add(str(run / "config.json"), arcname="run-a/../evil.json")
+    with pytest.raises(C.CheckpointError, match="unexpected entry"):
+        C.unpack_run(str(tmp_path / "bad.tgz"), str(tmp_path / "x"))
+    assert not (tmp_path / "evil.json").exists()

@@ -51,6 +51,43 @@ def test_gpu_report_refuses_a_phase_it_does_not_know_before_any_work(tmp_path):
     assert not (tmp_path / "w" / "demos").exists()
 
 
+def test_gpu_report_packs_a_trained_run_and_another_machine_unpacks_it(tmp_path):
+    """After a phase, each trained run's best checkpoint lands in $OUT/ckpt-RUN.tgz; a fresh
+    $W with CKPTS naming that folder gets the run back, marked trained, before any phase."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from hirt_jax import checkpoint as C
+
+    w1, w2 = tmp_path / "w1", tmp_path / "w2"
+    ck = C.RunCheckpointer(str(w1 / "runs" / "r"), keep_last=1)
+    state = {"params": {"w": np.ones(3, np.float32)}, "opt_state": {"m": np.zeros(3, np.float32)}}
+    for step, v in [(1, 0.5), (2, 3.0)]:
+        ck.save(step, state, rng=np.zeros(2, np.uint32), config={}, norm_stats={}, meta={}, val_loss=v)
+    ck.close()
+    (w1 / "runs" / "r" / "trained").touch()
+    for w in (w1, w2):  # an existing curve makes the curve phase a no-op
+        (w / "curve").mkdir(parents=True)
+        (w / "curve" / "learning_curve.json").write_text("{}")
+    env = {
+        **os.environ,
+        "RUNS": "r:--seed 0",
+        "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"],
+    }
+    script = os.path.join(ROOT, "bench", "gpu_report.sh")
+    r = subprocess.run(
+        ["bash", script, "curve", "1"], capture_output=True, text=True, env={**env, "W": str(w1)}, cwd=ROOT
+    )
+    assert r.returncode == 0 and "r: best step 1 packed" in r.stdout, (r.stdout, r.stderr)
+    env2 = {**env, "W": str(w2), "CKPTS": str(w1 / "out")}
+    r = subprocess.run(["bash", script, "curve", "1"], capture_output=True, text=True, env=env2, cwd=ROOT)
+    assert r.returncode == 0 and "r unpacked from" in r.stdout, (r.stdout, r.stderr)
+    assert (w2 / "runs" / "r" / "trained").exists()
+    assert C.committed_steps(str(w2 / "runs" / "r" / "checkpoints")) == [1]
+
+
 LEVER_FILES = sorted(f for f in os.listdir(os.path.join(ROOT, "bench")) if f.startswith("levers_"))
 
 

@@ -6,7 +6,8 @@
 # in $W; results are packed into $OUT/report.tgz after every phase, and each trained run's
 # best checkpoint into $OUT/ckpt-RUN.tgz (`hirt_jax.checkpoint.pack_run`, a few MB), so that
 # another machine can evaluate it: name the folder holding those files in CKPTS, and a run
-# missing from $W is unpacked from there (as trained) before the first phase.
+# missing from $W is unpacked from there (as trained) before the first phase (its best step
+# only: the learning curve needs the run where it trained).
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push), EPS demos per task (1000),
 #        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view), ACTION_NOISE

@@ -202,13 +202,19 @@ def device_fits(nbytes: int, frac: float) -> bool:
 
 
 def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
-    """int32 [E, max_text_len]: every episode's instruction, whole (TrainError otherwise)."""
+    """int32 [E, L]: every episode's instruction, whole (TrainError otherwise), L the longest
+    one's length (<= max_text_len). The pad columns beyond it are left out: a Models API's
+    latent does not depend on trailing pads (they are masked; tests/test_models.py), and each
+    costs the VLM's transformers a position at every train step (the `cpu` recipe's
+    instructions need at most 42 of its 64)."""
     from hirt_jax.text import TextTooLong
 
     try:
-        return np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], mcfg.max_text_len), np.int32)
+        tokens = np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], mcfg.max_text_len), np.int32)
     except TextTooLong as e:
         raise TrainError(f"{e} (--set max_text_len=...)") from None
+    used = np.flatnonzero((tokens != 0).any(0))
+    return tokens[:, : max(2, int(used[-1]) + 1 if used.size else 2)]
 
 
 def train_batch(key, data: dict, step, mcfg, tcfg: TrainConfig, on_device: bool, shard=None) -> dict:

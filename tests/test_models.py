@@ -23,7 +23,7 @@ from hirt_jax.models import (
     trainable_mask,
     vlm_latent,
 )
-from hirt_jax.models.film_cnn import DepthwiseConv, FiLM, FiLMEfficientNet
+from hirt_jax.models.film_cnn import DepthwiseConv, FiLM, FiLMEfficientNet, GroupNorm, PointwiseConv
 from hirt_jax.models.layers import LORA_LEAVES
 from hirt_jax.models.llm import LlamaModel
 from hirt_jax.models.policy import SpatialSoftmax
@@ -259,6 +259,30 @@ def test_depthwise_shifted_equals_grouped_convolution(size, kernel, stride):
         np.testing.assert_allclose(g1, g2, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="impl='fft'"):
         DepthwiseConv(kernel, stride, impl="fft").init(jax.random.PRNGKey(1), x)
+
+
+@pytest.mark.parametrize("groups", [8, 3, 1, 24])
+def test_group_norm_and_pointwise_conv_are_the_flax_layers(groups):
+    """Same parameters (names, shapes, initial values) and the same values and gradients as
+    nn.GroupNorm and nn.Conv(features, (1, 1)): checkpoints of either load into the other."""
+    x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (3, 5, 4, 24)) + 1.0
+    pairs = [
+        (GroupNorm(groups), nn.GroupNorm(num_groups=groups)),
+        (PointwiseConv(16), nn.Conv(16, (1, 1))),
+        (PointwiseConv(16, use_bias=False), nn.Conv(16, (1, 1), use_bias=False)),
+    ]
+    for ours, ref in pairs:
+        p_ours, p_ref = ours.init(jax.random.PRNGKey(1), x), ref.init(jax.random.PRNGKey(1), x)
+        jax.tree_util.tree_map(np.testing.assert_array_equal, p_ours, p_ref)
+        p = _perturb(p_ref, jax.random.PRNGKey(2), scale=0.5)
+        want, vjp_ref = jax.vjp(lambda p, x: ref.apply(p, x), p, x)
+        got, vjp_ours = jax.vjp(lambda p, x: ours.apply(p, x), p, x)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+        ct = jnp.cos(want)
+        for g1, g2 in zip(jax.tree_util.tree_leaves(vjp_ours(ct)), jax.tree_util.tree_leaves(vjp_ref(ct))):
+            np.testing.assert_allclose(g1, g2, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="5 groups do not divide 24 channels"):
+        GroupNorm(5).init(jax.random.PRNGKey(1), x)
 
 
 def test_stem_stride_sets_the_feature_map_size():

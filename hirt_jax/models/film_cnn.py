@@ -6,7 +6,10 @@ conditioning vector z, so FiLM is the identity at init.
 
 The depthwise convolutions run as k*k shifted multiply-adds on the CPU, where XLA's grouped
 convolution is 10-40x slower than that at these sizes (bench/depthwise_conv.py), and as
-grouped convolutions elsewhere; both have the same parameter and give the same values.
+grouped convolutions elsewhere; both have the same parameter and give the same values. The
+1x1 convolutions are matrix products (`PointwiseConv`) and the GroupNorm sums each channel
+before its group (`GroupNorm`): the same parameters and values as nn.Conv / nn.GroupNorm, and
+the `cpu` recipe's train step a fifth faster on XLA:CPU (bench/train_throughput.py).
 """
 
 from __future__ import annotations
@@ -24,8 +27,42 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def _gn(c: int, groups: int, name: str, kw) -> nn.GroupNorm:
-    return nn.GroupNorm(num_groups=math.gcd(groups, c), name=name, **kw)
+class GroupNorm(nn.Module):
+    """x [N, ..., C] -> x normalised over (the inner axes, the channels of each of
+    `num_groups` groups), then scaled and shifted per channel. Parameters (`scale` [C] ones,
+    `bias` [C] zeros) and values are nn.GroupNorm's (its fast variance, float32 statistics).
+    The statistics sum each channel over the inner axes first and the groups after: XLA:CPU
+    runs that several times faster than nn.GroupNorm's one reduction over (H, W, group)."""
+
+    num_groups: int
+    epsilon: float = 1e-6
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        n, c, g = x.shape[0], x.shape[-1], self.num_groups
+        if c % g:
+            raise ValueError(f"GroupNorm: {g} groups do not divide {c} channels")
+        scale = self.param("scale", nn.initializers.ones, (c,), self.param_dtype).astype(jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), self.param_dtype).astype(jnp.float32)
+        xf = x.astype(jnp.float32)
+        inner = tuple(range(1, x.ndim - 1))
+        count = math.prod(x.shape[1:-1]) * (c // g)
+
+        def group_mean(v):  # [N, ..., C] -> [N, C]: the mean of each channel's group
+            m = jnp.sum(jnp.sum(v, inner).reshape(n, g, c // g), -1) / count
+            return jnp.repeat(m, c // g, axis=-1)
+
+        mean = group_mean(xf)
+        var = jnp.maximum(group_mean(xf * xf) - mean * mean, 0.0)
+        mul = jax.lax.rsqrt(var + self.epsilon) * scale
+        shape = (n,) + (1,) * len(inner) + (c,)
+        return (xf * mul.reshape(shape) + (bias - mean * mul).reshape(shape)).astype(self.dtype)
+
+
+def _gn(c: int, groups: int, name: str, kw) -> GroupNorm:
+    return GroupNorm(num_groups=math.gcd(groups, c), name=name, **kw)
 
 
 class FiLM(nn.Module):
@@ -89,6 +126,28 @@ class DepthwiseConv(nn.Module):
         return (depthwise_shifted if impl == "shifted" else depthwise_grouped)(x, kernel, self.stride)
 
 
+class PointwiseConv(nn.Module):
+    """x [..., Cin] -> [..., features]: a 1x1 convolution as one matrix product over the
+    channel axis. Its parameters (`kernel` [1, 1, Cin, features], LeCun-normal; `bias`
+    [features], zeros) and values are nn.Conv(features, (1, 1))'s; XLA:CPU computes the
+    convolution's kernel gradient as a convolution over the whole image, several times slower
+    than this product's (the `cpu` recipe's train step: bench/train_throughput.py)."""
+
+    features: int
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        shape = (1, 1, x.shape[-1], self.features)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), shape, self.param_dtype)
+        y = jnp.dot(x.astype(self.dtype), kernel[0, 0].astype(self.dtype))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype).astype(self.dtype)
+        return y
+
+
 class MBConv(nn.Module):
     """x [B, H, W, Cin] -> [B, H/stride, W/stride, Cout]: expand 1x1, depthwise kxk, SE, project 1x1."""
 
@@ -108,16 +167,16 @@ class MBConv(nn.Module):
         ce = cin * self.expand
         h = x
         if self.expand != 1:
-            h = nn.Conv(ce, (1, 1), use_bias=False, name="expand_conv", **kw)(h)
+            h = PointwiseConv(ce, use_bias=False, name="expand_conv", **kw)(h)
             h = nn.swish(_gn(ce, self.gn_groups, "expand_gn", kw)(h))
         h = DepthwiseConv(self.kernel, self.stride, name="dw_conv", **kw)(h)
         h = nn.swish(_gn(ce, self.gn_groups, "dw_gn", kw)(h))
         if self.se_ratio > 0:
             s = jnp.mean(h, axis=(1, 2), keepdims=True)
-            s = nn.swish(nn.Conv(max(1, int(cin * self.se_ratio)), (1, 1), name="se_reduce", **kw)(s))
-            s = jax.nn.sigmoid(nn.Conv(ce, (1, 1), name="se_expand", **kw)(s))
+            s = nn.swish(PointwiseConv(max(1, int(cin * self.se_ratio)), name="se_reduce", **kw)(s))
+            s = jax.nn.sigmoid(PointwiseConv(ce, name="se_expand", **kw)(s))
             h = h * s
-        h = nn.Conv(self.out_channels, (1, 1), use_bias=False, name="project_conv", **kw)(h)
+        h = PointwiseConv(self.out_channels, use_bias=False, name="project_conv", **kw)(h)
         h = _gn(self.out_channels, self.gn_groups, "project_gn", kw)(h)
         if self.stride == 1 and cin == self.out_channels:
             h = h + x
@@ -153,6 +212,6 @@ class FiLMEfficientNet(nn.Module):
                 x = FiLM(name=f"film_{i}", **kw)(x, z)
                 i += 1
         if c.head_channels:
-            x = nn.Conv(c.head_channels, (1, 1), use_bias=False, name="head_conv", **kw)(x)
+            x = PointwiseConv(c.head_channels, use_bias=False, name="head_conv", **kw)(x)
             x = nn.swish(_gn(c.head_channels, c.gn_groups, "head_gn", kw)(x))
         return x

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from hirt_jax.models.config import HiRTConfig
-from hirt_jax.models.film_cnn import FiLMEfficientNet
+from hirt_jax.models.film_cnn import FiLMEfficientNet, PointwiseConv
 from hirt_jax.models.layers import MHA, gelu, key_mask, to_dtype
 from hirt_jax.models.map_head import MAPHead
 
@@ -95,7 +95,7 @@ class SpatialSoftmax(nn.Module):
     def __call__(self, fmap):
         n, h, w, _ = fmap.shape
         k = self.num_keypoints
-        logits = nn.Conv(k, (1, 1), name="conv", dtype=self.dtype, param_dtype=self.param_dtype)(fmap)
+        logits = PointwiseConv(k, name="conv", dtype=self.dtype, param_dtype=self.param_dtype)(fmap)
         log_temp = self.param("log_temperature", nn.initializers.zeros, (k,), jnp.float32)
         logits = logits.astype(jnp.float32).reshape(n, h * w, k) / jnp.exp(log_temp)
         attn = jax.nn.softmax(logits, axis=1)  # [N, h*w, K]

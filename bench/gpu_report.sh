@@ -55,19 +55,26 @@ train() {
   for n in $(names); do echo "$n finished: $([ -f "$W/runs/$n/trained" ] && echo yes || echo no)"; done
 }
 evaluate() {
-  for n in $(names); do
-    [ -f "$W/runs/$n/trained" ] || { echo "$n: not trained to its last step yet"; continue; }
-    for seeds in $SEEDS; do
-      for split in $SPLITS; do
+  # One split at a time (its runs and seed ranges side by side), all within the cap: each
+  # evaluation compiles a program per task on the host's CPUs, so starting every split at
+  # once slows them all and a cap can end the phase with none finished.
+  local deadline=$(( $(date +%s) + $1 ))
+  for n in $(names); do [ -f "$W/runs/$n/trained" ] || echo "$n: not trained to its last step yet"; done
+  for split in $SPLITS; do
+    local left=$(( deadline - $(date +%s) )); [ "$left" -gt 0 ] || break
+    for n in $(names); do
+      [ -f "$W/runs/$n/trained" ] || continue
+      for seeds in $SEEDS; do
         e=$n-$seeds; [ "$split" = seen ] || e=$e-$split
         [ -f "$W/evals/$e/results.json" ] && continue
-        timeout "$1" python eval.py --ckpt "$W/runs/$n" --seeds $seeds --split "$split" --episodes "$EVAL_EPS" \
+        timeout "$left" python eval.py --ckpt "$W/runs/$n" --seeds $seeds --split "$split" --episodes "$EVAL_EPS" \
           --batch-size "$EVAL_EPS" --intervals 1 ${EVAL_PROCS:+--processes $EVAL_PROCS} --out "$W/evals/$e" \
           > "$W/logs/$e.eval.log" 2>&1 &
       done
     done
+    wait
   done
-  wait; el evaluated
+  el evaluated
   for f in "$W"/logs/*.eval.log; do [ -f "$f" ] && { echo "== $(basename "$f")"; tail -14 "$f"; }; done
 }
 curve() {

@@ -88,6 +88,42 @@ def test_gpu_report_packs_a_trained_run_and_another_machine_unpacks_it(tmp_path)
     assert C.committed_steps(str(w2 / "runs" / "r" / "checkpoints")) == [1]
 
 
+
+def test_gpu_report_evaluates_one_split_at_a_time_with_its_runs_side_by_side(tmp_path):
+    """The eval phase starts a split's evaluations together and the next split only once they
+    have ended (a fake `python` on PATH logs when each evaluation starts and ends)."""
+    import subprocess
+
+    w, bin_dir, log = tmp_path / "w", tmp_path / "bin", tmp_path / "calls.log"
+    for n in ("a", "b"):
+        (w / "runs" / n).mkdir(parents=True)
+        (w / "runs" / n / "trained").touch()
+    bin_dir.mkdir()
+    fake = bin_dir / "python"
+    fake.write_text(
+        "#!/bin/bash\n"
+        '[ "$1" = eval.py ] || exit 0\n'
+        'split=$(echo "$@" | sed "s/.*--split \\([^ ]*\\).*/\\1/")\n'
+        'echo "start $split" >> "$LOG"; sleep 1; echo "end $split" >> "$LOG"\n'
+    )
+    fake.chmod(0o755)
+    env = {
+        **os.environ,
+        "W": str(w),
+        "LOG": str(log),
+        "RUNS": "a:--seed 0;b:--seed 0",
+        "SEEDS": "reporting",
+        "SPLITS": "seen unseen-scene",
+        "PATH": str(bin_dir) + os.pathsep + os.environ["PATH"],
+    }
+    script = os.path.join(ROOT, "bench", "gpu_report.sh")
+    r = subprocess.run(["bash", script, "eval", "60"], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    calls = log.read_text().split("\n")[:-1]
+    assert sorted(calls[:2]) == ["start seen"] * 2 and sorted(calls[2:4]) == ["end seen"] * 2, calls
+    assert sorted(calls[4:]) == ["end unseen-scene"] * 2 + ["start unseen-scene"] * 2, calls
+
+
 LEVER_FILES = sorted(f for f in os.listdir(os.path.join(ROOT, "bench")) if f.startswith("levers_"))
 
 

@@ -88,7 +88,6 @@ def test_gpu_report_packs_a_trained_run_and_another_machine_unpacks_it(tmp_path)
     assert C.committed_steps(str(w2 / "runs" / "r" / "checkpoints")) == [1]
 
 
-
 def test_gpu_report_evaluates_one_split_at_a_time_with_its_runs_side_by_side(tmp_path):
     """The eval phase starts a split's evaluations together and the next split only once they
     have ended (a fake `python` on PATH logs when each evaluation starts and ends)."""

@@ -42,12 +42,15 @@ def test_too_long_instruction_is_refused_by_training():
         TL.tokenize_episodes(api, mcfg, D.synthetic_demos())
 
 
-@pytest.mark.parametrize("api_name,preset,variant", [
-    ("hirt_jax.models", "tiny", "hirt"),
-    ("hirt_jax.models", "tiny", "rt1"),
-    ("hirt_jax.models.state_policy", "mlp", "state"),
-    ("toy", "toy", "hirt"),
-])
+@pytest.mark.parametrize(
+    "api_name,preset,variant",
+    [
+        ("hirt_jax.models", "tiny", "hirt"),
+        ("hirt_jax.models", "tiny", "rt1"),
+        ("hirt_jax.models.state_policy", "mlp", "state"),
+        ("toy", "toy", "hirt"),
+    ],
+)
 def test_training_drops_the_pad_columns_no_latent_depends_on(api_name, preset, variant):
     """Training keeps tokens up to the longest instruction of the demos; every Models API's
     latent is the same with the trailing pads as without them."""

@@ -204,7 +204,7 @@ def device_fits(nbytes: int, frac: float) -> bool:
 def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
     """int32 [E, L]: every episode's instruction, whole (TrainError otherwise), L the longest
     one's length (<= max_text_len). The pad columns beyond it are left out: a Models API's
-    latent does not depend on trailing pads (they are masked; tests/test_models.py), and each
+    latent does not depend on trailing pads (they are masked; tests/test_text_lengths.py), and each
     costs the VLM's transformers a position at every train step (the `cpu` recipe's
     instructions need at most 42 of its 64)."""
     from hirt_jax.text import TextTooLong
@@ -213,8 +213,8 @@ def tokenize_episodes(api, mcfg, demos) -> np.ndarray:
         tokens = np.asarray(api.tokenize([str(s) for s in demos.ep_instruction], mcfg.max_text_len), np.int32)
     except TextTooLong as e:
         raise TrainError(f"{e} (--set max_text_len=...)") from None
-    used = np.flatnonzero((tokens != 0).any(0))
-    return tokens[:, : max(2, int(used[-1]) + 1 if used.size else 2)]
+    last = np.flatnonzero((tokens != 0).any(0)).max(initial=1)  # BOS + EOS: at least 2 columns
+    return tokens[:, : last + 1]
 
 
 def train_batch(key, data: dict, step, mcfg, tcfg: TrainConfig, on_device: bool, shard=None) -> dict:

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx import dataset
 from hirt_jax import evaluate as EV
 from hirt_jax import rollout as R
 
@@ -58,7 +59,7 @@ def rollout_with_expert(
     for _ in range(env.episode_length):
         a_p = act(frames, mask, st.obs["front"], tokens)
         a_e, es = expert(st.obs["state"], es)
-        phase = jax.tree_util.tree_leaves(es)[0] if isinstance(es, tuple) else jnp.full(keys.shape[0], -1)
+        phase = es[0] if isinstance(es, tuple) else jnp.full(keys.shape[0], -1)
         logs["act_policy"].append(np.asarray(a_p, np.float32))
         logs["act_expert"].append(np.asarray(a_e, np.float32))
         logs["phase"].append(np.asarray(phase, np.int32))
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     seeds = EV.episode_seeds(a.episodes, 0, "selection")
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds % (2**32), jnp.uint32))
+    keys = dataset.episode_keys(seeds)
     tokens = jnp.asarray(EV.instruction_tokens(agent, EV.episode_instructions(env, keys, seeds)))
     out = rollout_with_expert(
         env, agent.vlm_fn, agent.policy, agent.views, agent.context, tokens, keys, expert_drives=a.expert_drives

@@ -21,6 +21,9 @@ import os
 # The CPU recipe's policy CNN for 32 px images: one stride-2 stage less than the tiny
 # preset's, so the feature map stays 4 x 4.
 _STAGES_32PX = "[[1,3,1,8,1],[3,3,2,16,1],[3,3,2,24,1],[3,3,1,32,1]]"
+# The GPU recipe's policy CNN for 64 px images: the tiny preset's stages with the last one at
+# stride 1, so the feature map is 8 x 8 (64 cell tokens per camera, 128 with both).
+_STAGES_64PX_8X8 = "[[1,3,1,8,1],[4,3,2,16,1],[4,3,2,24,1],[4,3,1,32,1]]"
 
 
 # Model fields a variant fixes itself (HiRT-IC: a 1-frame context; Vanilla-VLA, which has no
@@ -119,16 +122,24 @@ RECIPES: dict[str, Recipe] = {
         Recipe(
             name="gpu",
             summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task, "
-            "the VLM base frozen without LoRA (its pooling and projection train at 1e-3), "
-            "8,000 steps x 256 (record ~2.5 min, train ~4 min)",
+            "an 8 x 8 policy feature map and the auxiliary target loss, the VLM base frozen without "
+            "LoRA (its pooling and projection train at 1e-3), 8,000 steps x 256 "
+            "(record ~2 min, train ~4 min)",
             tasks=("reach", "button", "push"),
             episodes_per_task=1000,
             image_size=64,
             record_batch=500,
-            model_sets=("policy.use_front=true", "lora.rank=0"),
+            model_sets=(
+                "policy.use_front=true",
+                "lora.rank=0",
+                f"policy.stages={_STAGES_64PX_8X8}",
+                "policy.max_spatial_tokens=128",
+                "policy.aux_target=true",
+            ),
             train_sets=(
                 "lr_policy=1e-3",
                 "lr_vlm=1e-3",
+                "aux_target_weight=0.3",
                 "warmup_steps=200",
                 "aug_shift=4",
                 "val_every=1000",

@@ -196,4 +196,24 @@ def make_configs(api, preset: str, variant: str, sets: list[str] = (), **train_k
     except (ValueError, TypeError) as e:
         raise TrainError(str(e).splitlines()[0]) from None
     tcfg = dataclasses.replace(TrainConfig(), **tupd).validate()
+    check_aux_target(mcfg, tcfg)
     return mcfg, tcfg
+
+
+def check_aux_target(mcfg, tcfg: TrainConfig) -> None:
+    """The auxiliary target loss (aux_target_weight > 0) needs the model's aux head
+    (`mcfg.aux_target`) and a single regressed action: raises TrainError naming the setting
+    to change otherwise."""
+    if tcfg.aux_target_weight <= 0:
+        return
+    if not getattr(mcfg, "aux_target", False):
+        raise TrainError(
+            "aux_target_weight > 0 needs a model with an auxiliary target head: "
+            "add --set policy.aux_target=true, or --set aux_target_weight=0"
+        )
+    chunk = int(getattr(mcfg, "action_chunk", 1))
+    if chunk > 1:
+        raise TrainError(
+            f"the auxiliary target loss does not combine with action chunks (policy.action_chunk={chunk}); "
+            "add --set aux_target_weight=0 --set policy.aux_target=false"
+        )

@@ -34,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from hirt_jax import data as D
 from hirt_jax import optim
-from hirt_jax.train_config import TrainConfig, TrainError, config_to_dict
+from hirt_jax.train_config import TrainConfig, TrainError, check_aux_target, config_to_dict
 
 
 class NonFiniteLoss(TrainError):
@@ -373,15 +373,17 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
     if chunk > 1:
         if api.policy_chunk is None:
             raise TrainError(f"model API {api.name} predicts one action a tick; drop policy.action_chunk={chunk}")
-        if tcfg.aux_target_weight > 0:
-            raise TrainError("the auxiliary target loss and action chunks do not combine; set aux_target_weight=0")
         arrays["action_chunk"], arrays["chunk_mask"] = D.action_chunks(demos, chunk)
     if tcfg.aux_target_weight > 0:
-        if api.policy_action_aux is None or not mcfg.aux_target:
-            raise TrainError(
-                "aux_target_weight > 0 needs a model with an auxiliary target head (--set policy.aux_target=true)"
-            )
-        arrays["aux_target"] = D.aux_targets(demos, tables.train_steps)
+        check_aux_target(mcfg, tcfg)
+        if api.policy_action_aux is None:
+            raise TrainError(f"model API {api.name} has no auxiliary target head; set aux_target_weight=0")
+        try:
+            arrays["aux_target"] = D.aux_targets(demos, tables.train_steps)
+        except D.DataError as e:
+            raise D.DataError(
+                f"the auxiliary target loss: {e}; or train without it (--set aux_target_weight=0)"
+            ) from None
     tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
     nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
     if tcfg.data_on_device == "auto":

@@ -91,11 +91,22 @@ def test_aux_head_only_with_the_flag_and_never_changes_the_action():
         jax.eval_shape(functools.partial(M.policy_action_aux, cfg), plain, frames, mask, z)
 
 
-def test_aux_weight_without_the_head_is_refused_before_compiling():
+def test_aux_weight_without_the_head_or_with_chunks_is_refused_with_the_configs():
+    # Refused where the configs are made, before any demos are recorded or loaded.
+    with pytest.raises(TC.TrainError, match="policy.aux_target=true, or --set aux_target_weight=0"):
+        TC.make_configs(API, "tiny", "hirt", [*SMALL, "aux_target_weight=1.0"], steps=2, batch_size=4)
+    chunked = [*SMALL, "policy.aux_target=true", "policy.action_chunk=2", "aux_target_weight=1.0"]
+    with pytest.raises(TC.TrainError, match=r"action chunks \(policy.action_chunk=2\); add --set aux_target_weight=0"):
+        TC.make_configs(API, "tiny", "hirt", chunked, steps=2, batch_size=4)
+    with pytest.raises(TC.TrainError, match="drop one"):
+        TC.make_configs(API, "tiny", "hirt", [*SMALL, "policy.aux_target=true", "policy.action_bins=5"])
+    # Demos without the privileged state the labels come from (e.g. imported ones): the
+    # error says how to train without the loss.
     demos, _ = _demos_with_targets()
-    mcfg, tcfg = TC.make_configs(API, "tiny", "hirt", [*SMALL, "aux_target_weight=1.0"], steps=2, batch_size=4)
-    with pytest.raises(TC.TrainError, match="policy.aux_target=true"):
-        TL.build(API, mcfg, tcfg, demos)
+    bare = dataclasses.replace(demos, meta={k: v for k, v in demos.meta.items() if k != "state_layout"})
+    mcfg, tcfg = TC.make_configs(API, "tiny", "hirt", [*SMALL, "policy.aux_target=true", "aux_target_weight=1.0"])
+    with pytest.raises(D.DataError, match="no state layout .*--set aux_target_weight=0"):
+        TL.build(API, mcfg, tcfg, bare)
 
 
 def test_gather_takes_the_aux_label_of_the_target_step():

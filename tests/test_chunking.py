@@ -141,10 +141,7 @@ def test_chunks_refuse_the_aux_target_loss_and_models_without_chunks(tmp_path):
     no_chunks = types.SimpleNamespace(**{**vars(api), "policy_chunk": None})
     with pytest.raises(TC.TrainError, match="predicts one action a tick"):
         TL.build(no_chunks, mcfg, tcfg, demos)
-    _, with_aux = TC.make_configs(
-        api, "toy", "hirt", ["action_chunk=2", "aux_target_weight=1.0"], steps=2, batch_size=4
-    )
-    with pytest.raises(TC.TrainError, match="do not combine"):
-        TL.build(api, mcfg, with_aux, demos)
+    with pytest.raises(TC.TrainError, match="auxiliary target head"):
+        TC.make_configs(api, "toy", "hirt", ["action_chunk=2", "aux_target_weight=1.0"], steps=2, batch_size=4)
     with pytest.raises(TC.TrainError, match="action_chunk=0"):
         TC.make_configs(api, "toy", "hirt", ["action_chunk=0"])

@@ -290,7 +290,10 @@ class HiRTConfig:
         if p.action_bins == 1:
             err("policy.action_bins=1: use 0 (regression) or at least 2 bins")
         if p.action_bins and p.aux_target:
-            err("policy.action_bins with policy.aux_target: the binned head has no auxiliary target path; drop one")
+            err(
+                "policy.action_bins with policy.aux_target: the binned head has no auxiliary target path; "
+                "drop one (without the head, also --set aux_target_weight=0)"
+            )
         return self
 
 

@@ -264,7 +264,8 @@ def check_compatible(saved_config: dict, config: dict, saved_meta: dict, demos) 
         shown = ", ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else "")
         raise CheckpointError(
             f"checkpoint was written by another config (differs in {shown}); "
-            "resume with the same flags or choose another --out"
+            "resume with the settings of its config.json (--set those that differ; a recipe's may have changed since) "
+            "or choose another --out"
         )
     size = int(np.shape(demos.wrist)[1])
     if saved_meta.get("image_size") not in (None, size):

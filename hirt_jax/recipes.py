@@ -21,8 +21,9 @@ import os
 # The CPU recipe's policy CNN for 32 px images: one stride-2 stage less than the tiny
 # preset's, so the feature map stays 4 x 4.
 _STAGES_32PX = "[[1,3,1,8,1],[3,3,2,16,1],[3,3,2,24,1],[3,3,1,32,1]]"
-# The GPU recipe's policy CNN for 64 px images: the tiny preset's stages with the last one at
-# stride 1, so the feature map is 8 x 8 (64 cell tokens per camera, 128 with both).
+# The GPU recipe's policy CNN for 64 px images: the tiny preset's stages with the first one at
+# stride 1, so the feature map is 8 x 8 (64 cell tokens per camera, 128 with both), and the
+# other three expanding 4x instead of 3x (the setting measured, docs/RESULTS.md).
 _STAGES_64PX_8X8 = "[[1,3,1,8,1],[4,3,2,16,1],[4,3,2,24,1],[4,3,1,32,1]]"
 
 
@@ -36,7 +37,9 @@ VARIANT_FIELDS = {"hirt-ic": ("policy.context_len",), "vanilla-vla": ("policy.co
 class Recipe:
     """One complete training setup. `model_sets` and `train_sets` are `train_config.make_configs`
     overrides ("key=value") of the model config (e.g. policy.context_len=2) and of the
-    TrainConfig (e.g. lr_policy=1e-3)."""
+    TrainConfig (e.g. lr_policy=1e-3). `model_sets` apply only to the recipe's own model API
+    and preset, so they also hold the training settings that need its model (the auxiliary
+    target loss's weight goes with its head)."""
 
     name: str
     summary: str
@@ -135,11 +138,11 @@ RECIPES: dict[str, Recipe] = {
                 f"policy.stages={_STAGES_64PX_8X8}",
                 "policy.max_spatial_tokens=128",
                 "policy.aux_target=true",
+                "aux_target_weight=0.3",
             ),
             train_sets=(
                 "lr_policy=1e-3",
                 "lr_vlm=1e-3",
-                "aux_target_weight=0.3",
                 "warmup_steps=200",
                 "aug_shift=4",
                 "val_every=1000",

@@ -18,6 +18,25 @@ def test_every_recipe_builds_valid_configs(name):
     assert r.eval_episodes >= 1 and all(k >= 1 for k in r.eval_intervals)
 
 
+@pytest.mark.parametrize("name", ["cpu", "gpu"])
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--preset", "base"],
+        ["--model-api", "toy", "--preset", "toy"],
+        ["--model-api", "hirt_jax.models.state_policy", "--preset", "mlp", "--variant", "state"],
+    ],
+)
+def test_a_recipe_on_another_model_keeps_only_settings_that_model_takes(name, flags):
+    """A recipe's model overrides, and the training settings that need its model (the gpu
+    recipe's auxiliary target loss needs its aux head), apply to its own model only."""
+    from hirt_jax.cli.train import parse_args as parse
+
+    a = parse(["--recipe", name, *flags])
+    _, tcfg = TC.make_configs(TC.model_api(a.model_api), a.preset, a.variant, a.recipe_sets)
+    assert tcfg.aux_target_weight == 0.0
+
+
 def test_unknown_recipe_is_refused():
     with pytest.raises(ValueError, match="unknown recipe 'nope'; choose one of cpu"):
         RC.get_recipe("nope")

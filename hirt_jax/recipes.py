@@ -127,7 +127,7 @@ RECIPES: dict[str, Recipe] = {
             summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task, "
             "an 8 x 8 policy feature map and the auxiliary target loss, the VLM base frozen without "
             "LoRA (its pooling and projection train at 1e-3), 8,000 steps x 256 "
-            "(record ~2 min, train ~4 min)",
+            "(record ~2 min, train ~5 min)",
             tasks=("reach", "button", "push"),
             episodes_per_task=1000,
             image_size=64,

@@ -1,10 +1,12 @@
 """Record scripted-expert demos into the chunked HDF5 container (envs_mjx/recording.py).
 
     python -m envs_mjx.record --tasks all --episodes-per-task 50 --split seen --out DIR
+    python -m envs_mjx.record --tasks reach,button,push --episodes-per-task 1000,push=4000 --out DIR
     python -m envs_mjx.record --gif DIR --out docs/demos        # export GIFs of a dataset
 
 Attempt i of a task uses seed `--seed-base + i` (default `seeds.DEMO_SEED_BASE`), in batches
-of --batch envs; successful episodes are kept until the task has --episodes-per-task of them.
+of --batch envs; successful episodes are kept until the task has --episodes-per-task of them
+(one count for every task, or N,FAMILY=M,... for more of some families).
 A killed run leaves only whole shards, and a rerun of the same command skips them; the same
 command gives the same bytes.
 """
@@ -31,7 +33,11 @@ from envs_mjx.tasks import SPLITS, resolve_tasks
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="all", help="'all' or comma list, e.g. button,pick_place/red/green")
-    p.add_argument("--episodes-per-task", type=int, default=50)
+    p.add_argument(
+        "--episodes-per-task",
+        default="50",
+        help="successful episodes per task: N, or N,FAMILY=M,... for M of FAMILY's tasks (default 50)",
+    )
     p.add_argument("--split", default="seen", choices=SPLITS)
     p.add_argument("--out", required=True)
     p.add_argument("--batch", type=int, default=16, help="envs per jitted batch (= attempts per shard)")

@@ -2,16 +2,17 @@
 the command line is `python -m envs_mjx.record` (envs_mjx/record.py).
 
     meta = record(["reach/red", "button"], episodes_per_task=50, split="seen", out=DIR)
+    meta = record(["reach", "push"], episodes_per_task="1000,push=4000", split="seen", out=DIR)
 
 Per task, attempts run in batches of `batch` envs (one jitted vmap of a loop that ends when
 the batch's last episode is done); attempt i uses seed `seed_base + i` (default
 `seeds.DEMO_SEED_BASE`; evaluation uses the disjoint ranges from `seeds.EVAL_SEED_BASE` on).
 Successful episodes are kept, cut at the step the task succeeded, until the task has
-`episodes_per_task` of them. Batch j of task k is shard `shard-{k * 1000 + j:05d}.h5`,
-written to a temp file and renamed, and meta.json is rewritten (also atomically) after every
-shard: a killed run leaves only whole shards and a rerun of the same command skips them. The
-same command gives the same bytes (no timestamps in the HDF5 files, deterministic seeds and
-batch composition).
+its count of them (`tasks.episode_counts`: one for every task, or per family). Batch j of
+task k is shard `shard-{k * 1000 + j:05d}.h5`, written to a temp file and renamed, and
+meta.json is rewritten (also atomically) after every shard: a killed run leaves only whole
+shards and a rerun of the same command skips them. The same command gives the same bytes (no
+timestamps in the HDF5 files, deterministic seeds and batch composition).
 
 Step t of an episode stores the observation before action t: front/wrist frames, the
 flattened privileged state (keys sorted; layout in meta["state_layout"], zero-padded to
@@ -38,6 +39,7 @@ from envs_mjx._paths import dir_problem
 from envs_mjx.console import progress_bar
 from envs_mjx.env import EnvConfig, make_env
 from envs_mjx.seeds import DEMO_SEED_BASE, EVAL_SEED_BASE, check_demo_seeds
+from envs_mjx.tasks import episode_counts, episodes_meta
 
 SHARDS_PER_TASK = 1000
 MAX_ATTEMPTS_FACTOR = 4  # give up on a task after this many attempts per wanted episode
@@ -167,7 +169,7 @@ def compile_batch_fns(
 
 def record(
     tasks: list[str],
-    episodes_per_task: int,
+    episodes_per_task: int | str,
     split: str,
     out: str,
     batch: int = 16,
@@ -177,7 +179,8 @@ def record(
     action_noise: float = 0.0,
     log=print,
 ) -> dict:
-    """Record (or resume) a dataset; returns the final meta dict. action_noise: std (m) of
+    """Record (or resume) a dataset; returns the final meta dict. episodes_per_task: an int
+    or a per-family spec (`envs_mjx.tasks.episode_counts`). action_noise: std (m) of
     the DART noise added to the executed Δxyz (labels stay clean; see make_batch_fn).
     progress: a bar on a terminal, periodic lines otherwise; log: where the per-task lines
     go (None: nowhere)."""
@@ -186,14 +189,16 @@ def record(
         raise ValueError("record needs EnvConfig(render=True): demos store camera frames")
     if cfg.instructions == "heldout":
         raise ValueError("demos never use the held-out paraphrases (EnvConfig.instructions='heldout'); record 'train'")
-    if episodes_per_task < 1 or batch < 1:
-        raise ValueError("--episodes-per-task and --batch must be >= 1")
+    counts = episode_counts(tasks, episodes_per_task)
+    if batch < 1:
+        raise ValueError("--batch must be >= 1")
     if not 0.0 <= action_noise <= cfg.max_delta:
         raise ValueError(f"--action-noise {action_noise} must be in [0, max_delta = {cfg.max_delta}] m")
-    max_attempts = episodes_per_task * MAX_ATTEMPTS_FACTOR
-    check_demo_seeds(seed_base, max_attempts)
-    if -(-max_attempts // batch) > SHARDS_PER_TASK:
-        raise ValueError(f"too many shards per task; raise --batch above {max_attempts // SHARDS_PER_TASK}")
+    max_attempts = {t: n * MAX_ATTEMPTS_FACTOR for t, n in counts.items()}
+    most = max(max_attempts.values())
+    check_demo_seeds(seed_base, most)
+    if -(-most // batch) > SHARDS_PER_TASK:
+        raise ValueError(f"too many shards per task; raise --batch above {most // SHARDS_PER_TASK}")
     if problem := dir_problem(out):
         raise ValueError(f"--out {out}: {problem}")
     os.makedirs(out, exist_ok=True)
@@ -206,7 +211,7 @@ def record(
         "format_version": ds.FORMAT_VERSION,
         "tasks": tasks,
         "split": split,
-        "episodes_per_task": episodes_per_task,
+        "episodes_per_task": episodes_meta(counts),
         "batch": batch,
         "seed_base": seed_base,
         "env_config": cfg.to_dict(),
@@ -235,13 +240,14 @@ def record(
     done = existing_shards(out, meta["config_hash"], cfg.image_size, state_dim)
     shards: list[str] = []
     meta.update(shards=shards, n_steps=0, n_episodes=0, complete=False)
-    todo = [t for k, t in enumerate(tasks) if _needs_recording(k, done, episodes_per_task, batch, max_attempts)]
+    todo = [t for k, t in enumerate(tasks) if _needs_recording(k, done, counts[t], batch, max_attempts[t])]
     fns = compile_batch_fns(todo, split, cfg, state_dim, float(action_noise), batch, log=log)
-    bar = progress_bar(total=episodes_per_task * len(tasks), desc="record", unit="ep", enabled=progress, log=log)
+    bar = progress_bar(total=sum(counts.values()), desc="record", unit="ep", enabled=progress, log=log)
     for k, task in enumerate(tasks):
         env, got, t0 = envs[task], 0, time.time()
+        wanted, attempts = counts[task], max_attempts[task]
         for j in range(SHARDS_PER_TASK):
-            if got >= episodes_per_task or j * batch >= max_attempts:
+            if got >= wanted or j * batch >= attempts:
                 break
             name = ds.SHARD_FMT.format(k * SHARDS_PER_TASK + j)
             path = os.path.join(out, name)
@@ -251,7 +257,7 @@ def record(
                 seeds = seed_base + j * batch + np.arange(batch)
                 traj, length, success, tinfo = jax.device_get(fns[task](ds.episode_keys(seeds)))
                 eps = []
-                for i in np.flatnonzero(success)[: episodes_per_task - got]:
+                for i in np.flatnonzero(success)[: wanted - got]:
                     L = int(length[i])
                     info_i = jax.tree_util.tree_map(lambda x: x[i], tinfo)
                     eps.append(
@@ -276,9 +282,9 @@ def record(
             ds.write_atomic_json(mpath, meta)
             bar.update(n_ep)
         bar.write(f"{task}: {got} episodes ({time.time() - t0:.0f} s)")
-        if got < episodes_per_task:
+        if got < wanted:
             print(
-                f"warning: {task}: only {got}/{episodes_per_task} successful episodes in {max_attempts} attempts",
+                f"warning: {task}: only {got}/{wanted} successful episodes in {attempts} attempts",
                 file=sys.stderr,
             )
     bar.close()

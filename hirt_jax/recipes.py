@@ -44,7 +44,7 @@ class Recipe:
     name: str
     summary: str
     tasks: tuple[str, ...]
-    episodes_per_task: int
+    episodes_per_task: int | str  # or per family, "1000,push=4000" (envs_mjx.tasks.episode_counts)
     image_size: int
     action_noise: float = 0.0
     front_view: str = "scene"  # envs_mjx.env.EnvConfig.front_view of the recorded demos

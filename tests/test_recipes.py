@@ -1,5 +1,6 @@
 """Named recipes: valid configs for their own model, and train.py fills left-out flags from them."""
 
+import dataclasses
 import os
 
 import pytest
@@ -104,6 +105,12 @@ def test_default_demos_of_another_recipe_setting_are_refused_and_kept(tmp_path):
     ensure_demos(str(d), True, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
     (d / "meta.json").write_text(json.dumps(meta))
     ensure_demos(str(d), False, r, list(r.tasks), r.episodes_per_task, log=lambda *a, **k: None)
+    # per-family counts: compared task by task
+    more = dataclasses.replace(r, episodes_per_task="128,button=256")
+    with pytest.raises(SystemExit, match="128 demos per task, not the cpu recipe's reach 128, button 256"):
+        ensure_demos(str(d), True, more, list(r.tasks), more.episodes_per_task, log=lambda *a, **k: None)
+    (d / "meta.json").write_text(json.dumps({**meta, "episodes_per_task": {"reach": 128, "button": 256}}))
+    ensure_demos(str(d), True, more, list(r.tasks), more.episodes_per_task, log=lambda *a, **k: None)
 
 
 def test_train_cli_tasks_all_resolves_every_family_into_its_own_demos_dir(tmp_path):
@@ -121,5 +128,8 @@ def test_train_cli_tasks_all_resolves_every_family_into_its_own_demos_dir(tmp_pa
     assert r.data_dir_for(["pick_place/red/green"], a.all_tasks) == os.path.join("demos", "gpu-pick_place-red-green")
     bad = parse_args(["--tasks", "reach,lift", "--eval-episodes", "0", "--out", str(tmp_path / "run")])
     with pytest.raises(SystemExit, match="--tasks: .*lift"):
+        check_args(bad)
+    bad = parse_args(["--episodes", "100,psh=400", "--eval-episodes", "0", "--out", str(tmp_path / "run")])
+    with pytest.raises(SystemExit, match="--episodes: episodes per task '100,psh=400': unknown task family 'psh'"):
         check_args(bad)
     assert not (tmp_path / "run").exists()

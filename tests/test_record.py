@@ -18,7 +18,7 @@ def test_record_load_deterministic_resume(tmp_path):
     cfg = EnvConfig(image_size=16)
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
     meta = record(["dynamic_reach"], 2, "seen", a, batch=2, cfg=cfg, progress=False)
-    assert meta["complete"] and meta["n_episodes"] == 2
+    assert meta["complete"] and meta["n_episodes"] == 2 and meta["episodes_per_task"] == 2
     d = ds.load(a)
     assert d.front.shape[1:] == (16, 16, 3) and d.front.dtype == np.uint8
     assert d.state.shape == (d.n_steps, meta["state_dim"]) and d.action.shape == (d.n_steps, 4)
@@ -33,6 +33,17 @@ def test_record_load_deterministic_resume(tmp_path):
     assert _files(a) == before
     record(["dynamic_reach"], 2, "seen", b, batch=2, cfg=cfg, progress=False)
     assert _files(b) == before  # same command -> same bytes
+
+
+def test_per_family_counts_record_that_many_of_each_task(tmp_path):
+    cfg = EnvConfig(image_size=16)
+    out = str(tmp_path / "d")
+    meta = record(["dynamic_reach", "reach"], "1,reach=3", "seen", out, batch=3, cfg=cfg, progress=False)
+    assert meta["episodes_per_task"] == {"dynamic_reach": 1, "reach": 3} and meta["n_episodes"] == 4
+    assert sorted(ds.load(out).ep_task) == ["dynamic_reach", "reach", "reach", "reach"]
+    uniform = record(["dynamic_reach"], "2", "seen", str(tmp_path / "u"), batch=2, cfg=cfg, progress=False)
+    same = record(["dynamic_reach"], 2, "seen", str(tmp_path / "i"), batch=2, cfg=cfg, progress=False)
+    assert uniform["config_hash"] == same["config_hash"]  # one count keeps the hash it always had
 
 
 def test_action_noise_keeps_clean_labels(tmp_path):

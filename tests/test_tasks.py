@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import jax
 
-from envs_mjx.tasks import FAMILIES, parse_task
+from envs_mjx.tasks import FAMILIES, episode_counts, episodes_meta, parse_task
 from envs_mjx.tasks import _common as C
 
 MINE = ("button", "pick_place", "dynamic_pick", "dynamic_reach")
@@ -21,6 +21,23 @@ def test_registered_and_listed():
     for f in MINE:
         assert f in FAMILIES and f in text
         assert len(FAMILIES[f].instruction_templates) >= 3
+
+
+def test_episode_counts_give_one_count_or_more_to_named_families():
+    tasks = ["reach", "push", "pick_place/red/green", "pick_place"]
+    assert episode_counts(tasks, 5) == dict.fromkeys(tasks, 5)
+    got = episode_counts(tasks, "5, push=9, pick_place=7, pick_place/red/green=8, button=3")
+    assert got == {"reach": 5, "push": 9, "pick_place/red/green": 8, "pick_place": 7}  # task beats family
+    assert episodes_meta(got) == got and episodes_meta(episode_counts(tasks, "4")) == 4
+    for bad, words in (
+        ("lots", "want N or N,FAMILY=M"),
+        ("5,push", "want N or N,FAMILY=M"),
+        ("5,psh=3", "unknown task family 'psh'"),
+        ("0", "every task asks for 0"),
+        ("5,push=-1", "push asks for -1"),
+    ):
+        with pytest.raises(ValueError, match=words):
+            episode_counts(tasks, bad)
 
 
 @pytest.mark.parametrize("split", ["seen", "unseen-scene", "unseen-combo"])

@@ -33,6 +33,8 @@ __all__ = [
     "parse_task",
     "register",
     "describe",
+    "episode_counts",
+    "episodes_meta",
     "resolve_tasks",
 ]
 
@@ -45,6 +47,44 @@ def resolve_tasks(spec: str) -> list[str]:
     for t in tasks:
         parse_task(t)
     return tasks
+
+
+def episode_counts(tasks: list[str], episodes: int | str) -> dict[str, int]:
+    """{task: successful episodes to record} from `episodes`: an int for every task, or the
+    command line's "N,FAMILY=M,...": N for every task, M for the tasks of FAMILY (or for
+    exactly the task named, e.g. pick_place/red/green=M, which wins over its family). A family
+    named but absent from `tasks` is ignored, so one spec serves any task list; a malformed
+    spec, an unknown family or a count below 1 raises ValueError naming it."""
+    if isinstance(episodes, int):
+        default, extra = int(episodes), {}
+    else:
+        spec = str(episodes)
+        head, *rest = [p.strip() for p in spec.split(",")]
+        try:
+            default = int(head)
+            extra = {}
+            for item in rest:
+                key, n = item.split("=")
+                extra[key.strip()] = int(n)
+        except ValueError:
+            raise ValueError(f"episodes per task {spec!r}: want N or N,FAMILY=M,... (e.g. 1000,push=4000)") from None
+        for key in extra:
+            try:
+                parse_task(key)
+            except ValueError as e:
+                raise ValueError(f"episodes per task {spec!r}: {e}") from None
+    for key, n in {"every task": default, **extra}.items():
+        if n < 1:
+            raise ValueError(f"episodes per task: {key} asks for {n}; want >= 1")
+    return {t: extra.get(t, extra.get(t.split("/")[0], default)) for t in tasks}
+
+
+def episodes_meta(counts: dict[str, int]) -> int | dict[str, int]:
+    """What meta.json's "episodes_per_task" holds: one int when every task has the same count
+    (so such a recording's config hash is the same as before per-task counts existed), else
+    {task: count}."""
+    values = set(counts.values())
+    return values.pop() if len(values) == 1 else dict(counts)
 
 
 def describe() -> str:

@@ -56,9 +56,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     p.add_argument(
         "--episodes",
-        type=int,
         default=None,
-        help="episodes per task to record when the default data is missing (default: the recipe's)",
+        help="episodes per task to record when the default data is missing: N, or N,FAMILY=M,... "
+        "(default: the recipe's)",
     )
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
     p.add_argument(
@@ -146,14 +146,14 @@ def check_args(args) -> tuple[int, ...]:
     Returns the VLM intervals of the final evaluation (() when it is skipped)."""
     from envs_mjx._paths import dir_problem
 
-    for flag, v in (("--steps", args.steps), ("--batch-size", args.batch_size), ("--episodes", args.episodes)):
+    for flag, v in (("--steps", args.steps), ("--batch-size", args.batch_size)):
         if v is not None and v < 1:
             _fail(f"{flag} {v}: want an integer >= 1")
     if args.eval_episodes < 0:
         _fail(f"--eval-episodes {args.eval_episodes}: want an integer >= 1, or 0 to skip the final evaluation")
     args.task_list = [t.strip() for t in args.tasks.split(",") if t.strip()]
     try:
-        from envs_mjx.tasks import FAMILIES, resolve_tasks
+        from envs_mjx.tasks import FAMILIES, episode_counts, resolve_tasks
     except ImportError:  # no simulator: --data names the demos, the list stays as given
         args.all_tasks = ()
     else:
@@ -161,6 +161,10 @@ def check_args(args) -> tuple[int, ...]:
             args.task_list = resolve_tasks(args.tasks)
         except ValueError as e:
             _fail(f"--tasks: {e}")
+        try:
+            episode_counts(args.task_list, args.episodes)
+        except ValueError as e:
+            _fail(f"--episodes: {e}")
         args.all_tasks = tuple(sorted(FAMILIES))
     out = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")
     if problem := dir_problem(out):
@@ -181,7 +185,12 @@ def check_args(args) -> tuple[int, ...]:
         _fail(f"final evaluation (--eval-intervals / --eval-episodes): {e}")
 
 
-def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episodes: int) -> str | None:
+def _counts_words(x) -> str:
+    """A meta.json "episodes_per_task" (an int, or {task: n}) as words."""
+    return ", ".join(f"{t} {n}" for t, n in x.items()) if isinstance(x, dict) else str(x)
+
+
+def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episodes: int | str) -> str | None:
     """What differs between a demos dir's meta.json and the demos the recipe records (tasks,
     episodes per task, image size, DART noise, front view), as words, or None."""
     if "tasks" not in meta and "episodes_per_task" not in meta:  # a meta from before these fields
@@ -190,8 +199,12 @@ def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episo
     noise = float(meta.get("action_noise", 0.0))  # absent when 0
     if have_tasks != sorted(tasks):
         return f"demos of {', '.join(have_tasks) or 'no tasks'}, not of {', '.join(tasks)}"
-    if meta.get("episodes_per_task") != episodes:
-        return f"{meta.get('episodes_per_task')} demos per task, not the {recipe.name} recipe's {episodes}"
+    from envs_mjx.tasks import episode_counts, episodes_meta
+
+    want = episodes_meta(episode_counts(tasks, episodes))
+    if meta.get("episodes_per_task") != want:
+        have = _counts_words(meta.get("episodes_per_task"))
+        return f"{have} demos per task, not the {recipe.name} recipe's {_counts_words(want)}"
     if meta.get("image_size") != recipe.image_size:
         return f"{meta.get('image_size')} px demos, not the {recipe.name} recipe's {recipe.image_size} px"
     if noise != recipe.action_noise:
@@ -203,7 +216,13 @@ def recipe_demos_mismatch(meta: dict, recipe: RC.Recipe, tasks: list[str], episo
 
 
 def ensure_demos(
-    path: str, default: bool, recipe: RC.Recipe, tasks: list[str], episodes: int, log=print, progress: bool = True
+    path: str,
+    default: bool,
+    recipe: RC.Recipe,
+    tasks: list[str],
+    episodes: int | str,
+    log=print,
+    progress: bool = True,
 ) -> None:
     """Record the recipe's demos (at its image size and DART noise) when they are missing;
     only for the default data dir."""
@@ -228,11 +247,13 @@ def ensure_demos(
     try:
         from envs_mjx import dataset, recording
         from envs_mjx.env import EnvConfig
+        from envs_mjx.tasks import episode_counts
     except ImportError as e:
         _fail(f"demos {path!r} are missing and envs_mjx.recording is unavailable ({e})")
+    counts = episode_counts(tasks, episodes)
     log(
-        f"recording the {recipe.name} recipe's demos into {path} ({', '.join(tasks)}; {episodes} "
-        f"episodes each, {recipe.image_size} px) ...",
+        f"recording the {recipe.name} recipe's demos into {path} (episodes: "
+        f"{', '.join(f'{t} {n}' for t, n in counts.items())}; {recipe.image_size} px) ...",
         flush=True,
     )
     t0 = time.perf_counter()
@@ -243,7 +264,7 @@ def ensure_demos(
             episodes,
             "seen",
             path,
-            batch=min(recipe.record_batch, episodes),
+            batch=min(recipe.record_batch, max(counts.values())),
             cfg=cfg,
             progress=progress,
             log=log,

@@ -9,7 +9,8 @@
 # missing from $W is unpacked from there (as trained) before the first phase (its best step
 # only: the learning curve needs the run where it trained).
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
-#   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push), EPS demos per task (1000; per family: 1000,push=4000),
+#   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push),
+#        EPS demos per task (1000; more of some families: 1000,push=4000),
 #        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view), ACTION_NOISE
 #        DART noise std (m) of the demos (0),
 #        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),

@@ -27,7 +27,7 @@ from envs_mjx.console import add_verbosity_args, apply_verbosity
 from envs_mjx.env import EnvConfig
 from envs_mjx.panda import FRONT_VIEWS
 from envs_mjx.recording import export_gifs, record
-from envs_mjx.tasks import SPLITS, resolve_tasks
+from envs_mjx.tasks import SPLITS, episode_counts, resolve_tasks
 
 
 def main(argv=None) -> int:
@@ -78,6 +78,7 @@ def main(argv=None) -> int:
                 print(path)
             return 0
         tasks = resolve_tasks(a.tasks)
+        episode_counts(tasks, a.episodes_per_task, "--episodes-per-task")  # bad counts: before any work
         t0 = time.time()
         meta = record(
             tasks,

@@ -124,12 +124,12 @@ def existing_shards(out: str, config_hash: str, image_size: int, state_dim: int)
     return found
 
 
-def _needs_recording(k: int, done: dict, episodes_per_task: int, batch: int, max_attempts: int) -> bool:
-    """Whether task number k has a shard left to record (the record loop's walk over its
-    shards, on the finished ones only)."""
+def _needs_recording(k: int, done: dict, wanted: int, batch: int, max_attempts: int) -> bool:
+    """Whether task number k, which wants `wanted` episodes, has a shard left to record (the
+    record loop's walk over its shards, on the finished ones only)."""
     got = 0
     for j in range(SHARDS_PER_TASK):
-        if got >= episodes_per_task or j * batch >= max_attempts:
+        if got >= wanted or j * batch >= max_attempts:
             return False
         name = ds.SHARD_FMT.format(k * SHARDS_PER_TASK + j)
         if name not in done:

@@ -130,6 +130,6 @@ def test_train_cli_tasks_all_resolves_every_family_into_its_own_demos_dir(tmp_pa
     with pytest.raises(SystemExit, match="--tasks: .*lift"):
         check_args(bad)
     bad = parse_args(["--episodes", "100,psh=400", "--eval-episodes", "0", "--out", str(tmp_path / "run")])
-    with pytest.raises(SystemExit, match="--episodes: episodes per task '100,psh=400': unknown task family 'psh'"):
+    with pytest.raises(SystemExit, match="--episodes 100,psh=400: unknown task family 'psh'"):
         check_args(bad)
     assert not (tmp_path / "run").exists()

@@ -33,17 +33,20 @@ def test_record_load_deterministic_resume(tmp_path):
     assert _files(a) == before
     record(["dynamic_reach"], 2, "seen", b, batch=2, cfg=cfg, progress=False)
     assert _files(b) == before  # same command -> same bytes
+    record(["dynamic_reach"], "2", "seen", b, batch=2, cfg=cfg, progress=False)  # the CLI's "2": same hash
+    assert _files(b) == before
 
 
 def test_per_family_counts_record_that_many_of_each_task(tmp_path):
-    cfg = EnvConfig(image_size=16)
     out = str(tmp_path / "d")
-    meta = record(["dynamic_reach", "reach"], "1,reach=3", "seen", out, batch=3, cfg=cfg, progress=False)
-    assert meta["episodes_per_task"] == {"dynamic_reach": 1, "reach": 3} and meta["n_episodes"] == 4
-    assert sorted(ds.load(out).ep_task) == ["dynamic_reach", "reach", "reach", "reach"]
-    uniform = record(["dynamic_reach"], "2", "seen", str(tmp_path / "u"), batch=2, cfg=cfg, progress=False)
-    same = record(["dynamic_reach"], 2, "seen", str(tmp_path / "i"), batch=2, cfg=cfg, progress=False)
-    assert uniform["config_hash"] == same["config_hash"]  # one count keeps the hash it always had
+    cfg = EnvConfig(image_size=16)
+    tasks, counts = ["dynamic_reach", "dynamic_reach/red"], "1,dynamic_reach/red=2"
+    meta = record(tasks, counts, "seen", out, batch=2, cfg=cfg, progress=False)
+    assert meta["episodes_per_task"] == {"dynamic_reach": 1, "dynamic_reach/red": 2} and meta["n_episodes"] == 3
+    assert sorted(ds.load(out).ep_task) == ["dynamic_reach", "dynamic_reach/red", "dynamic_reach/red"]
+    before = _files(out)
+    record(tasks, counts, "seen", out, batch=2, cfg=cfg, progress=False)
+    assert _files(out) == before  # resumed: every shard kept
 
 
 def test_action_noise_keeps_clean_labels(tmp_path):

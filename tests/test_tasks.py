@@ -32,6 +32,8 @@ def test_episode_counts_give_one_count_or_more_to_named_families():
     for bad, words in (
         ("lots", "want N or N,FAMILY=M"),
         ("5,push", "want N or N,FAMILY=M"),
+        ("5,push=3,push=4", "push is named twice"),
+        (True, "want N or N,FAMILY=M"),
         ("5,psh=3", "unknown task family 'psh'"),
         ("0", "every task asks for 0"),
         ("5,push=-1", "push asks for -1"),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import re
 
 from envs_mjx.tasks.base import (
     COLOUR_NAMES,
@@ -49,33 +50,37 @@ def resolve_tasks(spec: str) -> list[str]:
     return tasks
 
 
-def episode_counts(tasks: list[str], episodes: int | str) -> dict[str, int]:
+def episode_counts(tasks: list[str], episodes: int | str, name: str = "episodes per task") -> dict[str, int]:
     """{task: successful episodes to record} from `episodes`: an int for every task, or the
     command line's "N,FAMILY=M,...": N for every task, M for the tasks of FAMILY (or for
     exactly the task named, e.g. pick_place/red/green=M, which wins over its family). A family
-    named but absent from `tasks` is ignored, so one spec serves any task list; a malformed
-    spec, an unknown family or a count below 1 raises ValueError naming it."""
+    or task named but absent from `tasks` is ignored, so one spec serves any task list; a
+    malformed spec, a key named twice, an unknown family or a count below 1 raises ValueError
+    naming it (and `name`, e.g. the command line's flag)."""
+    if isinstance(episodes, bool):
+        raise ValueError(f"{name} {episodes}: want N or N,FAMILY=M,... (e.g. 1000,push=4000)")
     if isinstance(episodes, int):
-        default, extra = int(episodes), {}
+        default, extra = episodes, {}
     else:
         spec = str(episodes)
         head, *rest = [p.strip() for p in spec.split(",")]
-        try:
-            default = int(head)
-            extra = {}
-            for item in rest:
-                key, n = item.split("=")
-                extra[key.strip()] = int(n)
-        except ValueError:
-            raise ValueError(f"episodes per task {spec!r}: want N or N,FAMILY=M,... (e.g. 1000,push=4000)") from None
+        pairs = [[x.strip() for x in item.split("=")] for item in rest]
+        number = re.compile(r"-?[0-9]+")
+        if not number.fullmatch(head) or any(len(kv) != 2 or not number.fullmatch(kv[1]) for kv in pairs):
+            raise ValueError(f"{name} {spec}: want N or N,FAMILY=M,... (e.g. 1000,push=4000)")
+        default, extra = int(head), {}
+        for key, n in pairs:
+            if key in extra:
+                raise ValueError(f"{name} {spec}: {key} is named twice")
+            extra[key] = int(n)
         for key in extra:
             try:
                 parse_task(key)
             except ValueError as e:
-                raise ValueError(f"episodes per task {spec!r}: {e}") from None
+                raise ValueError(f"{name} {spec}: {e}") from None
     for key, n in {"every task": default, **extra}.items():
         if n < 1:
-            raise ValueError(f"episodes per task: {key} asks for {n}; want >= 1")
+            raise ValueError(f"{name} {episodes}: {key} asks for {n}; want >= 1")
     return {t: extra.get(t, extra.get(t.split("/")[0], default)) for t in tasks}
 
 

@@ -162,9 +162,9 @@ def check_args(args) -> tuple[int, ...]:
         except ValueError as e:
             _fail(f"--tasks: {e}")
         try:
-            episode_counts(args.task_list, args.episodes)
+            episode_counts(args.task_list, args.episodes, "--episodes")
         except ValueError as e:
-            _fail(f"--episodes: {e}")
+            _fail(str(e))
         args.all_tasks = tuple(sorted(FAMILIES))
     out = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")
     if problem := dir_problem(out):
@@ -252,8 +252,8 @@ def ensure_demos(
         _fail(f"demos {path!r} are missing and envs_mjx.recording is unavailable ({e})")
     counts = episode_counts(tasks, episodes)
     log(
-        f"recording the {recipe.name} recipe's demos into {path} (episodes: "
-        f"{', '.join(f'{t} {n}' for t, n in counts.items())}; {recipe.image_size} px) ...",
+        f"recording the {recipe.name} recipe's demos into {path} (episodes: {_counts_words(counts)}; "
+        f"{recipe.image_size} px) ...",
         flush=True,
     )
     t0 = time.perf_counter()

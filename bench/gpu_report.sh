@@ -81,7 +81,7 @@ evaluate() {
 curve() {
   [ -f "$W/curve/learning_curve.json" ] || timeout "$1" python -m hirt_jax.experiments.learning_curve \
     --run "$W/runs/$CURVE_RUN" --episodes "$EVAL_EPS" --out "$W/curve" \
-    --title "HiRT tiny, gpu recipe, $TASKS, $EPS demos/task" > "$W/logs/curve.log" 2>&1
+    --title "HiRT tiny, gpu recipe, $TASKS, demos per task $EPS" > "$W/logs/curve.log" 2>&1
   tail -5 "$W/logs/curve.log"; el curve
 }
 py_ckpt() { python -c "import sys; from envs_mjx import runtime; runtime.setup(); from hirt_jax import checkpoint as C; print(getattr(C, sys.argv[1])(*sys.argv[2:]))" "$@"; }

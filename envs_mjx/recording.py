@@ -82,8 +82,8 @@ def make_batch_fn(env, state_dim: int, action_noise: float = 0.0):
 
 
 # Built once per process and setup: a second `record` call of the same setup (a resume, a
-# second dataset, the tests) reuses the env and the traced program instead of tracing MJX
-# again (tens of seconds on 2 cores).
+# second dataset, the tests) reuses the env and the compiled program instead of tracing and
+# compiling MJX again (tens of seconds on 2 cores).
 @functools.lru_cache(maxsize=8)
 def _cached_env(task: str, split: str, cfg: EnvConfig):
     return make_env(task, split, cfg)
@@ -92,6 +92,12 @@ def _cached_env(task: str, split: str, cfg: EnvConfig):
 @functools.lru_cache(maxsize=8)
 def _cached_batch_fn(task: str, split: str, cfg: EnvConfig, state_dim: int, action_noise: float):
     return make_batch_fn(_cached_env(task, split, cfg), state_dim, action_noise)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_batch_fn(task: str, split: str, cfg: EnvConfig, state_dim: int, action_noise: float, batch: int):
+    keys = ds.episode_keys(np.arange(batch))
+    return _cached_batch_fn(task, split, cfg, state_dim, action_noise).lower(keys).compile()
 
 
 def env_hash_payload(env) -> dict:
@@ -153,12 +159,11 @@ def compile_batch_fns(
     compilation runs outside it, so tasks' compilations overlap."""
     if not tasks:
         return {}
-    keys = ds.episode_keys(np.arange(batch))
     n = runtime.compile_workers(len(tasks), workers)
     t0 = time.perf_counter()
 
     def compile_one(task):
-        return _cached_batch_fn(task, split, cfg, state_dim, action_noise).lower(keys).compile()
+        return _compiled_batch_fn(task, split, cfg, state_dim, action_noise, batch)
 
     with ThreadPoolExecutor(n) as ex:
         out = dict(zip(tasks, ex.map(compile_one, tasks)))

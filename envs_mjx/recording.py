@@ -90,14 +90,9 @@ def _cached_env(task: str, split: str, cfg: EnvConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_batch_fn(task: str, split: str, cfg: EnvConfig, state_dim: int, action_noise: float):
-    return make_batch_fn(_cached_env(task, split, cfg), state_dim, action_noise)
-
-
-@functools.lru_cache(maxsize=8)
 def _compiled_batch_fn(task: str, split: str, cfg: EnvConfig, state_dim: int, action_noise: float, batch: int):
     keys = ds.episode_keys(np.arange(batch))
-    return _cached_batch_fn(task, split, cfg, state_dim, action_noise).lower(keys).compile()
+    return make_batch_fn(_cached_env(task, split, cfg), state_dim, action_noise).lower(keys).compile()
 
 
 def env_hash_payload(env) -> dict:

@@ -93,6 +93,8 @@ def bench(
             api, preset, variant, list(sets), steps=10_000, batch_size=batch, val_fraction=0.0, data_on_device=path
         )
         s = TL.build(api, mcfg, tcfg, demos)
+        state = TL.init_state(s)
+        s = TL.with_vlm_cache(s, state["params"])  # --set vlm_cache=true: the VLM's features per frame
         res["data_mb"] = round(s.data_bytes / 2**20, 1)
         log(f"{path}: built ({res['data_mb']} MB of data) at {el()}")
         T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
@@ -117,7 +119,6 @@ def bench(
         log(f"{path}: data path timed at {el()}")
         # full train step
         # One ahead-of-time compile serves the cost analysis and the timed steps.
-        state = TL.init_state(s)
         data = s.arrays_dev if path == "device" else _first_batch(s)
         t0 = time.perf_counter()
         lowered = s.step_jit.lower(state, data, jnp.int32(0), s.stats_dev)  # the training's program and options

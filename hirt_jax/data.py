@@ -366,17 +366,19 @@ def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",))
     (the models' `use_front` layout); ("state",) -> [B,T,F]. Also returns frame_mask [B,T],
     image [B,H,W,3], tokens [B,L], action [B,4], aux_target [B,3] when arrays hold it
     (`aux_targets`), and action_chunk [B,C,4] / chunk_mask [B,C] when they hold those
-    (`action_chunks`)."""
+    (`action_chunks`). With the VLM's features cached per frame (arrays vlm_h [N,Nt,W],
+    vlm_valid bool [N,Nt]: `train_lib.vlm_feature_arrays`) the VLM frame's vlm_h [B,Nt,W] and
+    vlm_valid [B,Nt] replace image and tokens."""
     take = lambda a, i: xp.take(a, i, axis=0)
     frames = [take(arrays[v], idx["frame_idx"]) for v in views]
     frames = frames[0] if len(frames) == 1 else xp.concatenate(frames, axis=-1)
-    out = {
-        "frames": frames,
-        "frame_mask": idx["frame_mask"],
-        "image": take(arrays["front"], idx["vlm_idx"]),
-        "tokens": take(arrays["tokens"], idx["ep"]),
-        "action": take(arrays["action"], idx["step_idx"]),
-    }
+    out = {"frames": frames, "frame_mask": idx["frame_mask"], "action": take(arrays["action"], idx["step_idx"])}
+    if "vlm_h" in arrays:
+        out["vlm_h"] = take(arrays["vlm_h"], idx["vlm_idx"])
+        out["vlm_valid"] = take(arrays["vlm_valid"], idx["vlm_idx"])
+    else:
+        out["image"] = take(arrays["front"], idx["vlm_idx"])
+        out["tokens"] = take(arrays["tokens"], idx["ep"])
     if "aux_target" in arrays:
         out["aux_target"] = take(arrays["aux_target"], idx["step_idx"])
     for k in ("action_chunk", "chunk_mask"):
@@ -391,11 +393,12 @@ def gather(arrays: dict, idx: dict, xp=jnp, views: tuple[str, ...] = ("wrist",))
 def augment(key: jax.Array, batch: dict, shift: int, jitter: float) -> dict:
     """Random shift (pad `shift` px by edge replication, crop back; DrQ-style) and colour
     jitter (per-sample brightness / contrast / per-channel gain of strength `jitter`). One
-    draw per sample, shared by its T wrist frames and its front image. uint8 in, uint8 out.
-    shift = 0 and jitter = 0 return the batch unchanged."""
+    draw per sample, shared by its T wrist frames and its front image (when the batch holds
+    one: not with cached VLM features). uint8 in, uint8 out. shift = 0 and jitter = 0 return
+    the batch unchanged."""
     if shift <= 0 and jitter <= 0:
         return batch
-    frames, image = batch["frames"], batch["image"]
+    frames, image = batch["frames"], batch.get("image")
     B, T, H, W, C = frames.shape
     k1, k2, k3, k4 = jax.random.split(key, 4)
     out = dict(batch)
@@ -409,7 +412,7 @@ def augment(key: jax.Array, batch: dict, shift: int, jitter: float) -> dict:
             return jax.lax.dynamic_slice(p, start, img.shape)
 
         frames = jax.vmap(crop)(frames, off)
-        image = jax.vmap(crop)(image, off)
+        image = None if image is None else jax.vmap(crop)(image, off)
     if jitter > 0:
         b = jax.random.uniform(k2, (B, 1, 1, 1), minval=-jitter, maxval=jitter)
         c = jax.random.uniform(k3, (B, 1, 1, 1), minval=1 - jitter, maxval=1 + jitter)
@@ -423,8 +426,10 @@ def augment(key: jax.Array, batch: dict, shift: int, jitter: float) -> dict:
             x = x * jnp.tile(g, (1, 1, 1, x.shape[-1] // 3)).reshape((B,) + (1,) * extra + (1, 1, x.shape[-1]))
             return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)
 
-        frames, image = jit_col(frames, 1), jit_col(image, 0)
-    out["frames"], out["image"] = frames, image
+        frames, image = jit_col(frames, 1), None if image is None else jit_col(image, 0)
+    out["frames"] = frames
+    if image is not None:
+        out["image"] = image
     return out
 
 

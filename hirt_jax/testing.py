@@ -3,6 +3,7 @@ benchmarks: pure jnp, a few thousand parameters, compiled in seconds. `model_api
 (hirt_jax.train_config) names it, and `train.py --model-api toy` trains it.
 
     latent = vlm_latent(cfg, params, image, tokens)            # uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]
+    latent = vlm_pool(cfg, params, *vlm_features(cfg, params, image, tokens))   # its frozen and trained stages
     dxyz, grip = policy_action(cfg, params, frames, mask, latent)
                                                                # uint8 [B,T,H,W,3], bool [B,T] -> f32 [B,3], [B]
     dxyz, grip = policy_chunk(cfg, params, frames, mask, latent)   # -> f32 [B,C,3], [B,C], C = action_chunk
@@ -87,13 +88,27 @@ def _pool(img):  # uint8 [..., H, W, 3] -> f32 [..., 48]
     return x.reshape(*x.shape[:-3], 48)
 
 
-def vlm_latent(cfg, params, image, tokens):
-    p = params["vlm"]
-    emb = jnp.take(p["base"]["tok"], tokens, axis=0)
+def vlm_features(cfg, params, image, tokens):
+    """The frozen stage: (h f32 [B, 1, 56], the pooled image and instruction; valid bool [B, 1])."""
+    emb = jnp.take(params["vlm"]["base"]["tok"], tokens, axis=0)
     m = (tokens != 0)[..., None].astype(emb.dtype)
     txt = (emb * m).sum(1) / jnp.maximum(m.sum(1), 1)
-    h = jnp.concatenate([_pool(image).astype(emb.dtype), txt], -1)
-    return jnp.tanh(h @ p["head"]["w"] + p["head"]["b"])
+    h = jnp.concatenate([_pool(image).astype(emb.dtype), txt], -1)[:, None]
+    return h, jnp.ones(h.shape[:2], bool)
+
+
+def vlm_pool(cfg, params, h, valid):
+    """The trained stage: -> latent f32 [B, latent_dim]."""
+    p = params["vlm"]["head"]
+    return jnp.tanh(h[:, 0] @ p["w"] + p["b"])
+
+
+def vlm_features_frozen(cfg) -> bool:
+    return True  # the embedding table is always frozen
+
+
+def vlm_latent(cfg, params, image, tokens):
+    return vlm_pool(cfg, params, *vlm_features(cfg, params, image, tokens))
 
 
 def policy_action(cfg, params, frames, frame_mask, latent):

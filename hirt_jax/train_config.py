@@ -73,6 +73,13 @@ class TrainConfig:
     # decay ramps as min(ema_decay, (1 + step) / (10 + step)) so early averages are not
     # dominated by the initialisation.
     ema_decay: float = 0.0
+    # Compute the VLM's features (`vlm_features`: ViT -> Q-Former -> LM) once per recorded
+    # frame before the first step, and train the MAP pooling, projection and policy on them.
+    # Needs a VLM whose features train nothing (base frozen, lora.rank=0); the VLM's image is
+    # then the recorded frame unaugmented (aug_shift / aug_jitter still apply to the
+    # policy's frames). The same training otherwise: with augmentation off it equals
+    # vlm_cache=false up to float rounding (tests/test_vlm_cache.py).
+    vlm_cache: bool = False
     data_on_device: str = "auto"  # auto | device | host
     device_data_max_frac: float = 0.5  # 'auto' keeps data on device if it uses < this share
     prefetch: int = 2  # host loader queue depth
@@ -143,7 +150,8 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
     variant, **overrides), config_from_dict(d), init_params, vlm_latent, policy_action,
     trainable_mask, tokenize, policy_action_aux (None where the module has no auxiliary
     target head), policy_chunk (None where its policies predict one action a tick) and
-    policy_logits (None where no policy has a binned head). "toy"
+    policy_logits (None where no policy has a binned head), vlm_features / vlm_pool /
+    vlm_features_frozen (None where the module's latent has no such two stages). "toy"
     is a tiny pure-jnp stand-in with the same contract (hirt_jax.testing). A name outside
     MODEL_APIS raises TrainError."""
     if not isinstance(name, str) or name not in MODEL_APIS:
@@ -168,6 +176,9 @@ def model_api(name: str = "hirt_jax.models") -> types.SimpleNamespace:
         policy_action_aux=getattr(m, "policy_action_aux", None),
         policy_chunk=getattr(m, "policy_chunk", None),
         policy_logits=getattr(m, "policy_logits", None),
+        vlm_features=getattr(m, "vlm_features", None),
+        vlm_pool=getattr(m, "vlm_pool", None),
+        vlm_features_frozen=getattr(m, "vlm_features_frozen", None),
     )
 
 

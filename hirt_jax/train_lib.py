@@ -122,7 +122,10 @@ class BCTerms(NamedTuple):
 def bc_terms(api, mcfg, stats: dict, params, batch: dict, with_aux: bool = False) -> BCTerms:
     """The behaviour-cloning terms of `batch` (see `loss_fn`) per sample and per predicted
     tick (C = 1, or the chunk's C with `action_chunk` in the batch)."""
-    latent = api.vlm_latent(mcfg, params, batch["image"], batch["tokens"])
+    if "vlm_h" in batch:  # the VLM's features cached per frame (TrainConfig.vlm_cache)
+        latent = api.vlm_pool(mcfg, params, batch["vlm_h"], batch["vlm_valid"])
+    else:
+        latent = api.vlm_latent(mcfg, params, batch["image"], batch["tokens"])
     aux = ce = None
     frames, mask = batch["frames"], batch["frame_mask"]
     chunked = "action_chunk" in batch
@@ -166,7 +169,7 @@ class Setup:
     tables: D.Tables
     stats: dict
     on_device: bool
-    arrays_host: dict  # numpy: wrist, front, action, tokens
+    arrays_host: dict  # numpy: wrist, front, action, tokens (+ vlm_h, vlm_valid with vlm_cache)
     arrays_dev: dict | None  # replicated device arrays (+ index tables) when on_device
     tx: optax.GradientTransformation
     step_fn: Any  # (state, data_or_batch, step) -> (state, metrics)
@@ -344,9 +347,10 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
             f"batch size {tcfg.batch_size} is not divisible by the {n_dev} devices (use a multiple of {n_dev})"
         )
     D.validate_demos(demos, tcfg.image_size or None)
+    if tcfg.vlm_cache:
+        check_vlm_cache(api, mcfg)
     tables = D.build_tables(demos, tcfg.val_fraction, tcfg.seed)
     stats = stats or D.norm_stats(demos, tables.train_steps)
-    T, asyn = int(mcfg.context_len), bool(mcfg.async_sampling)
     mesh = make_mesh()
     repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     arrays = {
@@ -386,12 +390,16 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
             ) from None
     tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
     nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
+    if tcfg.vlm_cache:
+        nbytes += vlm_cache_bytes(api, mcfg, arrays["front"], arrays["tokens"])
+        if "front" not in mcfg.policy_inputs:
+            nbytes -= arrays["front"].nbytes  # the cache replaces the VLM's images
     if tcfg.data_on_device == "auto":
         on_device = device_fits(nbytes, tcfg.device_data_max_frac)
     else:
         on_device = tcfg.data_on_device == "device"
     arrays_dev = None
-    if on_device:
+    if on_device and not tcfg.vlm_cache:  # with the cache: `with_vlm_cache` places them
         arrays_dev = {k: _put_global(v, repl) for k, v in {**arrays, **tab}.items()}
 
     fns = _compiled(api, mcfg, tcfg, on_device, mesh)
@@ -400,20 +408,7 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
     step_jit, eval_jit = fns["step"], fns["eval"]
     step_fn = lambda state, data, step: step_jit(state, data, step, stats_dev)  # noqa: E731
     eval_fn = lambda params, batch: eval_jit(params, batch, stats_dev)  # noqa: E731
-    B = tcfg.batch_size
-
-    # Fixed validation windows (no augmentation), built once on the host.
-    val_batches = []
-    if len(tables.val_steps):
-        vkey = jax.random.fold_in(jax.random.PRNGKey(tcfg.seed), 2**31 - 1)
-        for i in range(max(tcfg.val_batches, 1)):
-            idx = jax.device_get(
-                D.sample_indices(
-                    jax.random.fold_in(vkey, i), tables.val_steps, tables.ep_start, tables.step_ep, B, T, asyn
-                )
-            )
-            hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=mcfg.policy_inputs)
-            val_batches.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
+    val_batches = [] if tcfg.vlm_cache else validation_batches(arrays, tables, mcfg, tcfg, shard)
     return Setup(
         api,
         mcfg,
@@ -433,6 +428,105 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
         fns["init"],
         step_jit,
         stats_dev,
+    )
+
+
+def validation_batches(arrays: dict, tables: D.Tables, mcfg, tcfg: TrainConfig, shard) -> list:
+    """The fixed validation windows (no augmentation), gathered once on the host and laid out
+    by `shard`; [] without validation episodes."""
+    if not len(tables.val_steps):
+        return []
+    T, asyn, out = int(mcfg.context_len), bool(mcfg.async_sampling), []
+    vkey = jax.random.fold_in(jax.random.PRNGKey(tcfg.seed), 2**31 - 1)
+    for i in range(max(tcfg.val_batches, 1)):
+        idx = jax.device_get(
+            D.sample_indices(
+                jax.random.fold_in(vkey, i), tables.val_steps, tables.ep_start, tables.step_ep, tcfg.batch_size, T, asyn
+            )
+        )
+        hb = D.gather(arrays, {k: np.asarray(v) for k, v in idx.items()}, xp=np, views=mcfg.policy_inputs)
+        out.append(jax.tree_util.tree_map(lambda x: _put_global(x, shard), hb))
+    return out
+
+
+def check_vlm_cache(api, mcfg) -> None:
+    """TrainError unless the model's VLM features train nothing (TrainConfig.vlm_cache)."""
+    frozen = api.vlm_features_frozen
+    if api.vlm_features is None or frozen is None:
+        raise TrainError(f"model API {api.name} has no cacheable VLM features; set vlm_cache=false")
+    if not frozen(mcfg):
+        raise TrainError(
+            f"vlm_cache=true needs a VLM whose features train nothing (variant {mcfg.variant!r}, "
+            f"lora.rank={getattr(getattr(mcfg, 'lora', None), 'rank', None)}): "
+            "--set lora.rank=0 with a VLM variant, or vlm_cache=false"
+        )
+
+
+def _vlm_features_spec(api, mcfg, front: np.ndarray, tokens: np.ndarray):
+    """Shapes of one frame's (h, valid) (batch axis 1)."""
+    abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
+    img = jax.ShapeDtypeStruct((1,) + tuple(front.shape[1:]), jnp.uint8)
+    tok = jax.ShapeDtypeStruct((1, tokens.shape[1]), jnp.int32)
+    return jax.eval_shape(functools.partial(api.vlm_features, mcfg), {"vlm": abstract["vlm"]}, img, tok)
+
+
+def vlm_cache_bytes(api, mcfg, front: np.ndarray, tokens: np.ndarray) -> int:
+    """Bytes of `vlm_feature_arrays` for these frames (from shapes alone)."""
+    h, valid = _vlm_features_spec(api, mcfg, front, tokens)
+    return len(front) * (h.size * h.dtype.itemsize + valid.size)
+
+
+def vlm_feature_arrays(
+    api, mcfg, params, front: np.ndarray, tokens: np.ndarray, step_ep: np.ndarray, chunk: int = 512
+) -> dict:
+    """The VLM's features of every recorded frame with its episode's instruction (host numpy):
+    {"vlm_h": [N, Nt, W] compute dtype, "vlm_valid": bool [N, Nt]}. front uint8 [N,H,W,3],
+    tokens int32 [E, L], step_ep int [N] (each frame's episode). Runs in chunks of `chunk`
+    frames through one compiled program (the last chunk padded)."""
+    n = len(front)
+    h_spec, v_spec = _vlm_features_spec(api, mcfg, front, tokens)
+    out_h = np.empty((n,) + h_spec.shape[1:], h_spec.dtype)
+    out_v = np.empty((n,) + v_spec.shape[1:], bool)
+    fn = jax.jit(functools.partial(api.vlm_features, mcfg))
+    vlm = {"vlm": params["vlm"]}
+    ep = np.maximum(np.asarray(step_ep), 0)
+    chunk = max(1, min(chunk, n))
+    for a in range(0, n, chunk):
+        b = min(a + chunk, n)
+        pad = chunk - (b - a)
+        img = np.asarray(front[a:b])
+        tok = np.asarray(tokens[ep[a:b]])
+        if pad:
+            img = np.concatenate([img, np.repeat(img[-1:], pad, 0)])
+            tok = np.concatenate([tok, np.repeat(tok[-1:], pad, 0)])
+        h, v = jax.device_get(fn(vlm, img, tok))
+        out_h[a:b], out_v[a:b] = h[: b - a], v[: b - a]
+    return {"vlm_h": out_h, "vlm_valid": out_v}
+
+
+def with_vlm_cache(setup: Setup, params) -> Setup:
+    """`setup` with the VLM's features of every frame computed from `params` (whose VLM
+    features are frozen: the run's initial, restored or pretrained weights give the same ones)
+    in place of the VLM's images: host arrays, device arrays and the validation windows.
+    A setup without `vlm_cache` is returned unchanged."""
+    if not setup.tcfg.vlm_cache:
+        return setup
+    arrays = dict(setup.arrays_host)
+    feats = vlm_feature_arrays(setup.api, setup.mcfg, params, arrays["front"], arrays["tokens"], setup.tables.step_ep)
+    arrays.update(feats)
+    arrays.pop("tokens")
+    if "front" not in setup.mcfg.policy_inputs:
+        arrays.pop("front")
+    repl, shard = NamedSharding(setup.mesh, P()), NamedSharding(setup.mesh, P("data"))
+    t = setup.tables
+    tab = {"targets": t.train_steps, "ep_start": t.ep_start, "step_ep": t.step_ep}
+    arrays_dev = {k: _put_global(v, repl) for k, v in {**arrays, **tab}.items()} if setup.on_device else None
+    return dataclasses.replace(
+        setup,
+        arrays_host=arrays,
+        arrays_dev=arrays_dev,
+        val_batches=validation_batches(arrays, t, setup.mcfg, setup.tcfg, shard),
+        data_bytes=sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values()),
     )
 
 
@@ -571,6 +665,11 @@ def train(
             log(f"VLM initialised from {tcfg.vlm_weights} (LoRA, MAP and the policy train on top)")
     jax.block_until_ready(state)
     timing["init_s"] = time.perf_counter() - t_init
+    if tcfg.vlm_cache:
+        t_cache = time.perf_counter()
+        setup = with_vlm_cache(setup, state["params"])
+        timing["vlm_cache_s"] = time.perf_counter() - t_cache
+        log(f"VLM features of {len(setup.tables.step_ep):,} frames cached in {timing['vlm_cache_s']:.1f} s")
     first_step = step
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:

@@ -12,7 +12,7 @@ Examples:
 Flags left out take the recipe's values. Config overrides (--set key=value, repeatable,
 applied after the recipe's): a TrainConfig field (steps, batch_size, lr_policy, lr_vlm,
 warmup_steps, weight_decay, clip_norm, grad_accum, val_fraction, val_every, log_every,
-keep_last, aug_shift, aug_jitter, data_on_device, image_size, ...) or a model config field
+keep_last, aug_shift, aug_jitter, vlm_cache, data_on_device, image_size, ...) or a model config field
 (latent_dim=32, compute_dtype=bfloat16, policy.context_len=3, lora.rank=8, ...). Values are
 parsed as JSON where possible. The recipe's model overrides apply only to its own model
 (--preset / --model-api left out or equal to the recipe's).

@@ -27,7 +27,10 @@ from hirt_jax.models.hirt import (
     policy_logits,
     random_params,
     trainable_mask,
+    vlm_features,
+    vlm_features_frozen,
     vlm_latent,
+    vlm_pool,
 )
 from hirt_jax.models.map_head import MAPHead
 
@@ -53,6 +56,9 @@ __all__ = [
     "policy_logits",
     "random_params",
     "trainable_mask",
+    "vlm_features",
+    "vlm_features_frozen",
     "vlm_latent",
+    "vlm_pool",
     "MAPHead",
 ]

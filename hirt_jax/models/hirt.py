@@ -4,6 +4,8 @@
   params = random_params(cfg, seed)                        # same tree, host-filled (timing only)
   latent = vlm_latent(cfg, params, image, tokens)          # uint8 [B,H,W,3], int32 [B,L] -> f32 [B, latent_dim]
   latent = vlm_latent(cfg, params, image, tokens, qformer_tokens)   # + Q-Former ids int32 [B,Lq]
+  h, valid = vlm_features(cfg, params, image, tokens)      # its frozen-able first stage: [B,N,W_lm], bool [B,N]
+  latent = vlm_pool(cfg, params, h, valid)                 # its trained second stage (= vlm_latent)
   dxyz, grip = policy_action(cfg, params, frames, frame_mask, latent)
                                                            # uint8 [B,T,H,W,3V], bool [B,T], [B,Dz] -> f32 [B,3], [B]
   dxyz, grip = policy_chunk(cfg, params, frames, frame_mask, latent)
@@ -53,6 +55,14 @@ class HiRT(nn.Module):
         """uint8 [B,H,W,3], int32 [B,L] (LM ids), int32 [B,Lq] | None (Q-Former ids)
         -> f32 [B, latent_dim]."""
         return self.vlm(image, tokens, qformer_tokens).astype(jnp.float32)
+
+    def features(self, image, tokens, qformer_tokens=None):
+        """VLM variants: `VLMLatent.features` -> (h [B, N, W_lm], valid bool [B, N])."""
+        return self.vlm.features(image, tokens, qformer_tokens)
+
+    def pool(self, h, valid):
+        """VLM variants: `VLMLatent.pool` -> f32 [B, latent_dim]."""
+        return self.vlm.pool(h, valid).astype(jnp.float32)
 
     def act(self, frames, frame_mask, latent, with_aux=False):
         return self.policy(frames, frame_mask, latent, with_aux)
@@ -128,6 +138,30 @@ def vlm_latent(
     ``vlm_latent(cfg, p, img, ids["lm"], ids["qformer"])``.
     rt1: a text encoder over ``tokens``; the image and ``qformer_tokens`` are ignored."""
     return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, qformer_tokens, method=HiRT.encode)
+
+
+def vlm_features_frozen(cfg: HiRTConfig) -> bool:
+    """True when `vlm_features` has no trained parameter (a VLM variant whose base is frozen
+    and has no LoRA leaves): its output is then a fixed function of (image, tokens) for the
+    whole run, and training may compute it once per frame (`TrainConfig.vlm_cache`)."""
+    return bool(cfg.uses_vlm and cfg.lora.freeze_base and cfg.lora.rank == 0)
+
+
+def vlm_features(
+    cfg: HiRTConfig, params: Params, image: jax.Array, tokens: jax.Array, qformer_tokens: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """vlm_latent's first stage (VLM variants): the same inputs -> (h [B, Q + L, W_lm] in the
+    compute dtype, the language model's hidden states over the Q query outputs and the L
+    tokens; valid bool [B, Q + L], False at pad tokens). vlm_latent = vlm_pool(vlm_features)."""
+    if not cfg.uses_vlm:
+        raise ValueError(f"variant {cfg.variant!r} has no VLM features (its instruction encoder trains)")
+    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, image, tokens, qformer_tokens, method=HiRT.features)
+
+
+def vlm_pool(cfg: HiRTConfig, params: Params, h: jax.Array, valid: jax.Array) -> jax.Array:
+    """vlm_latent's second stage: vlm_features' (h, valid) -> latent f32 [B, latent_dim]
+    (the trained MAP pooling and projection; only params["vlm"]["map" | "latent_proj"] read)."""
+    return HiRT(cfg).apply({"params": {"vlm": params["vlm"]}}, h, valid, method=HiRT.pool)
 
 
 def policy_action(

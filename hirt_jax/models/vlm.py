@@ -47,28 +47,47 @@ class VLMLatent(nn.Module):
 
     ``tokens`` are the LM ids; ``qformer_tokens`` the Q-Former ids (None: reuse ``tokens``).
     The image is resized bicubically to ``cfg.vit.image_size`` (InstructBLIP's processor).
+    Two stages, callable apart: ``features`` (ViT -> Q-Former -> LM: the language model's
+    hidden states, everything LoRA adapts) and ``pool`` (the HiRT-added MAP pooling and
+    projection); ``__call__`` is ``pool(*features(...))``. With the base frozen and no LoRA
+    the features are a fixed function of (image, instruction), so training may compute them
+    once per recorded frame (`TrainConfig.vlm_cache`).
     """
 
     cfg: HiRTConfig
 
-    @nn.compact
-    def __call__(self, image, tokens, qformer_tokens=None):
+    def setup(self):
         c = self.cfg
         kw = dict(dtype=to_dtype(c.compute_dtype), param_dtype=to_dtype(c.param_dtype))
+        self.vision_model = VisionTransformer(c.vit, c.lora, **kw)
+        self.query_tokens = self.param(
+            "query_tokens", nn.initializers.normal(0.02), (1, c.qformer.num_queries, c.qformer.width), kw["param_dtype"]
+        )
+        self.qformer = QFormer(c.qformer, c.lora, **kw)
+        self.language_projection = nn.Dense(c.lm.width, **kw)
+        self.language_model = LlamaModel(c.lm, c.lora, **kw)
+        self.map = MAPHead(c.vlm_map.num_heads, c.vlm_map.mlp_dim, **kw)
+        self.latent_proj = nn.Dense(c.latent_dim, **kw)
+
+    def features(self, image, tokens, qformer_tokens=None):
+        """-> (h [B, Q + L, W_lm] compute dtype: the LM's hidden states over the Q-Former's
+        Q query outputs and the L instruction tokens; valid bool [B, Q + L], False at pads)."""
+        c = self.cfg
         qformer_tokens = tokens if qformer_tokens is None else qformer_tokens
         if qformer_tokens.shape[0] != tokens.shape[0]:
             raise ValueError(f"qformer_tokens batch {qformer_tokens.shape[0]} != tokens batch {tokens.shape[0]}")
         image = resize_image_bicubic(image, c.vit.image_size)
-        img = VisionTransformer(c.vit, c.lora, name="vision_model", **kw)(image)  # [B, N, D_vit]
-        q = self.param(
-            "query_tokens", nn.initializers.normal(0.02), (1, c.qformer.num_queries, c.qformer.width), kw["param_dtype"]
-        )
-        q = jnp.broadcast_to(q, (image.shape[0],) + q.shape[1:])
-        qo = QFormer(c.qformer, c.lora, name="qformer", **kw)(img, qformer_tokens, q)  # [B, Q, W_qf]
-        prefix = nn.Dense(c.lm.width, name="language_projection", **kw)(qo)  # [B, Q, W_lm]
-        h, valid = LlamaModel(c.lm, c.lora, name="language_model", **kw)(prefix, tokens)  # [B, Q+L, W_lm]
-        pooled = MAPHead(c.vlm_map.num_heads, c.vlm_map.mlp_dim, name="map", **kw)(h, valid)  # [B, W_lm]
-        return nn.Dense(c.latent_dim, name="latent_proj", **kw)(pooled)
+        img = self.vision_model(image)  # [B, N, D_vit]
+        q = jnp.broadcast_to(self.query_tokens, (image.shape[0],) + self.query_tokens.shape[1:])
+        qo = self.qformer(img, qformer_tokens, q)  # [B, Q, W_qf]
+        return self.language_model(self.language_projection(qo), tokens)  # [B, Q+L, W_lm], [B, Q+L]
+
+    def pool(self, h, valid):
+        """features' (h, valid) -> latent [B, latent_dim] (compute dtype)."""
+        return self.latent_proj(self.map(h, valid))
+
+    def __call__(self, image, tokens, qformer_tokens=None):
+        return self.pool(*self.features(image, tokens, qformer_tokens))
 
 
 class TextEncoder(nn.Module):

@@ -265,6 +265,10 @@ class Tables:
     train_eps: np.ndarray  # int [Etr]
     val_eps: np.ndarray  # int [Ev]
 
+    def sampler_tables(self) -> dict:
+        """The tables `sample_indices` draws training windows from (targets, ep_start, step_ep)."""
+        return {"targets": self.train_steps, "ep_start": self.ep_start, "step_ep": self.step_ep}
+
 
 def build_tables(demos: Any, val_fraction: float, split_seed: int = 0) -> Tables:
     off, ln = np.asarray(demos.ep_offset, np.int64), np.asarray(demos.ep_length, np.int64)

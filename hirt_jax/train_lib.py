@@ -388,10 +388,12 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
             raise D.DataError(
                 f"the auxiliary target loss: {e}; or train without it (--set aux_target_weight=0)"
             ) from None
-    tab = {"targets": tables.train_steps, "ep_start": tables.ep_start, "step_ep": tables.step_ep}
+    tab = tables.sampler_tables()
     nbytes = sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values())
     if tcfg.vlm_cache:
-        nbytes += vlm_cache_bytes(api, mcfg, arrays["front"], arrays["tokens"])
+        abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
+        h, valid = _vlm_features_spec(api, mcfg, abstract, arrays["front"], arrays["tokens"])
+        nbytes += len(arrays["front"]) * (h.size * h.dtype.itemsize + valid.size)
         if "front" not in mcfg.policy_inputs:
             nbytes -= arrays["front"].nbytes  # the cache replaces the VLM's images
     if tcfg.data_on_device == "auto":
@@ -462,18 +464,11 @@ def check_vlm_cache(api, mcfg) -> None:
         )
 
 
-def _vlm_features_spec(api, mcfg, front: np.ndarray, tokens: np.ndarray):
-    """Shapes of one frame's (h, valid) (batch axis 1)."""
-    abstract = jax.eval_shape(functools.partial(api.init_params, mcfg), jax.random.PRNGKey(0))
+def _vlm_features_spec(api, mcfg, params, front: np.ndarray, tokens: np.ndarray):
+    """Shapes of one frame's (h, valid) (batch axis 1); params real or abstract."""
     img = jax.ShapeDtypeStruct((1,) + tuple(front.shape[1:]), jnp.uint8)
     tok = jax.ShapeDtypeStruct((1, tokens.shape[1]), jnp.int32)
-    return jax.eval_shape(functools.partial(api.vlm_features, mcfg), {"vlm": abstract["vlm"]}, img, tok)
-
-
-def vlm_cache_bytes(api, mcfg, front: np.ndarray, tokens: np.ndarray) -> int:
-    """Bytes of `vlm_feature_arrays` for these frames (from shapes alone)."""
-    h, valid = _vlm_features_spec(api, mcfg, front, tokens)
-    return len(front) * (h.size * h.dtype.itemsize + valid.size)
+    return jax.eval_shape(functools.partial(api.vlm_features, mcfg), {"vlm": params["vlm"]}, img, tok)
 
 
 def vlm_feature_arrays(
@@ -484,7 +479,7 @@ def vlm_feature_arrays(
     tokens int32 [E, L], step_ep int [N] (each frame's episode). Runs in chunks of `chunk`
     frames through one compiled program (the last chunk padded)."""
     n = len(front)
-    h_spec, v_spec = _vlm_features_spec(api, mcfg, front, tokens)
+    h_spec, v_spec = _vlm_features_spec(api, mcfg, params, front, tokens)
     out_h = np.empty((n,) + h_spec.shape[1:], h_spec.dtype)
     out_v = np.empty((n,) + v_spec.shape[1:], bool)
     fn = jax.jit(functools.partial(api.vlm_features, mcfg))
@@ -518,14 +513,13 @@ def with_vlm_cache(setup: Setup, params) -> Setup:
     if "front" not in setup.mcfg.policy_inputs:
         arrays.pop("front")
     repl, shard = NamedSharding(setup.mesh, P()), NamedSharding(setup.mesh, P("data"))
-    t = setup.tables
-    tab = {"targets": t.train_steps, "ep_start": t.ep_start, "step_ep": t.step_ep}
+    tab = setup.tables.sampler_tables()
     arrays_dev = {k: _put_global(v, repl) for k, v in {**arrays, **tab}.items()} if setup.on_device else None
     return dataclasses.replace(
         setup,
         arrays_host=arrays,
         arrays_dev=arrays_dev,
-        val_batches=validation_batches(arrays, t, setup.mcfg, setup.tcfg, shard),
+        val_batches=validation_batches(arrays, setup.tables, setup.mcfg, setup.tcfg, shard),
         data_bytes=sum(a.nbytes for a in arrays.values()) + sum(a.nbytes for a in tab.values()),
     )
 
@@ -554,7 +548,7 @@ def inference_params(state: dict):
 
 def host_loader(setup: Setup, start_step: int) -> D.HostLoader:
     shard = NamedSharding(setup.mesh, P("data"))
-    tab = {"targets": setup.tables.train_steps, "ep_start": setup.tables.ep_start, "step_ep": setup.tables.step_ep}
+    tab = setup.tables.sampler_tables()
     return D.HostLoader(
         setup.arrays_host,
         tab,

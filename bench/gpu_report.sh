@@ -10,10 +10,10 @@
 # only: the learning curve needs the run where it trained).
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push),
-#        EPS demos per task (1000; more of some families: 1000,push=4000),
+#        EPS demos per task (the recipe's, 1000,push=4000; one count for every family: 1000),
 #        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view), ACTION_NOISE
 #        DART noise std (m) of the demos (0),
-#        RUNS "name:train.py flags;..." (HiRT seed 0 keeping 8 checkpoints, RT-1 seed 0),
+#        RUNS "name:train.py flags;..." (HiRT and RT-1, training seed 0),
 #        STEPS (the recipe's), EVAL_EPS episodes per task (64), SEEDS seed ranges to evaluate on
 #        ("reporting selection"; a lever sweep: "selection"), SPLITS scene splits to evaluate on
 #        ("seen"; e.g. "seen unseen-scene unseen-combo"), EVAL_PROCS worker processes per
@@ -28,9 +28,9 @@ for ((i = 0; i < ${#args[@]}; i++)); do
   esac
 done
 W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
-TASKS=${TASKS:-reach,button,push}; EPS=${EPS:-1000}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
+TASKS=${TASKS:-reach,button,push}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
 SEEDS=${SEEDS:-reporting selection}; SPLITS=${SPLITS:-seen}
-RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0 --set keep_last=8;rt1-s0:--variant rt1 --seed 0"}
+RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0;rt1-s0:--variant rt1 --seed 0"}
 STEPS_FLAG=${STEPS:+--steps $STEPS}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo "[t=$(( $(date +%s) - T0 ))s] $*"; }
@@ -38,7 +38,9 @@ names() { echo "$RUNS" | tr ';' '\n' | cut -d: -f1; }
 record() {
   if [ -f "$W/demos/meta.json" ] && grep -q '"complete": true' "$W/demos/meta.json"; then el "demos kept"; return; fi
   el record
-  python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$EPS" --batch 500 --image-size 64 --front-view "${FRONT_VIEW:-scene}" --action-noise "${ACTION_NOISE:-0}" \
+  local eps=${EPS:-$(python -c "from hirt_jax import recipes; print(recipes.get_recipe('gpu').episodes_per_task)")}
+  [ -n "$eps" ] || { echo "EPS is unset and the gpu recipe's demo counts could not be read: pip install -e . (or set EPS)"; exit 2; }
+  python -m envs_mjx.record --tasks "$TASKS" --episodes-per-task "$eps" --batch 500 --image-size 64 --front-view "${FRONT_VIEW:-scene}" --action-noise "${ACTION_NOISE:-0}" \
     --out "$W/demos" --no-progress > "$W/logs/record.log" 2>&1
   tail -2 "$W/logs/record.log"; el recorded
 }
@@ -81,7 +83,7 @@ evaluate() {
 curve() {
   [ -f "$W/curve/learning_curve.json" ] || timeout "$1" python -m hirt_jax.experiments.learning_curve \
     --run "$W/runs/$CURVE_RUN" --episodes "$EVAL_EPS" --out "$W/curve" \
-    --title "HiRT tiny, gpu recipe, $TASKS, demos per task $EPS" > "$W/logs/curve.log" 2>&1
+    --title "HiRT tiny, gpu recipe, $TASKS, demos per task ${EPS:-of the recipe}" > "$W/logs/curve.log" 2>&1
   tail -5 "$W/logs/curve.log"; el curve
 }
 py_ckpt() { python -c "import sys; from envs_mjx import runtime; runtime.setup(); from hirt_jax import checkpoint as C; print(getattr(C, sys.argv[1])(*sys.argv[2:]))" "$@"; }

@@ -124,12 +124,12 @@ RECIPES: dict[str, Recipe] = {
         ),
         Recipe(
             name="gpu",
-            summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task, "
-            "an 8 x 8 policy feature map and the auxiliary target loss, the VLM base frozen without "
-            "LoRA (its pooling and projection train at 1e-3), 8,000 steps x 256 "
-            "(record ~2 min, train ~5 min)",
+            summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task "
+            "and 4,000 of push, an 8 x 8 policy feature map and the auxiliary target loss, the VLM base "
+            "frozen without LoRA (its pooling and projection train at 1e-3), 16,000 steps x 256 "
+            "(on one H200: record ~2.5 min, train ~9.5 min)",
             tasks=("reach", "button", "push"),
-            episodes_per_task=1000,
+            episodes_per_task="1000,push=4000",
             image_size=64,
             record_batch=500,
             model_sets=(
@@ -145,10 +145,11 @@ RECIPES: dict[str, Recipe] = {
                 "lr_vlm=1e-3",
                 "warmup_steps=200",
                 "aug_shift=4",
-                "val_every=1000",
+                "val_every=500",
                 "log_every=100",
+                "keep_last=16",
             ),
-            steps=8000,
+            steps=16000,
             batch_size=256,
             eval_episodes=64,
             eval_intervals=(1, 2, 4, 6, 8),

@@ -5,6 +5,7 @@ import os
 
 import pytest
 
+from envs_mjx.tasks import FAMILIES, episode_counts
 from hirt_jax import recipes as RC
 from hirt_jax import train_config as TC
 
@@ -17,6 +18,15 @@ def test_every_recipe_builds_valid_configs(name):
     assert mcfg.preset == r.preset and mcfg.variant == r.variant
     assert r.data_dir == os.path.join("demos", name)
     assert r.eval_episodes >= 1 and all(k >= 1 for k in r.eval_intervals)
+    # Its demo counts parse for its own tasks and for every family (`--tasks all`).
+    counts = episode_counts(list(r.tasks), r.episodes_per_task)
+    assert set(counts) == set(r.tasks) and min(counts.values()) >= 1
+    episode_counts(sorted(FAMILIES), r.episodes_per_task)
+
+
+def test_the_gpu_recipe_records_more_push_demos_than_the_other_families():
+    counts = episode_counts(["reach", "button", "push", "drawer_open"], RC.get_recipe("gpu").episodes_per_task)
+    assert counts == {"reach": 1000, "button": 1000, "push": 4000, "drawer_open": 1000}
 
 
 @pytest.mark.parametrize("name", ["cpu", "gpu"])

@@ -95,10 +95,10 @@ RECIPES: dict[str, Recipe] = {
     for r in (
         Recipe(
             name="cpu",
-            summary="the main job on a 2-core CPU, 15 to 30 minutes cold by the host: HiRT tiny at 32 px with a "
+            summary="the main job on a 2-core CPU, 11 to 20 minutes cold by the host: HiRT tiny at 32 px with a "
             "2-frame context and the VLM base frozen without LoRA (its pooling and projection "
             "train at 1e-3), reach + button, 384 demos per task, 4,000 steps "
-            "(at 0.13 s a step: record ~2.5 min, train ~10 min, evaluate ~2 min)",
+            "(at 0.10 to 0.15 s a step: record 1.5 to 4 min, train 7 to 12 min, evaluate ~2 min)",
             tasks=("reach", "button"),
             episodes_per_task=384,
             image_size=32,

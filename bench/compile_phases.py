@@ -34,19 +34,15 @@ import numpy as np
 
 from hirt_jax import rollout as R
 from hirt_jax import speed
+from hirt_jax.models.config import parse_value
 
 
 def _option(s: str) -> tuple[str, object]:
+    """KEY=VALUE -> (KEY, the value as `--set` parses it: JSON, else True/False, else the string)."""
     k, sep, v = s.partition("=")
     if not sep or not k:
         raise argparse.ArgumentTypeError(f"--option takes KEY=VALUE, got {s!r}")
-    low = v.lower()
-    if low in ("true", "false"):
-        return k, low == "true"
-    try:
-        return k, int(v)
-    except ValueError:
-        return k, v
+    return k, parse_value(v)
 
 
 def _program(a):

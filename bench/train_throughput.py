@@ -30,6 +30,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from hirt_jax import data as D  # noqa: E402
+from hirt_jax import models as M  # noqa: E402
 from hirt_jax import train_config as TC  # noqa: E402
 from hirt_jax import train_lib as TL  # noqa: E402
 from hirt_jax.models.summary import program_flops  # noqa: E402
@@ -98,7 +99,7 @@ def bench(
         )
         s = TL.build(api, mcfg, tcfg, demos)
         t0 = time.perf_counter()
-        state = TL.init_state(s) if weights == "init" else _random_state(s)
+        state = TL.init_state(s, None if weights == "init" else M.random_params(s.mcfg))
         jax.block_until_ready(state)
         res["init_s"] = round(time.perf_counter() - t0, 1)
         log(f"{path}: weights ({weights}) ready in {res['init_s']} s, at {el()}")
@@ -164,20 +165,6 @@ def bench(
         res[f"{path}_tflops_per_s"] = None if tflops_s is None else round(tflops_s, 3)
         res[f"{path}_mfu"] = None if tflops_s is None or not peak else round(tflops_s / peak, 4)
     return res
-
-
-def _random_state(s: TL.Setup) -> dict:
-    """TL.init_state's tree with host-filled weights (timing only) and the optimiser's state."""
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    from hirt_jax import models as M
-
-    repl = NamedSharding(s.mesh, PartitionSpec())
-    params = jax.device_put(M.random_params(s.mcfg), repl)
-    state = {"params": params, "opt_state": jax.jit(s.tx.init, out_shardings=repl)(params)}
-    if s.tcfg.ema_decay > 0:
-        state["ema"] = jax.tree_util.tree_map(jnp.copy, params)
-    return state
 
 
 def _first_batch(s):

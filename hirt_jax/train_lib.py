@@ -178,6 +178,7 @@ class Setup:
     key: jax.Array  # PRNGKey(seed), uint32 [2]
     data_bytes: int
     init_fn: Any  # key -> {'params', 'opt_state'} (replicated)
+    state_fn: Any  # params -> the same state around given weights (replicated)
     # step_fn is step_jit(state, data_or_batch, step, stats_dev): the jitted step itself, for
     # ahead-of-time lowering (its FLOPs; a jit of step_fn would nest its compiler options)
     step_jit: Any = None
@@ -299,12 +300,14 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "finite": ok, **aux}
         return new, metrics
 
-    def init_raw(pkey):
-        params = api.init_params(mcfg, pkey)
+    def state_of(params):
         state = {"params": params, "opt_state": tx.init(params)}
         if tcfg.ema_decay > 0:
             state["ema"] = jax.tree_util.tree_map(jnp.copy, params)
         return state
+
+    def init_raw(pkey):
+        return state_of(api.init_params(mcfg, pkey))
 
     def init_fn(pkey):
         # The init runs once, so it is compiled with XLA's backend optimisations off: on a
@@ -330,6 +333,7 @@ def _compiled(api, mcfg, tcfg: TrainConfig, on_device: bool, mesh: Mesh) -> dict
             compiler_options=opts,
         ),
         "init": init_fn,
+        "state": jax.jit(state_of, out_shardings=repl),
     }
     if len(_FN_CACHE) > 8:
         _FN_CACHE.clear()
@@ -428,6 +432,7 @@ def build(api, mcfg, tcfg: TrainConfig, demos, stats: dict | None = None) -> Set
         key,
         nbytes,
         fns["init"],
+        fns["state"],
         step_jit,
         stats_dev,
     )
@@ -524,10 +529,13 @@ def with_vlm_cache(setup: Setup, params) -> Setup:
     )
 
 
-def init_state(setup: Setup) -> dict:
+def init_state(setup: Setup, params=None) -> dict:
     """{'params', 'opt_state'} (+ 'ema', a copy of params, with ema_decay > 0) replicated over
-    the mesh (params from PRNGKey(seed) folded)."""
-    return setup.init_fn(jax.random.fold_in(setup.key, 2**31 - 2))
+    the mesh. params: the weights to start from (a tree like `api.init_params`'s, e.g.
+    `models.random_params` for timing); None runs the model's init from PRNGKey(seed) folded."""
+    if params is None:
+        return setup.init_fn(jax.random.fold_in(setup.key, 2**31 - 2))
+    return setup.state_fn(params)
 
 
 def abstract_state(setup: Setup) -> dict:

@@ -145,13 +145,14 @@ def test_every_lever_line_is_a_valid_gpu_recipe_run(levers):
 
 
 def test_train_throughput_random_weights_have_the_init_state_tree():
-    """bench/train_throughput.py --weights random: the train state's tree, shapes and dtypes
-    without the init program, and the flag refused for a model API without random_params."""
+    """bench/train_throughput.py --weights random: `random_params` gives the init's tree, shapes
+    and dtypes without the init program, and the flag is refused for a model API without it."""
     import importlib.util
 
     import jax
 
     from hirt_jax import data as D
+    from hirt_jax import models as M
     from hirt_jax import train_config as TC
     from hirt_jax import train_lib as TL
 
@@ -162,7 +163,7 @@ def test_train_throughput_random_weights_have_the_init_state_tree():
     api = TC.model_api("hirt_jax.models")
     mcfg, tcfg = TC.make_configs(api, "tiny", "hirt", [], steps=10, batch_size=2, val_fraction=0.0)
     s = TL.build(api, mcfg, tcfg, D.synthetic_demos(2, 10, 16))
-    got = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), bench._random_state(s))
+    got = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), TL.init_state(s, M.random_params(mcfg)))
     want = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), TL.abstract_state(s))
     assert got == want
     with pytest.raises(SystemExit) as e:

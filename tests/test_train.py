@@ -62,6 +62,20 @@ def test_frozen_base_weights_and_both_lrs(overfit):
     assert not np.array_equal(np.asarray(p["policy"]["w1"]), np.asarray(init["policy"]["w1"]))
 
 
+def test_init_state_around_given_weights():
+    """init_state(setup, params): the init's tree around the given weights, unchanged, and the
+    EMA copy starting from them."""
+    mcfg, tcfg = TC.make_configs(API, "toy", "hirt", **{**OVERFIT, "steps": 1, "ema_decay": 0.9})
+    s = TL.build(API, mcfg, tcfg, FEW)
+    init = TL.init_state(s)
+    given = jax.tree_util.tree_map(lambda x: np.full(x.shape, 0.5, x.dtype), init["params"])
+    state = TL.init_state(s, given)
+    shapes = lambda t: jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), t)  # noqa: E731
+    assert shapes(state) == shapes(init) == shapes(TL.abstract_state(s))
+    for x in _leaves(state["params"]) + _leaves(state["ema"]):
+        np.testing.assert_array_equal(x, 0.5)
+
+
 def test_frozen_weights_get_no_gradient_computed():
     """The step differentiates through `freeze`: the frozen table's gradient is never formed, so
     the reported gradient norm is that of the trainable leaves alone."""

@@ -48,6 +48,11 @@ UNSEEN_SCENES = np.array(
     np.float32,
 )
 
+# Largest EnvConfig.scene_jitter: the unseen palettes differ from SEEN_SCENE by at least 0.17
+# in some channel (L-inf), so a seen palette jittered by at most 0.08 per channel stays at least
+# 0.09 from every unseen one, and the `unseen-scene` split stays unseen.
+SCENE_JITTER_MAX = 0.08
+
 # EE start box at reset (m), unless the family's sample() returns "ee_start" [3].
 EE_START_LO = (0.36, -0.15, 0.20)
 EE_START_HI = (0.56, 0.15, 0.32)
@@ -68,6 +73,11 @@ class EnvConfig:
     instructions: str = "train"  # which templates `instruction` draws (tasks.base.INSTRUCTION_SETS)
     object_speed: float = 1.0  # factor on the moving tasks' object speeds (0: the objects stand still)
     front_view: str = "scene"  # the front camera's pose (panda.FRONT_VIEWS: "scene" or the closer "table")
+    # Domain randomisation of recorded demos: each episode offsets every RGB channel of the
+    # seen scene colours (table, floor, backdrop) by a uniform draw in [-scene_jitter,
+    # scene_jitter]; object colours are never changed (they are the instruction's words), the
+    # unseen-scene split keeps its own palettes, and evaluation always runs at 0.
+    scene_jitter: float = 0.0
 
     def __post_init__(self):
         if self.instructions not in INSTRUCTION_SETS:
@@ -89,6 +99,13 @@ class EnvConfig:
             isinstance(self.object_speed, (int, float)) and 0 <= self.object_speed <= 10
         ):
             raise ValueError(f"EnvConfig.object_speed={self.object_speed!r} must be a number in [0, 10] (1: as drawn)")
+        if isinstance(self.scene_jitter, bool) or not (
+            isinstance(self.scene_jitter, (int, float)) and 0 <= self.scene_jitter <= SCENE_JITTER_MAX
+        ):
+            raise ValueError(
+                f"EnvConfig.scene_jitter={self.scene_jitter!r} must be a number in [0, {SCENE_JITTER_MAX}] "
+                "(larger offsets reach the unseen-scene palettes)"
+            )
         if not 0 < self.max_delta <= 0.1:
             raise ValueError(f"EnvConfig.max_delta={self.max_delta} must be in (0, 0.1] m")
         if isinstance(self.cameras, str) or not self.cameras:
@@ -101,14 +118,13 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name}={v!r} must be an int >= 1")
 
     def to_dict(self) -> dict:
-        """The fields as a dict for recordings' meta and hashes; `object_speed` and
-        `front_view` at their defaults are left out, so recordings made before they existed
-        keep their hash."""
+        """The fields as a dict for recordings' meta and hashes; `object_speed`, `front_view`
+        and `scene_jitter` at their defaults are left out, so recordings made before they
+        existed keep their hash."""
         d = dataclasses.asdict(self)
-        if d["object_speed"] == 1.0:
-            del d["object_speed"]
-        if d["front_view"] == "scene":
-            del d["front_view"]
+        for name, default in (("object_speed", 1.0), ("front_view", "scene"), ("scene_jitter", 0.0)):
+            if d[name] == default:
+                del d[name]
         return d
 
 
@@ -201,6 +217,10 @@ class Env:
             scene = jnp.asarray(UNSEEN_SCENES)[jax.random.randint(key, (), 0, len(UNSEEN_SCENES))]
         else:
             scene = jnp.asarray(SEEN_SCENE)
+            if self.cfg.scene_jitter > 0:
+                j = self.cfg.scene_jitter
+                offset = jax.random.uniform(key, (scene.shape[0], 3), minval=-j, maxval=j)
+                scene = scene.at[:, :3].set(jnp.clip(scene[:, :3] + offset, 0.0, 1.0))
         rgba = rgba.at[self._scene_gids].set(scene)
         n = colour_ids.shape[0]
         if n != len(self._colour_gids):

@@ -64,6 +64,13 @@ def main(argv=None) -> int:
         help="the front camera's pose: 'scene' (robot, table and backdrop; default) or 'table' (closer: "
         "the workspace fills the image)",
     )
+    p.add_argument(
+        "--scene-jitter",
+        type=float,
+        default=0.0,
+        help="domain randomisation: per-episode uniform offset (at most 0.08) on each RGB channel of the "
+        "seen table, floor and backdrop colours; object colours unchanged (default 0)",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_verbosity_args(p)
     a = p.parse_args(argv)
@@ -87,7 +94,12 @@ def main(argv=None) -> int:
             a.out,
             a.batch,
             a.seed_base,
-            EnvConfig(image_size=a.image_size, instructions=a.instructions, front_view=a.front_view),
+            EnvConfig(
+                image_size=a.image_size,
+                instructions=a.instructions,
+                front_view=a.front_view,
+                scene_jitter=a.scene_jitter,
+            ),
             progress=not (a.no_progress or a.quiet),
             action_noise=a.action_noise,
             log=None if a.quiet else print,

@@ -254,6 +254,7 @@ def _default_env_factory(env_config: dict | None):
 
     fields = {f.name for f in dataclasses.fields(E.EnvConfig)}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (env_config or {}).items() if k in fields}
+    kw.pop("scene_jitter", None)  # the demos' scene randomisation: the split alone sets the evaluated scenes
     cfg = E.EnvConfig(**kw)
 
     def factory(task: str, split: str):

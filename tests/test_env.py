@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_mjx.env import SEEN_SCENE, EnvConfig, make_env
+from envs_mjx.env import SCENE_JITTER_MAX, SEEN_SCENE, UNSEEN_SCENES, EnvConfig, make_env
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +89,36 @@ def test_splits_change_scene_colours_and_instruction():
     info = {"task": {"colour_ids": np.array([2, 0, 1])}}
     text = seen.instruction(info, np.random.default_rng(0))
     assert "blue" in text and "red" not in text
+
+
+def test_scene_jitter_randomises_the_seen_scene_only():
+    """EnvConfig.scene_jitter: per-episode scene colours within the bound of the seen palette and
+    never within reach of an unseen one; object colours, the unseen split and evaluation's envs
+    unchanged."""
+    from hirt_jax.evaluate import _default_env_factory
+
+    plain = make_env("reach", "seen", EnvConfig(render=False))
+    cfg = EnvConfig(render=False, scene_jitter=SCENE_JITTER_MAX)
+    jit = make_env("reach", "seen", cfg)
+    keys = jax.random.split(jax.random.PRNGKey(5), 16)
+    ids = jnp.array([2, 0, 1], jnp.int32)
+    r_plain = np.asarray(jax.vmap(lambda k: plain._geom_rgba(k, ids))(keys))
+    r_jit = np.asarray(jax.vmap(lambda k: jit._geom_rgba(k, ids))(keys))
+    g = jit._scene_gids
+    others = np.setdiff1d(np.arange(r_jit.shape[1]), g)
+    np.testing.assert_array_equal(r_jit[:, others], r_plain[:, others])  # objects, robot: untouched
+    off = r_jit[:, g] - SEEN_SCENE
+    assert np.abs(off).max() <= SCENE_JITTER_MAX + 1e-6 and np.all(off[..., 3] == 0)
+    assert len({tuple(np.round(x, 4).ravel()) for x in r_jit[:, g]}) == len(keys)  # one scene per episode
+    gap = min(np.abs(u - SEEN_SCENE).max() for u in UNSEEN_SCENES) - SCENE_JITTER_MAX
+    assert gap >= 0.09, gap
+    unseen = make_env("reach", "unseen-scene", EnvConfig(render=False, scene_jitter=SCENE_JITTER_MAX))
+    scenes = np.asarray(jax.vmap(lambda k: unseen._geom_rgba(k, ids))(keys))[:, g]
+    assert all(any(np.allclose(x, u) for u in UNSEEN_SCENES) for x in scenes)
+    assert "scene_jitter" not in EnvConfig().to_dict() and cfg.to_dict()["scene_jitter"] == SCENE_JITTER_MAX
+    assert _default_env_factory(cfg.to_dict())("reach", "seen").cfg.scene_jitter == 0.0
+    with pytest.raises(ValueError, match="scene_jitter=0.2 must be a number in"):
+        EnvConfig(scene_jitter=0.2)
 
 
 def test_render_uses_per_env_colours():

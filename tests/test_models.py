@@ -261,6 +261,32 @@ def test_depthwise_shifted_equals_grouped_convolution(size, kernel, stride):
         DepthwiseConv(kernel, stride, impl="fft").init(jax.random.PRNGKey(1), x)
 
 
+def test_policy_cnn_depthwise_setting_changes_speed_only():
+    """policy.depthwise picks DepthwiseConv's impl in every block: one parameter tree, the
+    same feature map; an unknown name is refused by the config."""
+    cfg, _ = _model("hirt")
+    imgs = jnp.asarray(np.random.RandomState(0).randint(0, 256, (2, S, S, 3)), jnp.uint8)
+    z = jax.random.normal(jax.random.PRNGKey(2), (2, 16))
+    cnns = {d: FiLMEfficientNet(dataclasses.replace(cfg.policy, depthwise=d)) for d in ("shifted", "grouped")}
+    p = cnns["grouped"].init(jax.random.PRNGKey(0), imgs, z)
+    assert jax.tree.structure(p) == jax.tree.structure(cnns["shifted"].init(jax.random.PRNGKey(0), imgs, z))
+    outs = {}
+    for d, cnn in cnns.items():
+        impls = []
+
+        def record(f, args, kwargs, ctx):
+            if isinstance(ctx.module, DepthwiseConv):
+                impls.append(ctx.module.impl)
+            return f(*args, **kwargs)
+
+        with nn.intercept_methods(record):
+            outs[d] = cnn.apply(p, imgs, z)
+        assert impls and set(impls) == {d}
+    np.testing.assert_allclose(outs["shifted"], outs["grouped"], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="policy.depthwise='fft'"):
+        dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, depthwise="fft")).validate()
+
+
 @pytest.mark.parametrize("groups", [8, 3, 1, 24])
 def test_group_norm_and_pointwise_conv_are_the_flax_layers(groups):
     """Same parameters (names, shapes, initial values) and the same values and gradients as

@@ -22,6 +22,7 @@ from hirt_jax import text as _text
 VARIANTS = ("hirt", "hirt-ic", "hirt-cd", "hirt-as", "vanilla-vla", "rt1")
 PRESETS = ("tiny", "base", "instructblip-7b")
 DTYPES = ("float32", "bfloat16", "float16")
+DEPTHWISE_IMPLS = ("auto", "shifted", "grouped")
 # Numeric fields that may be 0 (off / none); every other int must be >= 1 and every other
 # float finite and > 0.
 MAY_BE_ZERO = (
@@ -157,6 +158,10 @@ class PolicyConfig:
     # paper's regression.
     action_bins: int = 0
     action_bin_range: float = 3.0
+    # How the MBConv blocks' depthwise convolutions run (`film_cnn.DepthwiseConv`): 'auto'
+    # (k x k shifted multiply-adds on the CPU, XLA's grouped convolution elsewhere),
+    # 'shifted' or 'grouped'. The same parameters and values either way; speed only.
+    depthwise: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -287,6 +292,8 @@ class HiRTConfig:
         for s in p.stages:
             if len(s) != 5 or min(s) < 1:
                 err(f"policy stage {s}: want (expand, kernel, stride, out_channels, repeats) >= 1")
+        if p.depthwise not in DEPTHWISE_IMPLS:
+            err(f"policy.depthwise={p.depthwise!r}; choose one of {DEPTHWISE_IMPLS}")
         if p.action_bins == 1:
             err("policy.action_bins=1: use 0 (regression) or at least 2 bins")
         if p.action_bins and p.aux_target:

@@ -157,6 +157,7 @@ class MBConv(nn.Module):
     out_channels: int
     se_ratio: float
     gn_groups: int
+    depthwise: str = "auto"  # DepthwiseConv's impl
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
 
@@ -169,7 +170,7 @@ class MBConv(nn.Module):
         if self.expand != 1:
             h = PointwiseConv(ce, use_bias=False, name="expand_conv", **kw)(h)
             h = nn.swish(_gn(ce, self.gn_groups, "expand_gn", kw)(h))
-        h = DepthwiseConv(self.kernel, self.stride, name="dw_conv", **kw)(h)
+        h = DepthwiseConv(self.kernel, self.stride, self.depthwise, name="dw_conv", **kw)(h)
         h = nn.swish(_gn(ce, self.gn_groups, "dw_gn", kw)(h))
         if self.se_ratio > 0:
             s = jnp.mean(h, axis=(1, 2), keepdims=True)
@@ -208,7 +209,9 @@ class FiLMEfficientNet(nn.Module):
         i = 0
         for e, k, s, co, r in c.stages:
             for j in range(r):
-                x = MBConv(e, k, s if j == 0 else 1, co, c.se_ratio, c.gn_groups, name=f"block_{i}", **kw)(x)
+                x = MBConv(e, k, s if j == 0 else 1, co, c.se_ratio, c.gn_groups, c.depthwise, name=f"block_{i}", **kw)(
+                    x
+                )
                 x = FiLM(name=f"film_{i}", **kw)(x, z)
                 i += 1
         if c.head_channels:

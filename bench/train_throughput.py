@@ -3,15 +3,21 @@
   device: the dataset lives on the device; windows are gathered inside the jitted step
   host:   numpy gather on the host in a prefetch thread, batches put on the device(s)
 For each path: the data path alone (sampling + gather, no model) and the full train step,
-with the step's FLOPs from XLA's cost analysis and the model FLOP utilisation (MFU) against
-the card's dense bfloat16 peak (known cards, or --peak-tflops). Prints one JSON object and a
-table.
+with the step's model FLOPs and the model FLOP utilisation (MFU) against the card's dense
+bfloat16 peak (known cards, or --peak-tflops). Prints one JSON object and a table.
+
+The FLOPs are XLA's cost analysis of the step as lowered for the CPU (on a GPU, in a
+subprocess with JAX_PLATFORMS=cpu, `--flops-only`). The GPU plugin analyses only compiled
+programs, and its count there is far from the model's: the base preset's bf16 step at batch
+128 compiled for an H100 (with --xla_gpu_enable_triton_gemm=false) counts 205 GFLOP, the
+same step lowered for the CPU 18,276.
 
   python bench/train_throughput.py                       # tiny HiRT, batch 16, 64 px
   python bench/train_throughput.py --model toy --steps 50
   python bench/train_throughput.py --preset base --set compute_dtype=bfloat16 --batch-size 64
   python bench/train_throughput.py --no-model-options   # the step as the process's XLA flags compile it
   python bench/train_throughput.py --preset base --weights random   # no init program (timing only)
+  python bench/train_throughput.py --preset base --batch-size 128 --flops-only   # the step's FLOPs alone
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -53,6 +60,38 @@ def _time(fn, n: int, warmup: int = 2) -> float:
         out = fn(warmup + i)
     jax.block_until_ready(out)
     return time.perf_counter() - t0
+
+
+def step_flops(model: str, preset: str, variant: str, batch: int, image_size: int, sets=()) -> float | None:
+    """Model FLOPs of one train step at this batch: XLA's cost analysis of the step lowered
+    (not compiled) on this process's backend, which must be the CPU. The weights are
+    host-filled for hirt_jax.models presets (no init program); the count does not depend on
+    the dataset, so two short synthetic episodes serve."""
+    if jax.default_backend() != "cpu":
+        raise RuntimeError("step_flops lowers for the CPU; run it with JAX_PLATFORMS=cpu (see cpu_step_flops)")
+    api = TC.model_api(model)
+    mcfg, tcfg = TC.make_configs(
+        api, preset, variant, list(sets), steps=10_000, batch_size=batch, val_fraction=0.0, data_on_device="device"
+    )
+    s = TL.build(api, mcfg, tcfg, D.synthetic_demos(2, 20, image_size))
+    state = TL.init_state(s, M.random_params(s.mcfg) if model == "hirt_jax.models" else None)
+    s = TL.with_vlm_cache(s, state["params"])
+    return program_flops(s.step_jit.lower(state, s.arrays_dev, jnp.int32(0), s.stats_dev))
+
+
+def cpu_step_flops(model: str, preset: str, variant: str, batch: int, image_size: int, sets=(), log=print):
+    """`step_flops` in a subprocess on the CPU (JAX_PLATFORMS=cpu), for a process on another
+    backend; None (logged) if it fails."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--flops-only", "--model", model, "--preset", preset]
+    cmd += ["--variant", variant, "--batch-size", str(batch), "--image-size", str(image_size)]
+    cmd += [f"--set={kv}" for kv in sets]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    try:
+        return json.loads(r.stdout.strip().splitlines()[-1])["step_flops"]
+    except (IndexError, KeyError, ValueError):
+        log(f"the step's FLOPs on the CPU failed (rc {r.returncode}): {r.stderr.strip().splitlines()[-1:]}")
+        return None
 
 
 def bench(
@@ -93,6 +132,11 @@ def bench(
     res["model_compiler_options"] = TL.model_compiler_options() if model_options else None
     peak = peak_tflops or bf16_peak_tflops(jax.devices()[0].device_kind)
     res["peak_tflops_bf16"] = peak
+    flops = None
+    if res["platform"] != "cpu":  # counted once, on the CPU: the GPU's compiled analysis omits library calls
+        flops = cpu_step_flops(model, preset, variant, batch, image_size, sets, log=log)
+        log(f"the step's FLOPs counted on the CPU at {el()}")
+    res["flops_from"] = "XLA cost analysis of the step lowered for the CPU"
     for path in paths:
         mcfg, tcfg = TC.make_configs(
             api, preset, variant, list(sets), steps=10_000, batch_size=batch, val_fraction=0.0, data_on_device=path
@@ -135,7 +179,8 @@ def bench(
         step_fn = lambda st, d, i: compiled(st, d, i, s.stats_dev)  # noqa: E731
         res[f"{path}_compile_s"] = round(time.perf_counter() - t0, 1)
         log(f"{path}: train step compiled in {res[f'{path}_compile_s']} s, at {el()}")
-        flops = program_flops(lowered, compiled)
+        if res["platform"] == "cpu":
+            flops = program_flops(lowered)
         if path == "device":
 
             def one(i):
@@ -209,7 +254,17 @@ def main(argv=None):
         help="init: the model's init program; random: host-filled weights of the same tree, no init "
         "program (timing only; hirt_jax.models presets)",
     )
+    p.add_argument(
+        "--flops-only",
+        action="store_true",
+        help="print the train step's FLOPs (JSON {\"step_flops\": ...}) and stop; lowers for the CPU, no timing",
+    )
     a = p.parse_args(argv)
+    if a.flops_only:
+        if jax.default_backend() != "cpu":
+            p.error("--flops-only counts the step as lowered for the CPU: run it with JAX_PLATFORMS=cpu")
+        print(json.dumps({"step_flops": step_flops(a.model, a.preset, a.variant, a.batch_size, a.image_size, a.sets)}))
+        return
     if a.weights == "random" and a.model != "hirt_jax.models":
         p.error(f"--weights random needs --model hirt_jax.models (random_params), not {a.model}")
     r = bench(

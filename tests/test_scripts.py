@@ -144,6 +144,23 @@ def test_every_lever_line_is_a_valid_gpu_recipe_run(levers):
         TC.make_configs(api, a.preset, a.variant, [*a.recipe_sets, *a.sets], steps=a.steps, batch_size=a.batch_size)
 
 
+def test_train_throughput_counts_the_step_flops_on_the_cpu():
+    """The bench's FLOPs (what the MFU divides by) come from the step lowered for the CPU; a GPU
+    process gets them from `--flops-only` in a CPU subprocess: the same count as in process,
+    growing with the batch (the GPU plugin's compiled analysis counts far less)."""
+    import importlib.util
+
+    path = os.path.join(ROOT, "bench", "train_throughput.py")
+    spec = importlib.util.spec_from_file_location("train_throughput", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    args = ("hirt_jax.models", "tiny", "rt1")
+    f2 = bench.step_flops(*args, 2, 16, ["policy.context_len=2"])
+    f4 = bench.step_flops(*args, 4, 16, ["policy.context_len=2"])
+    assert f2 > 1e6 and 1.5 < f4 / f2 <= 2.0  # the per-sample work doubles; the optimiser's does not
+    assert bench.cpu_step_flops(*args, 2, 16, ["policy.context_len=2"]) == f2
+
+
 def test_train_throughput_random_weights_have_the_init_state_tree():
     """bench/train_throughput.py --weights random: `random_params` gives the init's tree, shapes
     and dtypes without the init program, and the flag is refused for a model API without it."""

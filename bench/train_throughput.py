@@ -80,18 +80,24 @@ def step_flops(model: str, preset: str, variant: str, batch: int, image_size: in
 
 
 def cpu_step_flops(model: str, preset: str, variant: str, batch: int, image_size: int, sets=(), log=print):
-    """`step_flops` in a subprocess on the CPU (JAX_PLATFORMS=cpu), for a process on another
-    backend; None (logged) if it fails."""
+    """Start `step_flops` in a subprocess on the CPU (JAX_PLATFORMS=cpu), for a process on
+    another backend, and return a function that waits for it: -> FLOPs, or None (logged) if
+    it failed. It runs on the host's CPUs while the caller compiles and times on its device."""
     cmd = [sys.executable, os.path.abspath(__file__), "--flops-only", "--model", model, "--preset", preset]
     cmd += ["--variant", variant, "--batch-size", str(batch), "--image-size", str(image_size)]
     cmd += [f"--set={kv}" for kv in sets]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    try:
-        return json.loads(r.stdout.strip().splitlines()[-1])["step_flops"]
-    except (IndexError, KeyError, ValueError):
-        log(f"the step's FLOPs on the CPU failed (rc {r.returncode}): {r.stderr.strip().splitlines()[-1:]}")
-        return None
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def result() -> float | None:
+        out, err = proc.communicate()
+        try:
+            return json.loads(out.strip().splitlines()[-1])["step_flops"]
+        except (IndexError, KeyError, ValueError):
+            log(f"the step's FLOPs on the CPU failed (rc {proc.returncode}): {err.strip().splitlines()[-1:]}")
+            return None
+
+    return result
 
 
 def bench(
@@ -132,11 +138,11 @@ def bench(
     res["model_compiler_options"] = TL.model_compiler_options() if model_options else None
     peak = peak_tflops or bf16_peak_tflops(jax.devices()[0].device_kind)
     res["peak_tflops_bf16"] = peak
-    flops = None
-    if res["platform"] != "cpu":  # counted once, on the CPU: the GPU's compiled analysis omits library calls
-        flops = cpu_step_flops(model, preset, variant, batch, image_size, sets, log=log)
-        log(f"the step's FLOPs counted on the CPU at {el()}")
+    # Counted once, on the CPU (the GPU plugin's analysis of the compiled step is far short).
+    on_cpu = res["platform"] == "cpu"
+    pending_flops = None if on_cpu else cpu_step_flops(model, preset, variant, batch, image_size, sets, log=log)
     res["flops_from"] = "XLA cost analysis of the step lowered for the CPU"
+    flops, timed = None, {}
     for path in paths:
         mcfg, tcfg = TC.make_configs(
             api, preset, variant, list(sets), steps=10_000, batch_size=batch, val_fraction=0.0, data_on_device=path
@@ -179,7 +185,7 @@ def bench(
         step_fn = lambda st, d, i: compiled(st, d, i, s.stats_dev)  # noqa: E731
         res[f"{path}_compile_s"] = round(time.perf_counter() - t0, 1)
         log(f"{path}: train step compiled in {res[f'{path}_compile_s']} s, at {el()}")
-        if res["platform"] == "cpu":
+        if on_cpu:
             flops = program_flops(lowered)
         if path == "device":
 
@@ -205,6 +211,11 @@ def bench(
         res[f"{path}_train_samples_per_s"] = round(steps * batch / dt, 1)
         log(f"{path}: {steps} train steps timed at {el()}")
         res[f"{path}_train_step_ms"] = round(1000 * dt / steps, 2)
+        timed[path] = dt
+    if pending_flops is not None:
+        flops = pending_flops()
+        log(f"the step's FLOPs, counted on the CPU, in at {el()}")
+    for path, dt in timed.items():
         res[f"{path}_step_gflop"] = None if flops is None else round(flops / 1e9, 3)
         tflops_s = None if flops is None else flops * steps / dt / 1e12
         res[f"{path}_tflops_per_s"] = None if tflops_s is None else round(tflops_s, 3)

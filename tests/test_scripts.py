@@ -158,7 +158,7 @@ def test_train_throughput_counts_the_step_flops_on_the_cpu():
     f2 = bench.step_flops(*args, 2, 16, ["policy.context_len=2"])
     f4 = bench.step_flops(*args, 4, 16, ["policy.context_len=2"])
     assert f2 > 1e6 and 1.5 < f4 / f2 <= 2.0  # the per-sample work doubles; the optimiser's does not
-    assert bench.cpu_step_flops(*args, 2, 16, ["policy.context_len=2"]) == f2
+    assert bench.cpu_step_flops(*args, 2, 16, ["policy.context_len=2"])() == f2
 
 
 def test_train_throughput_random_weights_have_the_init_state_tree():

@@ -44,7 +44,9 @@ def module_counts(cfg, params) -> list[tuple[str, int, int]]:
 def program_flops(lowered, compiled=None) -> float | None:
     """FLOPs of one call from XLA's cost analysis: of the lowered HLO where the backend
     offers it (the CPU), else of the compiled program (`compiled`, or compiled here: the GPU
-    plugins analyse only compiled programs). None when neither reports any."""
+    plugins analyse only compiled programs). None when neither reports any. The compiled
+    count on a GPU can be far below the model's (the base preset's train step: 205 against
+    18,276 GFLOP); for model FLOPs count on the CPU (bench/train_throughput.py --flops-only)."""
     ca = lowered.cost_analysis()
     if not ca:
         ca = (compiled or lowered.compile()).cost_analysis()

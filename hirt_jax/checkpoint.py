@@ -251,15 +251,41 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix.rstrip(".")]
 
 
-def check_compatible(saved_config: dict, config: dict, saved_meta: dict, demos) -> None:
-    """Raise CheckpointError unless a run with `config` may resume from `saved_config`."""
+def _with_defaults(config: dict) -> dict:
+    """A run config with the fields added to the model config and TrainConfig since it was
+    written filled in at their defaults (each part as it is where it does not load)."""
+    out = dict(config)
+    try:
+        api = train_config.model_api(config.get("model_api"))
+        out["model"] = train_config.config_to_dict(api.config_from_dict(config["model"]))
+    except (KeyError, TypeError, ValueError, train_config.TrainError):  # compared as written
+        pass
+    try:
+        out["train"] = train_config.config_to_dict(train_config.TrainConfig(**config["train"]))
+    except (KeyError, TypeError, ValueError, train_config.TrainError):
+        pass
+    return out
+
+
+def config_differences(saved_config: dict, config: dict, ignore=train_config.RESUME_MAY_CHANGE) -> list[str]:
+    """The fields ("model.policy.aux_target", "train.lr_policy", "model_api") in which two
+    run configs ({"model", "train", "model_api"}, as in a run's config.json) differ, leaving
+    out the training fields in `ignore` (by default those a resumed run may change). A field
+    added since a config was written counts at its default."""
+    saved_config, config = _with_defaults(saved_config), _with_defaults(config)
     diffs = _diff(saved_config.get("model"), config.get("model"), "model.")
-    may_change = train_config.RESUME_MAY_CHANGE
+    may_change = ignore
     st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in may_change}
     ct = {k: v for k, v in (config.get("train") or {}).items() if k not in may_change}
     diffs += _diff(st, ct, "train.")
     if saved_config.get("model_api") != config.get("model_api"):
         diffs.append("model_api")
+    return diffs
+
+
+def check_compatible(saved_config: dict, config: dict, saved_meta: dict, demos) -> None:
+    """Raise CheckpointError unless a run with `config` may resume from `saved_config`."""
+    diffs = config_differences(saved_config, config)
     if diffs:
         shown = ", ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else "")
         raise CheckpointError(

@@ -130,6 +130,8 @@ RESUME_MAY_CHANGE = (
     "val_every",
     "keep_last",
 )
+# Train fields that change neither the weights a run trains nor the checkpoint it selects.
+RUNTIME_ONLY = ("log_every", "data_on_device", "prefetch", "device_data_max_frac", "keep_last")
 
 
 # ----------------------------------------------------------------------------- model API

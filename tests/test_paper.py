@@ -193,3 +193,35 @@ def test_parallel_jobs_give_the_same_tables(tmp_path):
     four = P.run_pipeline(CFG, str(tmp_path / "b"), runner, say=lambda *_: None, latency=LATENCY, jobs=4)
     assert json.dumps(one, sort_keys=True) == json.dumps(four, sort_keys=True)
     assert len(runner.calls) == 2 + sum(len(x) for x in P.plan(CFG))
+
+
+def test_runs_trained_with_other_settings_are_refused_before_work(tmp_path):
+    """A finished run whose config.json is not what its recipe trains now (the recipe changed
+    since) would be tabulated as the current recipe's: the pipeline refuses, naming the run and
+    the field, before anything runs; a field added since the run trained counts at its default."""
+    from hirt_jax import train_config as TC
+    from hirt_jax.cli import train as T
+
+    out = str(tmp_path / "paper")
+    runner = FakeRunner()
+    quiet = dict(say=lambda *_: None, latency=LATENCY)
+    P.run_pipeline(CFG, out, runner, **quiet)
+    runs, _ = P.plan(CFG)
+
+    def write_config(run, edit=lambda c: None):
+        api, m, t = T.configs_from_args(T.parse_args(P.train_argv(CFG, out, run)[2:]))
+        c = {"model": TC.config_to_dict(m), "train": TC.config_to_dict(t), "model_api": api.name}
+        edit(c)
+        with open(os.path.join(out, "runs", run.name, "config.json"), "w") as f:
+            json.dump(c, f)
+
+    write_config(runs[0])
+    write_config(runs[1], lambda c: c["model"]["policy"].pop("depthwise"))  # written before the field existed
+    write_config(runs[2], lambda c: c["train"].update(log_every=7))  # changes nothing trained or chosen
+    runner.calls.clear()
+    P.run_pipeline(CFG, out, runner, **quiet)
+    assert runner.calls == []
+    write_config(runs[3], lambda c: c["train"].update(lr_policy=0.5))
+    with pytest.raises(P.StaleRunError, match=rf"1 finished run.*{runs[3].name} \(differs in train.lr_policy\)"):
+        P.run_pipeline(CFG, out, runner, **quiet)
+    assert runner.calls == []

@@ -339,6 +339,35 @@ def run_eval(run_dir: str, episodes: int, intervals=(1,), baseline: bool = True,
     return {"records": records, "comparison": cmp_}
 
 
+def configs_from_args(args: argparse.Namespace):
+    """(model API, model config, TrainConfig) of parsed `train.py` arguments: the recipe's
+    overrides, a pretrained VLM's config (--vlm-weights), then --set. Exits with a one-line
+    error on a bad setting."""
+    from hirt_jax import train_config as TC
+
+    vlm_sets = []
+    if args.vlm_weights is not None:
+        from hirt_jax.weights import instructblip as W
+
+        try:
+            overrides, _ = W.read_vlm_config(args.vlm_weights)
+        except (OSError, ValueError, W.WeightConversionError) as e:
+            _fail(f"--vlm-weights {args.vlm_weights}: {str(e).splitlines()[0]}")
+        vlm_sets = [f"{k}={json.dumps(v)}" for k, v in overrides.items()] + [f"vlm_weights={args.vlm_weights}"]
+    kw = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size}
+    try:
+        api = TC.model_api(args.model_api)
+    except TC.TrainError as e:
+        _fail(f"--model-api: {e}")
+    except ImportError as e:
+        _fail(f"cannot import hirt_jax.models ({e})")
+    try:
+        mcfg, tcfg = TC.make_configs(api, args.preset, args.variant, [*args.recipe_sets, *vlm_sets, *args.sets], **kw)
+    except TC.TrainError as e:
+        _fail(str(e))
+    return api, mcfg, tcfg
+
+
 def main(argv=None) -> int:
     """`train.py` / `hirt-train`: train, evaluate and print the summary; exit status 0."""
     run(argv)
@@ -353,15 +382,6 @@ def run(argv=None) -> dict:
 
     say = apply_verbosity(args)  # print, or nothing under --quiet
     runtime.enable_compilation_cache()  # HIRT_JAX_CACHE_DIR=off disables it
-    vlm_sets = []
-    if args.vlm_weights is not None:
-        from hirt_jax.weights import instructblip as W
-
-        try:
-            overrides, _ = W.read_vlm_config(args.vlm_weights)
-        except (OSError, ValueError, W.WeightConversionError) as e:
-            _fail(f"--vlm-weights {args.vlm_weights}: {str(e).splitlines()[0]}")
-        vlm_sets = [f"{k}={json.dumps(v)}" for k, v in overrides.items()] + [f"vlm_weights={args.vlm_weights}"]
     from hirt_jax import checkpoint as C
     from hirt_jax import data as D
     from hirt_jax import train_config as TC
@@ -372,18 +392,7 @@ def run(argv=None) -> dict:
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize()  # reads JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
 
-    kw = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size}
-    try:
-        api = TC.model_api(args.model_api)
-    except TC.TrainError as e:
-        _fail(f"--model-api: {e}")
-    except ImportError as e:
-        _fail(f"cannot import hirt_jax.models ({e})")
-    try:
-        sets = list(args.recipe_sets) + vlm_sets + list(args.sets)
-        mcfg, tcfg = TC.make_configs(api, args.preset, args.variant, sets, **kw)
-    except TC.TrainError as e:
-        _fail(str(e))
+    api, mcfg, tcfg = configs_from_args(args)
     if tcfg.batch_size % jax.device_count():
         _fail(f"batch size {tcfg.batch_size} is not divisible by the {jax.device_count()} devices")
     run_dir = args.out or os.path.join("runs", f"{args.recipe}-{args.variant}")

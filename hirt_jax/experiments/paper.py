@@ -276,6 +276,35 @@ def train_done(run_dir: str) -> bool:
     return os.path.exists(os.path.join(run_dir, "main_job_summary.json"))
 
 
+class StaleRunError(RuntimeError):
+    """A finished run in OUT was trained with other settings than the recipe's now."""
+
+
+def stale_runs(cfg: PaperConfig, out: str, runs: Sequence[TrainRun]) -> list[str]:
+    """'OUT/runs/NAME (differs in model.policy.aux_target, ...)' for every finished run whose
+    config.json is not the config its `train_argv` builds now (a recipe changed since it
+    trained): its results would be tabulated as the current recipe's. Fields that change
+    neither the weights nor the checkpoint chosen (`train_config.RUNTIME_ONLY`) are ignored."""
+    from hirt_jax import checkpoint as C
+    from hirt_jax import train_config as TC
+    from hirt_jax.cli import train as T
+
+    stale = []
+    for r in runs:
+        run_dir = os.path.join(out, "runs", r.name)
+        path = os.path.join(run_dir, "config.json")
+        if not (train_done(run_dir) and os.path.exists(path)):
+            continue
+        with open(path) as f:
+            saved = json.load(f)
+        api, mcfg, tcfg = T.configs_from_args(T.parse_args(train_argv(cfg, out, r)[2:]))
+        now = {"model": TC.config_to_dict(mcfg), "train": TC.config_to_dict(tcfg), "model_api": api.name}
+        diffs = C.config_differences(saved, now, ignore=TC.RUNTIME_ONLY)
+        if diffs:
+            stale.append(f"{run_dir} (differs in {', '.join(diffs[:4])}{' ...' if len(diffs) > 4 else ''})")
+    return stale
+
+
 def train_argv(cfg: PaperConfig, out: str, run: TrainRun) -> list[str]:
     run_dir = os.path.join(out, "runs", run.name)
     argv = ["-m", "hirt_jax.cli.train", "--recipe", cfg.recipe, "--variant", run.variant, "--seed", str(run.seed)]
@@ -333,6 +362,13 @@ def run_pipeline(
     from hirt_jax import recipes
 
     cfg.validate()
+    runs, cells = plan(cfg)
+    stale = stale_runs(cfg, out, runs)  # before anything is written
+    if stale:
+        raise StaleRunError(
+            f"{len(stale)} finished run(s) in {out} were trained with other settings than the {cfg.recipe} "
+            f"recipe's now, e.g. {stale[0]}; move them and their evals/ away, or choose another --out"
+        )
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(cfg), f, indent=1)
@@ -341,7 +377,6 @@ def run_pipeline(
         record_demos(cfg, out, runner, say)
     image = cfg.image_size or recipes.get_recipe(cfg.recipe).image_size
     latency = latency or measure_latency(cfg, out, image, say)
-    runs, cells = plan(cfg)
     todo = [
         (f"train {r.name}", train_argv(cfg, out, r), f"train-{r.name}.log")
         for r in runs

@@ -16,7 +16,8 @@ skipped when its output exists (a killed run continues where it stopped):
                 evaluation takes its control rate and the latency-aware schedule from them
   3. training   OUT/runs/<data>-<variant>-s<seed>: one `train.py --recipe R` run per method
                 and training seed (done once it wrote main_job_summary.json; resumed from
-                its last checkpoint otherwise)
+                its last checkpoint otherwise). A finished run whose config.json differs
+                from what the recipe trains now is refused before any step (StaleRunError)
   4. evaluation OUT/evals/<run>/<cell>/results.json: `eval.py` on reporting seeds only
   5. tables     OUT/tables/{table1,fig3,table2,table3,as}.md and .csv, OUT/tables/cells.json,
                 OUT/tables/fig3.png, rebuilt from whatever evaluations exist; a missing cell

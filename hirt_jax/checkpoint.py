@@ -274,9 +274,8 @@ def config_differences(saved_config: dict, config: dict, ignore=train_config.RES
     added since a config was written counts at its default."""
     saved_config, config = _with_defaults(saved_config), _with_defaults(config)
     diffs = _diff(saved_config.get("model"), config.get("model"), "model.")
-    may_change = ignore
-    st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in may_change}
-    ct = {k: v for k, v in (config.get("train") or {}).items() if k not in may_change}
+    st = {k: v for k, v in (saved_config.get("train") or {}).items() if k not in ignore}
+    ct = {k: v for k, v in (config.get("train") or {}).items() if k not in ignore}
     diffs += _diff(st, ct, "train.")
     if saved_config.get("model_api") != config.get("model_api"):
         diffs.append("model_api")

@@ -144,16 +144,23 @@ def test_every_lever_line_is_a_valid_gpu_recipe_run(levers):
         TC.make_configs(api, a.preset, a.variant, [*a.recipe_sets, *a.sets], steps=a.steps, batch_size=a.batch_size)
 
 
+def _train_throughput_bench():
+    """bench/train_throughput.py as a module (bench/ is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "train_throughput", os.path.join(ROOT, "bench", "train_throughput.py")
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
 def test_train_throughput_counts_the_step_flops_on_the_cpu():
     """The bench's FLOPs (what the MFU divides by) come from the step lowered for the CPU; a GPU
     process gets them from `--flops-only` in a CPU subprocess: the same count as in process,
     growing with the batch (the GPU plugin's compiled analysis counts far less)."""
-    import importlib.util
-
-    path = os.path.join(ROOT, "bench", "train_throughput.py")
-    spec = importlib.util.spec_from_file_location("train_throughput", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _train_throughput_bench()
     args = ("hirt_jax.models", "tiny", "rt1")
     f2 = bench.step_flops(*args, 2, 16, ["policy.context_len=2"])
     f4 = bench.step_flops(*args, 4, 16, ["policy.context_len=2"])
@@ -164,8 +171,6 @@ def test_train_throughput_counts_the_step_flops_on_the_cpu():
 def test_train_throughput_random_weights_have_the_init_state_tree():
     """bench/train_throughput.py --weights random: `random_params` gives the init's tree, shapes
     and dtypes without the init program, and the flag is refused for a model API without it."""
-    import importlib.util
-
     import jax
 
     from hirt_jax import data as D
@@ -173,10 +178,7 @@ def test_train_throughput_random_weights_have_the_init_state_tree():
     from hirt_jax import train_config as TC
     from hirt_jax import train_lib as TL
 
-    path = os.path.join(ROOT, "bench", "train_throughput.py")
-    spec = importlib.util.spec_from_file_location("train_throughput", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _train_throughput_bench()
     api = TC.model_api("hirt_jax.models")
     mcfg, tcfg = TC.make_configs(api, "tiny", "hirt", [], steps=10, batch_size=2, val_fraction=0.0)
     s = TL.build(api, mcfg, tcfg, D.synthetic_demos(2, 10, 16))

@@ -209,9 +209,10 @@ class FiLMEfficientNet(nn.Module):
         i = 0
         for e, k, s, co, r in c.stages:
             for j in range(r):
-                x = MBConv(e, k, s if j == 0 else 1, co, c.se_ratio, c.gn_groups, c.depthwise, name=f"block_{i}", **kw)(
-                    x
+                block = MBConv(
+                    e, k, s if j == 0 else 1, co, c.se_ratio, c.gn_groups, c.depthwise, name=f"block_{i}", **kw
                 )
+                x = block(x)
                 x = FiLM(name=f"film_{i}", **kw)(x, z)
                 i += 1
         if c.head_channels:

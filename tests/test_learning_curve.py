@@ -22,6 +22,17 @@ def test_pooled_success_over_tasks_with_wilson_interval():
     assert 0.29 < lo < 0.5 < hi < 0.71
 
 
+def test_selection_by_success_breaks_ties_by_validation_loss_then_step():
+    def q(step, successes, val_loss):
+        return {"step": step, "successes": successes, "val_loss": val_loss}
+
+    assert LC.select_step([q(1000, 50, 0.3), q(2000, 60, 0.4), q(3000, 55, 0.2)]) == 2000
+    assert LC.select_step([q(1000, 60, 0.3), q(2000, 60, 0.2), q(3000, 60, None)]) == 2000
+    assert LC.select_step([q(1000, 60, None), q(2000, 60, None)]) == 2000
+    with pytest.raises(ValueError, match="no points"):
+        LC.select_step([])
+
+
 def test_a_run_without_checkpoints_is_refused_in_one_line(tmp_path, capsys):
     assert LC.main(["--run", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -70,6 +81,7 @@ def test_a_killed_curve_continues_where_it_stopped(tmp_path, monkeypatch, capsys
     assert "continuing: 1 step(s)" in capsys.readouterr().out
     final = json.loads((out / "learning_curve.json").read_text())
     assert [q["step"] for q in final["points"]] == [1, 2] and all(q["episodes"] == 3 for q in final["points"])
+    assert final["selected_step"] == LC.select_step(final["points"])
     assert not (out / "learning_curve.partial.json").exists() and (out / "learning_curve.png").exists()
 
 

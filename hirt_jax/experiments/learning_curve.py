@@ -7,10 +7,13 @@ the reporting seeds: a curve is for choosing settings) at VLM interval 1, reads 
 validation losses from RUN/metrics.jsonl, and writes OUT/learning_curve.json and
 OUT/learning_curve.png (two panels: validation loss; pooled success with its 95 % Wilson
 interval), printing one table line per step as it is evaluated and one JSON line at the end.
-The checkpoints share one compile (`evaluate.evaluate_checkpoints`). Each finished step is
-kept in OUT/learning_curve.partial.json, so a killed run continues where it stopped. The
-checkpoints a run keeps are its last `keep_last` and its best (TrainConfig), so a run meant
-for a curve sets `--set keep_last=...` large enough.
+The JSON's `selected_step` is the checkpoint with the most successes: selection by success on
+selection seeds, beside the run's best by validation loss (evaluate it on reporting seeds with
+`python eval.py --ckpt RUN/checkpoints/STEP`). The checkpoints share one compile
+(`evaluate.evaluate_checkpoints`). Each finished step is kept in
+OUT/learning_curve.partial.json, so a killed run continues where it stopped. The checkpoints a
+run keeps are its last `keep_last` and its best (TrainConfig), so a run meant for a curve sets
+`--set keep_last=...` large enough.
 """
 
 from __future__ import annotations
@@ -76,6 +79,19 @@ def curve(
             if on_point is not None:
                 on_point(points[step])
     return [points[s] for s in steps]
+
+
+def select_step(points: list[dict]) -> int:
+    """The step of the point with the most successes; ties go to the lower validation loss
+    (a point without one ranks after those with one), then to the later step."""
+    if not points:
+        raise ValueError("no points to select from")
+
+    def rank(q):
+        loss = q["val_loss"] if q["val_loss"] is not None else float("inf")
+        return q["successes"], -loss, q["step"]
+
+    return int(max(points, key=rank)["step"])
 
 
 def _line(q: dict) -> str:
@@ -157,8 +173,10 @@ def main(argv=None) -> int:
     except E.EvalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    selected = select_step(points)
     write_atomic_json(
-        os.path.join(args.out, "learning_curve.json"), {"run": run, "points": points, "val_losses": losses}
+        os.path.join(args.out, "learning_curve.json"),
+        {"run": run, "points": points, "val_losses": losses, "selected_step": selected},
     )
     title = args.title or os.path.basename(args.run.rstrip("/"))
     plot(points, os.path.join(args.out, "learning_curve.png"), title, losses)
@@ -169,6 +187,7 @@ def main(argv=None) -> int:
             {
                 "learning_curve": args.run,
                 "points": [{k: q[k] for k in ("step", "val_loss", "successes", "episodes")} for q in points],
+                "selected_step": selected,
             }
         )
     )

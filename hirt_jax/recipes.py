@@ -125,9 +125,9 @@ RECIPES: dict[str, Recipe] = {
         Recipe(
             name="gpu",
             summary="one H100/H200: HiRT tiny at 64 px on reach, button and push, 1,000 demos per task "
-            "and 4,000 of push, an 8 x 8 policy feature map and the auxiliary target loss, the VLM base "
-            "frozen without LoRA (its pooling and projection train at 1e-3), 16,000 steps x 256 "
-            "(on one H200: record ~2.5 min, train ~9.5 min)",
+            "and 4,000 of push, an 8 x 8 policy feature map with FiLM after the stem too and the auxiliary "
+            "target loss, the VLM base frozen without LoRA (its pooling and projection train at 1e-3), "
+            "16,000 steps x 256 (on one H200: record ~2.5 min, train ~10.5 min)",
             tasks=("reach", "button", "push"),
             episodes_per_task="1000,push=4000",
             image_size=64,
@@ -137,6 +137,7 @@ RECIPES: dict[str, Recipe] = {
                 "lora.rank=0",
                 f"policy.stages={_STAGES_64PX_8X8}",
                 "policy.max_spatial_tokens=128",
+                "policy.stem_film=true",
                 "policy.aux_target=true",
                 "aux_target_weight=0.3",
             ),

@@ -7,8 +7,12 @@
 # best checkpoint into $OUT/ckpt-RUN.tgz (`hirt_jax.checkpoint.pack_run`, a few MB), so that
 # another machine can evaluate it: name the folder holding those files in CKPTS, and a run
 # missing from $W is unpacked from there (as trained) before the first phase (its best step
-# only: the learning curve needs the run where it trained).
-#   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S ...   (in order)
+# only: the learning curve and `select` need the run where it trained).
+# `select` chooses each run's checkpoint by success instead of validation loss: its kept
+# checkpoints on selection seeds (`hirt_jax.experiments.learning_curve`, into $W/curves/RUN),
+# then the one with the most successes (`selected_step`) on reporting seeds, every split of
+# SPLITS (into $W/evals/RUN-selected-reporting[-SPLIT]).
+#   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S | select CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push),
 #        EPS demos per task (the recipe's, 1000,push=4000; one count for every family: 1000),
 #        FRONT_VIEW of the demos (scene; table: envs_mjx.env.EnvConfig.front_view), ACTION_NOISE
@@ -23,8 +27,8 @@ args=("$@")   # every phase checked before any work
 for ((i = 0; i < ${#args[@]}; i++)); do
   case ${args[i]} in
     record) ;;
-    train|eval|curve) [[ ${args[i+1]:-} =~ ^[0-9]+$ ]] || { echo "${args[i]} needs a cap in seconds, e.g. '${args[i]} 300'"; exit 2; }; i=$((i + 1));;
-    *) echo "unknown phase '${args[i]}' (have: record, train CAP_S, eval CAP_S, curve CAP_S)"; exit 2;;
+    train|eval|curve|select) [[ ${args[i+1]:-} =~ ^[0-9]+$ ]] || { echo "${args[i]} needs a cap in seconds, e.g. '${args[i]} 300'"; exit 2; }; i=$((i + 1));;
+    *) echo "unknown phase '${args[i]}' (have: record, train CAP_S, eval CAP_S, curve CAP_S, select CAP_S)"; exit 2;;
   esac
 done
 W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
@@ -86,6 +90,35 @@ curve() {
     --title "HiRT tiny, gpu recipe, $TASKS, demos per task ${EPS:-of the recipe}" > "$W/logs/curve.log" 2>&1
   tail -5 "$W/logs/curve.log"; el curve
 }
+select_by_success() {
+  local deadline=$(( $(date +%s) + $1 )) left step
+  for n in $(names); do
+    [ -f "$W/runs/$n/trained" ] || { echo "$n: not trained to its last step yet"; continue; }
+    [ -f "$W/curves/$n/learning_curve.json" ] && continue
+    left=$(( deadline - $(date +%s) )); [ "$left" -gt 0 ] || break
+    timeout "$left" python -m hirt_jax.experiments.learning_curve --run "$W/runs/$n" --episodes "$EVAL_EPS" \
+      --out "$W/curves/$n" > "$W/logs/$n.curve.log" 2>&1 &
+  done
+  wait
+  for split in $SPLITS; do
+    left=$(( deadline - $(date +%s) )); [ "$left" -gt 0 ] || break
+    for n in $(names); do
+      [ -f "$W/curves/$n/learning_curve.json" ] || continue
+      step=$(sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$n/learning_curve.json")
+      [ -n "$step" ] || { echo "$n: no selected_step in $W/curves/$n/learning_curve.json"; continue; }
+      e=$n-selected-reporting; [ "$split" = seen ] || e=$e-$split
+      [ -f "$W/evals/$e/results.json" ] && continue
+      timeout "$left" python eval.py --ckpt "$W/runs/$n/checkpoints/$step" --seeds reporting --split "$split" \
+        --episodes "$EVAL_EPS" --batch-size "$EVAL_EPS" --intervals 1 ${EVAL_PROCS:+--processes $EVAL_PROCS} \
+        --out "$W/evals/$e" > "$W/logs/$e.eval.log" 2>&1 &
+    done
+    wait
+  done
+  el selected
+  for n in $(names); do
+    [ -f "$W/curves/$n/learning_curve.json" ] && echo "$n: selected step $(sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$n/learning_curve.json")"
+  done
+}
 py_ckpt() { python -c "import sys; from envs_mjx import runtime; runtime.setup(); from hirt_jax import checkpoint as C; print(getattr(C, sys.argv[1])(*sys.argv[2:]))" "$@"; }
 restore() {
   for n in $(names); do
@@ -100,7 +133,7 @@ pack() {
       echo "$n: best step $(py_ckpt pack_run "$W/runs/$n" "$OUT/ckpt-$n.tgz") packed into $OUT/ckpt-$n.tgz"
     fi
   done
-  tar czf "$OUT/report.tgz" "$W/logs" "$W"/runs/*/metrics.jsonl "$W"/runs/*/config.json "$W/evals" "$W/curve" 2>/dev/null
+  tar czf "$OUT/report.tgz" "$W/logs" "$W"/runs/*/metrics.jsonl "$W"/runs/*/config.json "$W/evals" "$W/curve" "$W/curves" 2>/dev/null
 }
 nvidia-smi -L 2>/dev/null
 restore
@@ -110,6 +143,7 @@ while [ $# -gt 0 ]; do
     train) train "$2"; shift 2;;
     eval) evaluate "$2"; shift 2;;
     curve) curve "$2"; shift 2;;
+    select) select_by_success "$2"; shift 2;;
   esac
   pack
 done

@@ -123,6 +123,49 @@ def test_gpu_report_evaluates_one_split_at_a_time_with_its_runs_side_by_side(tmp
     assert sorted(calls[4:]) == ["end unseen-scene"] * 2 + ["start unseen-scene"] * 2, calls
 
 
+def test_gpu_report_select_evaluates_the_step_with_most_selection_successes_on_reporting_seeds(tmp_path):
+    """The select phase draws each trained run's curve on selection seeds and evaluates its
+    `selected_step` (not its best by validation loss) on reporting seeds, split by split; a
+    run not trained yet is left out (a fake `python` on PATH writes the curve and logs each
+    evaluation's checkpoint, seeds and split)."""
+    import subprocess
+
+    w, bin_dir, log = tmp_path / "w", tmp_path / "bin", tmp_path / "calls.log"
+    (w / "runs" / "a").mkdir(parents=True)
+    (w / "runs" / "a" / "trained").touch()
+    (w / "runs" / "b").mkdir(parents=True)
+    bin_dir.mkdir()
+    fake = bin_dir / "python"
+    fake.write_text(
+        "#!/bin/bash\n"
+        'arg() { echo "$@" | sed "s/.*$1 \\([^ ]*\\).*/\\1/"; }\n'
+        'if [ "$2" = hirt_jax.experiments.learning_curve ]; then out=$(arg --out "$@"); mkdir -p "$out";\n'
+        '  printf \'{\\n "points": [],\\n "selected_step": 7\\n}\\n\' > "$out/learning_curve.json";\n'
+        '  echo "curve $(arg --run "$@")" >> "$LOG"; fi\n'
+        '[ "$1" = eval.py ] && echo "eval $(arg --ckpt "$@") $(arg --seeds "$@") $(arg --split "$@")" >> "$LOG"\n'
+        "exit 0\n"
+    )
+    fake.chmod(0o755)
+    env = {
+        **os.environ,
+        "W": str(w),
+        "LOG": str(log),
+        "RUNS": "a:--seed 0;b:--seed 1",
+        "SPLITS": "seen unseen-combo",
+        "PATH": str(bin_dir) + os.pathsep + os.environ["PATH"],
+    }
+    script = os.path.join(ROOT, "bench", "gpu_report.sh")
+    r = subprocess.run(["bash", script, "select", "60"], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "a: selected step 7" in r.stdout and "b: not trained to its last step yet" in r.stdout, r.stdout
+    ckpt = f"{w}/runs/a/checkpoints/7"
+    assert log.read_text().splitlines() == [
+        f"curve {w}/runs/a",
+        f"eval {ckpt} reporting seen",
+        f"eval {ckpt} reporting unseen-combo",
+    ]
+
+
 LEVER_FILES = sorted(f for f in os.listdir(os.path.join(ROOT, "bench")) if f.startswith("levers_"))
 
 

@@ -11,7 +11,8 @@
 # `select` chooses each run's checkpoint by success instead of validation loss: its kept
 # checkpoints on selection seeds (`hirt_jax.experiments.learning_curve`, into $W/curves/RUN),
 # then the one with the most successes (`selected_step`) on reporting seeds, every split of
-# SPLITS (into $W/evals/RUN-selected-reporting[-SPLIT]).
+# SPLITS (into $W/evals/RUN-selected-reporting[-SPLIT]); that step is packed into
+# $OUT/ckpt-RUN-selected.tgz (unpack it into a folder of its own to evaluate it elsewhere).
 #   usage: bash bench/gpu_report.sh record | train CAP_S | eval CAP_S | curve CAP_S | select CAP_S ...   (in order)
 #   env: W (out/gpu_report), OUT ($W/out), TASKS (reach,button,push),
 #        EPS demos per task (the recipe's, 1000,push=4000; one count for every family: 1000),
@@ -116,7 +117,11 @@ select_by_success() {
   done
   el selected
   for n in $(names); do
-    [ -f "$W/curves/$n/learning_curve.json" ] && echo "$n: selected step $(sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$n/learning_curve.json")"
+    [ -f "$W/curves/$n/learning_curve.json" ] || continue
+    step=$(sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$n/learning_curve.json")
+    echo "$n: selected step $step"
+    [ -n "$step" ] && [ ! -f "$OUT/ckpt-$n-selected.tgz" ] && py_ckpt pack_run "$W/runs/$n" "$OUT/ckpt-$n-selected.tgz" "$step" > /dev/null \
+      && echo "$n: step $step packed into $OUT/ckpt-$n-selected.tgz"
   done
 }
 py_ckpt() { python -c "import sys; from envs_mjx import runtime; runtime.setup(); from hirt_jax import checkpoint as C; print(getattr(C, sys.argv[1])(*sys.argv[2:]))" "$@"; }

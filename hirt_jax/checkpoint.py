@@ -387,22 +387,27 @@ def load_policy(path: str, which: str = "best", model_api: Any = None):
 RUN_FILES = ("config.json", "metrics.jsonl")  # a run's files packed beside its checkpoint
 
 
-def pack_run(run_dir: str, out_path: str, which: str = "best") -> int:
-    """Writes RUN_DIR's `which` step ('best' or 'latest', as in `load_policy`) and its
-    `RUN_FILES` into the gzipped tar `out_path`, under the run's directory name, atomically
-    (a temporary file renamed). Returns the step packed. Raises CheckpointError (one line)."""
-    if which not in ("best", "latest"):
-        raise CheckpointError(f"which={which!r}; choose best or latest")
+def pack_run(run_dir: str, out_path: str, which: str | int = "best") -> int:
+    """Writes RUN_DIR's `which` step ('best' or 'latest', as in `load_policy`, or a committed
+    step number, also as a decimal string) and its `RUN_FILES` into the gzipped tar
+    `out_path`, under the run's directory name, atomically (a temporary file renamed).
+    Returns the step packed. Raises CheckpointError (one line)."""
+    step = int(which) if isinstance(which, int) or str(which).isdigit() else None
+    if step is None and which not in ("best", "latest"):
+        raise CheckpointError(f"which={which!r}; choose best, latest or a step number")
     run_dir = os.path.abspath(run_dir)
     directory = os.path.join(run_dir, "checkpoints")
     steps = committed_steps(directory)
     if not steps:
         raise CheckpointError(f"no checkpoints in {directory!r}; pack a run dir that training has written")
-    mngr = _manager(directory, read_only=True)
-    try:
-        step = _pick_step(mngr, steps, which)
-    finally:
-        mngr.close()
+    if step is not None and step not in steps:
+        raise CheckpointError(f"step {step} is not among the checkpoints of {directory!r} ({steps}); pack one of them")
+    if step is None:
+        mngr = _manager(directory, read_only=True)
+        try:
+            step = _pick_step(mngr, steps, which)
+        finally:
+            mngr.close()
     name = os.path.basename(run_dir)
     tmp = out_path + ".tmp"
     with tarfile.open(tmp, "w:gz") as t:

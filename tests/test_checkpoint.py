@@ -142,6 +142,14 @@ def test_pack_run_carries_the_best_step_and_unpacks_to_a_loadable_run(tmp_path):
     assert got[0] == mcfg and got[3]["step"] == step
     _equal(got[1], best[1])
     assert C.pack_run(str(run), str(tmp_path / "l.tgz"), which="latest") == 8
+    assert C.pack_run(str(run), str(tmp_path / "s.tgz"), which="4") == 4  # a step, as the shell passes it
+    out4 = C.unpack_run(str(tmp_path / "s.tgz"), str(tmp_path / "step4"))
+    assert C.committed_steps(os.path.join(out4, "checkpoints")) == [4]
+    with pytest.raises(C.CheckpointError, match="step 5 is not among"):
+        C.pack_run(str(run), str(tmp_path / "x.tgz"), which=5)
+    with pytest.raises(C.CheckpointError, match="choose best, latest or a step"):
+        C.pack_run(str(run), str(tmp_path / "x.tgz"), which="newest")
+    assert not (tmp_path / "x.tgz").exists()
     with pytest.raises(C.CheckpointError, match="exists"):
         C.unpack_run(str(tmp_path / "a.tgz"), str(tmp_path / "elsewhere"))
     with pytest.raises(C.CheckpointError, match="no checkpoints"):

@@ -91,6 +91,7 @@ curve() {
     --title "HiRT tiny, gpu recipe, $TASKS, demos per task ${EPS:-of the recipe}" > "$W/logs/curve.log" 2>&1
   tail -5 "$W/logs/curve.log"; el curve
 }
+selected_step() { sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$1/learning_curve.json"; }
 select_by_success() {
   local deadline=$(( $(date +%s) + $1 )) left step
   for n in $(names); do
@@ -105,7 +106,7 @@ select_by_success() {
     left=$(( deadline - $(date +%s) )); [ "$left" -gt 0 ] || break
     for n in $(names); do
       [ -f "$W/curves/$n/learning_curve.json" ] || continue
-      step=$(sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$n/learning_curve.json")
+      step=$(selected_step "$n")
       [ -n "$step" ] || { echo "$n: no selected_step in $W/curves/$n/learning_curve.json"; continue; }
       e=$n-selected-reporting; [ "$split" = seen ] || e=$e-$split
       [ -f "$W/evals/$e/results.json" ] && continue
@@ -118,7 +119,7 @@ select_by_success() {
   el selected
   for n in $(names); do
     [ -f "$W/curves/$n/learning_curve.json" ] || continue
-    step=$(sed -n 's/.*"selected_step": *\([0-9][0-9]*\).*/\1/p' "$W/curves/$n/learning_curve.json")
+    step=$(selected_step "$n")
     echo "$n: selected step $step"
     [ -n "$step" ] && [ ! -f "$OUT/ckpt-$n-selected.tgz" ] && py_ckpt pack_run "$W/runs/$n" "$OUT/ckpt-$n-selected.tgz" "$step" > /dev/null \
       && echo "$n: step $step packed into $OUT/ckpt-$n-selected.tgz"

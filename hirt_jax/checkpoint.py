@@ -400,14 +400,14 @@ def pack_run(run_dir: str, out_path: str, which: str | int = "best") -> int:
     steps = committed_steps(directory)
     if not steps:
         raise CheckpointError(f"no checkpoints in {directory!r}; pack a run dir that training has written")
-    if step is not None and step not in steps:
-        raise CheckpointError(f"step {step} is not among the checkpoints of {directory!r} ({steps}); pack one of them")
     if step is None:
         mngr = _manager(directory, read_only=True)
         try:
             step = _pick_step(mngr, steps, which)
         finally:
             mngr.close()
+    elif step not in steps:
+        raise CheckpointError(f"step {step} is not among the checkpoints of {directory!r} ({steps}); pack one of them")
     name = os.path.basename(run_dir)
     tmp = out_path + ".tmp"
     with tarfile.open(tmp, "w:gz") as t:

@@ -88,37 +88,45 @@ def test_gpu_report_packs_a_trained_run_and_another_machine_unpacks_it(tmp_path)
     assert C.committed_steps(str(w2 / "runs" / "r" / "checkpoints")) == [1]
 
 
+def _gpu_report_with_fake_python(tmp_path, fake_body, args, **env):
+    """Runs bench/gpu_report.sh ARGS with W=tmp_path/w, LOG=tmp_path/calls.log and a fake
+    `python` (the bash script FAKE_BODY) first on PATH; asserts it exits 0.
+    -> (its stdout, the lines the fake wrote to LOG)."""
+    import subprocess
+
+    bin_dir, log = tmp_path / "bin", tmp_path / "calls.log"
+    bin_dir.mkdir()
+    fake = bin_dir / "python"
+    fake.write_text("#!/bin/bash\n" + fake_body)
+    fake.chmod(0o755)
+    env = {
+        **os.environ,
+        "W": str(tmp_path / "w"),
+        "LOG": str(log),
+        "PATH": str(bin_dir) + os.pathsep + os.environ["PATH"],
+        **env,
+    }
+    script = os.path.join(ROOT, "bench", "gpu_report.sh")
+    r = subprocess.run(["bash", script, *args], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    return r.stdout, log.read_text().splitlines() if log.exists() else []
+
+
 def test_gpu_report_evaluates_one_split_at_a_time_with_its_runs_side_by_side(tmp_path):
     """The eval phase starts a split's evaluations together and the next split only once they
     have ended (a fake `python` on PATH logs when each evaluation starts and ends)."""
-    import subprocess
-
-    w, bin_dir, log = tmp_path / "w", tmp_path / "bin", tmp_path / "calls.log"
+    w = tmp_path / "w"
     for n in ("a", "b"):
         (w / "runs" / n).mkdir(parents=True)
         (w / "runs" / n / "trained").touch()
-    bin_dir.mkdir()
-    fake = bin_dir / "python"
-    fake.write_text(
-        "#!/bin/bash\n"
+    fake = (
         '[ "$1" = eval.py ] || exit 0\n'
         'split=$(echo "$@" | sed "s/.*--split \\([^ ]*\\).*/\\1/")\n'
         'echo "start $split" >> "$LOG"; sleep 1; echo "end $split" >> "$LOG"\n'
     )
-    fake.chmod(0o755)
-    env = {
-        **os.environ,
-        "W": str(w),
-        "LOG": str(log),
-        "RUNS": "a:--seed 0;b:--seed 0",
-        "SEEDS": "reporting",
-        "SPLITS": "seen unseen-scene",
-        "PATH": str(bin_dir) + os.pathsep + os.environ["PATH"],
-    }
-    script = os.path.join(ROOT, "bench", "gpu_report.sh")
-    r = subprocess.run(["bash", script, "eval", "60"], capture_output=True, text=True, env=env, cwd=ROOT)
-    assert r.returncode == 0, (r.stdout, r.stderr)
-    calls = log.read_text().split("\n")[:-1]
+    _, calls = _gpu_report_with_fake_python(
+        tmp_path, fake, ["eval", "60"], RUNS="a:--seed 0;b:--seed 0", SEEDS="reporting", SPLITS="seen unseen-scene"
+    )
     assert sorted(calls[:2]) == ["start seen"] * 2 and sorted(calls[2:4]) == ["end seen"] * 2, calls
     assert sorted(calls[4:]) == ["end unseen-scene"] * 2 + ["start unseen-scene"] * 2, calls
 
@@ -128,16 +136,11 @@ def test_gpu_report_select_evaluates_the_step_with_most_selection_successes_on_r
     `selected_step` (not its best by validation loss) on reporting seeds, split by split; a
     run not trained yet is left out (a fake `python` on PATH writes the curve and logs each
     evaluation's checkpoint, seeds and split)."""
-    import subprocess
-
-    w, bin_dir, log = tmp_path / "w", tmp_path / "bin", tmp_path / "calls.log"
+    w = tmp_path / "w"
     (w / "runs" / "a").mkdir(parents=True)
     (w / "runs" / "a" / "trained").touch()
     (w / "runs" / "b").mkdir(parents=True)
-    bin_dir.mkdir()
-    fake = bin_dir / "python"
-    fake.write_text(
-        "#!/bin/bash\n"
+    fake = (
         'arg() { echo "$@" | sed "s/.*$1 \\([^ ]*\\).*/\\1/"; }\n'
         'if [ "$2" = hirt_jax.experiments.learning_curve ]; then out=$(arg --out "$@"); mkdir -p "$out";\n'
         '  printf \'{\\n "points": [],\\n "selected_step": 7\\n}\\n\' > "$out/learning_curve.json";\n'
@@ -145,21 +148,12 @@ def test_gpu_report_select_evaluates_the_step_with_most_selection_successes_on_r
         '[ "$1" = eval.py ] && echo "eval $(arg --ckpt "$@") $(arg --seeds "$@") $(arg --split "$@")" >> "$LOG"\n'
         "exit 0\n"
     )
-    fake.chmod(0o755)
-    env = {
-        **os.environ,
-        "W": str(w),
-        "LOG": str(log),
-        "RUNS": "a:--seed 0;b:--seed 1",
-        "SPLITS": "seen unseen-combo",
-        "PATH": str(bin_dir) + os.pathsep + os.environ["PATH"],
-    }
-    script = os.path.join(ROOT, "bench", "gpu_report.sh")
-    r = subprocess.run(["bash", script, "select", "60"], capture_output=True, text=True, env=env, cwd=ROOT)
-    assert r.returncode == 0, (r.stdout, r.stderr)
-    assert "a: selected step 7" in r.stdout and "b: not trained to its last step yet" in r.stdout, r.stdout
+    out, calls = _gpu_report_with_fake_python(
+        tmp_path, fake, ["select", "60"], RUNS="a:--seed 0;b:--seed 1", SPLITS="seen unseen-combo"
+    )
+    assert "a: selected step 7" in out and "b: not trained to its last step yet" in out, out
     ckpt = f"{w}/runs/a/checkpoints/7"
-    assert log.read_text().splitlines() == [
+    assert calls == [
         f"curve {w}/runs/a",
         f"eval {ckpt} reporting seen",
         f"eval {ckpt} reporting unseen-combo",

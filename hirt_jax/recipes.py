@@ -95,10 +95,10 @@ RECIPES: dict[str, Recipe] = {
     for r in (
         Recipe(
             name="cpu",
-            summary="the main job on a 2-core CPU, 11 to 20 minutes cold by the host: HiRT tiny at 32 px with a "
-            "2-frame context and the VLM base frozen without LoRA (its pooling and projection "
-            "train at 1e-3), reach + button, 384 demos per task, 4,000 steps "
-            "(at 0.10 to 0.15 s a step: record 1.5 to 4 min, train 7 to 12 min, evaluate ~2 min)",
+            summary="the main job on a 2-core CPU, 10 to 20 minutes cold by the host: HiRT tiny at 32 px with a "
+            "2-frame context, FiLM after the stem too and the auxiliary target loss, the VLM base frozen "
+            "without LoRA (its pooling and projection train at 1e-3), reach + button, 384 demos per task, "
+            "4,000 steps (at 0.08 to 0.15 s a step: record 1.5 to 4 min, train 6 to 12 min, evaluate ~2 min)",
             tasks=("reach", "button"),
             episodes_per_task=384,
             image_size=32,
@@ -108,6 +108,9 @@ RECIPES: dict[str, Recipe] = {
                 "policy.context_len=2",
                 "policy.use_front=true",
                 "lora.rank=0",
+                "policy.stem_film=true",
+                "policy.aux_target=true",
+                "aux_target_weight=0.3",
             ),
             train_sets=(
                 "lr_policy=1e-3",

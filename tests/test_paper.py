@@ -225,3 +225,29 @@ def test_runs_trained_with_other_settings_are_refused_before_work(tmp_path):
     with pytest.raises(P.StaleRunError, match=rf"1 finished run.*{runs[3].name} \(differs in train.lr_policy\)"):
         P.run_pipeline(CFG, out, runner, **quiet)
     assert runner.calls == []
+
+
+def test_set_reaches_every_training_run_and_a_bad_one_is_refused_before_work(tmp_path, capsys):
+    """`--set KEY=VALUE` overrides a field of every run's training (e.g. to regenerate tables of
+    an earlier recipe setting); a field no config has is refused in one line, nothing written."""
+    import dataclasses
+
+    from hirt_jax.cli import train as T
+
+    out = str(tmp_path / "bad")
+    assert P.main(["--out", out, "--recipe", "cpu", "--set", "policy.nope=1"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "unknown config field policy.'nope'" in err and len(err.splitlines()) == 1
+    assert P.main(["--out", out, "--recipe", "cpu", "--set", "stem_film"]) == 2
+    assert "want KEY=VALUE" in capsys.readouterr().err
+    assert not os.path.exists(out)
+
+    cfg = dataclasses.replace(CFG, train_args=("--set", "policy.stem_film=false"))
+    runner = FakeRunner()
+    P.run_pipeline(cfg, str(tmp_path / "p"), runner, say=lambda *_: None, latency=LATENCY)
+    trains = [a for a in runner.calls if a[1] == "hirt_jax.cli.train"]
+    assert len(trains) == len(P.plan(cfg)[0])
+    for argv in trains:
+        _, mcfg, _ = T.configs_from_args(T.parse_args(argv[2:]))
+        assert mcfg.policy.stem_film is False
+    assert T.configs_from_args(T.parse_args(P.train_argv(CFG, "o", P.plan(CFG)[0][0])[2:]))[1].policy.stem_film

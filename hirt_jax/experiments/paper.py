@@ -32,9 +32,11 @@ moving ones) and 27 evaluations (the moving tasks also with their objects still,
 reference column). `--quick` (a toy model, 4 demos per task at 16 px, reach
 and dynamic_reach, 2 seeds, 2 episodes per cell) took 46 min on 2 CPU cores shared with
 another job, almost all of it tracing each evaluation's rollout programs (~30 s a process);
-`--jobs N` runs N trainings or evaluations at once. `--no-train` records and trains nothing: it
-evaluates the runs that have finished training and tabulates them (the other cells stay "-"
-and are listed in missing.txt), for a machine that can train only part of the set.
+`--jobs N` runs N trainings or evaluations at once; `--set KEY=VALUE` (repeatable) overrides a
+config field of every training run, as train.py's does (the stale-run check compares with
+it). `--no-train` records and trains nothing: it evaluates the runs that have finished
+training and tabulates them (the other cells stay "-" and are listed in missing.txt), for a
+machine that can train only part of the set.
 """
 
 from __future__ import annotations
@@ -306,6 +308,18 @@ def stale_runs(cfg: PaperConfig, out: str, runs: Sequence[TrainRun]) -> list[str
     return stale
 
 
+def check_train_flags(cfg: PaperConfig, out: str, runs: Sequence[TrainRun]) -> None:
+    """ValueError, before any work, when a run's `train.py` flags (the recipe with
+    `cfg.train_args`, e.g. a `--set` of the command line) build no valid config."""
+    from hirt_jax.cli import train as T
+
+    for r in {r.variant: r for r in runs}.values():
+        try:
+            T.configs_from_args(T.parse_args(train_argv(cfg, out, r)[2:]))
+        except SystemExit as e:
+            raise ValueError(f"{e} (the flags of {r.name})") from None
+
+
 def train_argv(cfg: PaperConfig, out: str, run: TrainRun) -> list[str]:
     run_dir = os.path.join(out, "runs", run.name)
     argv = ["-m", "hirt_jax.cli.train", "--recipe", cfg.recipe, "--variant", run.variant, "--seed", str(run.seed)]
@@ -364,7 +378,8 @@ def run_pipeline(
 
     cfg.validate()
     runs, cells = plan(cfg)
-    stale = stale_runs(cfg, out, runs)  # before anything is written
+    check_train_flags(cfg, out, runs)  # before anything is written
+    stale = stale_runs(cfg, out, runs)
     if stale:
         raise StaleRunError(
             f"{len(stale)} finished run(s) in {out} were trained with other settings than the {cfg.recipe} "
@@ -682,6 +697,15 @@ def parse_args(argv=None):
     p.add_argument("--jobs", type=int, default=1, help="trainings / evaluations run at once (default 1)")
     p.add_argument("--tables-only", action="store_true", help="rebuild the tables from the evaluations that exist")
     p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field of every training run (repeatable; train.py's --set), "
+        "e.g. to reproduce tables of an earlier recipe setting",
+    )
+    p.add_argument(
         "--no-train",
         action="store_true",
         help="record and train nothing: evaluate the runs that finished training, then the tables",
@@ -695,6 +719,12 @@ def main(argv=None) -> int:
     over = {k: v for k, v in (("recipe", a.recipe), ("episodes", a.episodes)) if v is not None}
     if a.seeds is not None:
         over["seeds"] = tuple(a.seeds)
+    if a.sets:
+        bad = next((x for x in a.sets if "=" not in x), None)
+        if bad is not None:
+            print(f"paper: error: --set {bad!r}: want KEY=VALUE, e.g. policy.stem_film=false", file=sys.stderr)
+            return 2
+        over["train_args"] = (*cfg.train_args, *(f for x in a.sets for f in ("--set", x)))
     try:
         cfg = dataclasses.replace(cfg, **over).validate()
     except ValueError as e:
@@ -705,7 +735,7 @@ def main(argv=None) -> int:
         return 0
     try:
         run_pipeline(cfg, a.out, jobs=a.jobs, train=not a.no_train)
-    except RuntimeError as e:
+    except (RuntimeError, ValueError) as e:
         print(f"paper: error: {e}", file=sys.stderr)
         return 1
     for name in ("table1", "fig3", "table2", "table3", "as"):

@@ -22,7 +22,10 @@
 #        STEPS (the recipe's), EVAL_EPS episodes per task (64), SEEDS seed ranges to evaluate on
 #        ("reporting selection"; a lever sweep: "selection"), SPLITS scene splits to evaluate on
 #        ("seen"; e.g. "seen unseen-scene unseen-combo"), EVAL_PROCS worker processes per
-#        evaluation (eval.py's default), CURVE_RUN (hirt-s0), CKPTS (none)
+#        evaluation (eval.py's default), CURVE_RUN (hirt-s0), CKPTS (none),
+#        CALL_S the whole command's wall-time limit in seconds (none): each capped phase gets at
+#        most what is left of it less 30 s for packing, so a slow recording shortens the
+#        training instead of the call ending before the results are packed
 set -uo pipefail
 args=("$@")   # every phase checked before any work
 for ((i = 0; i < ${#args[@]}; i++)); do
@@ -32,6 +35,7 @@ for ((i = 0; i < ${#args[@]}; i++)); do
     *) echo "unknown phase '${args[i]}' (have: record, train CAP_S, eval CAP_S, curve CAP_S, select CAP_S)"; exit 2;;
   esac
 done
+[[ ${CALL_S:-0} =~ ^[0-9]+$ ]] || { echo "CALL_S='$CALL_S': want the call's limit in whole seconds, e.g. CALL_S=590"; exit 2; }
 W=${W:-out/gpu_report}; OUT=${OUT:-$W/out}; mkdir -p "$W/logs" "$OUT"
 TASKS=${TASKS:-reach,button,push}; EVAL_EPS=${EVAL_EPS:-64}; CURVE_RUN=${CURVE_RUN:-hirt-s0}
 SEEDS=${SEEDS:-reporting selection}; SPLITS=${SPLITS:-seen}
@@ -39,6 +43,13 @@ RUNS=${RUNS:-"hirt-s0:--variant hirt --seed 0;rt1-s0:--variant rt1 --seed 0"}
 STEPS_FLAG=${STEPS:+--steps $STEPS}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo "[t=$(( $(date +%s) - T0 ))s] $*"; }
+CALL_S=${CALL_S:-0}
+# A phase's cap: its own, or what is left of CALL_S less 30 s for packing (0: no time left).
+cap() {
+  local c=$1 left
+  if [ "$CALL_S" -gt 0 ]; then left=$(( CALL_S - ($(date +%s) - T0) - 30 )); [ "$left" -lt "$c" ] && c=$left; fi
+  [ "$c" -gt 0 ] && echo "$c" || echo 0
+}
 names() { echo "$RUNS" | tr ';' '\n' | cut -d: -f1; }
 record() {
   if [ -f "$W/demos/meta.json" ] && grep -q '"complete": true' "$W/demos/meta.json"; then el "demos kept"; return; fi
@@ -144,13 +155,19 @@ pack() {
 nvidia-smi -L 2>/dev/null
 restore
 while [ $# -gt 0 ]; do
-  case $1 in
-    record) record; shift;;
-    train) train "$2"; shift 2;;
-    eval) evaluate "$2"; shift 2;;
-    curve) curve "$2"; shift 2;;
-    select) select_by_success "$2"; shift 2;;
-  esac
+  phase=$1
+  if [ "$phase" = record ]; then record; shift
+  else
+    c=$(cap "$2"); shift 2
+    if [ "$c" -eq 0 ]; then el "$phase skipped: CALL_S=$CALL_S leaves no time for it"; continue; fi
+    [ "$CALL_S" -gt 0 ] && el "$phase: cap $c s"
+    case $phase in
+      train) train "$c";;
+      eval) evaluate "$c";;
+      curve) curve "$c";;
+      select) select_by_success "$c";;
+    esac
+  fi
   pack
 done
 el done

@@ -2,6 +2,7 @@
 answers --help with exit status 0, and is a module that sets its process up before jax."""
 
 import os
+import re
 import tomllib
 
 import pytest
@@ -158,6 +159,32 @@ def test_gpu_report_select_evaluates_the_step_with_most_selection_successes_on_r
         f"eval {ckpt} reporting seen",
         f"eval {ckpt} reporting unseen-combo",
     ]
+
+
+def test_gpu_report_caps_each_phase_by_what_is_left_of_call_s(tmp_path):
+    """With CALL_S, a phase's cap is what is left of the call less 30 s for packing, and a
+    phase with nothing left is skipped (said so), so the results are packed before the call's
+    limit; a CALL_S that is no number is refused before any work."""
+    import subprocess
+
+    (tmp_path / "w" / "runs" / "a").mkdir(parents=True)
+    (tmp_path / "w" / "runs" / "a" / "trained").touch()
+    out, _ = _gpu_report_with_fake_python(
+        tmp_path, "exit 0\n", ["train", "400", "eval", "5"], RUNS="a:--seed 0", SEEDS="selection", CALL_S="45"
+    )
+    cap = int(re.search(r"train: cap (\d+) s", out).group(1))
+    assert 10 <= cap <= 15 and "eval: cap 5 s" in out, out
+    (tmp_path / "short").mkdir()
+    out, _ = _gpu_report_with_fake_python(tmp_path / "short", "exit 0\n", ["train", "400"], CALL_S="20")
+    assert "train skipped: CALL_S=20 leaves no time for it" in out, out
+    r = subprocess.run(
+        ["bash", os.path.join(ROOT, "bench", "gpu_report.sh"), "train", "9"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "CALL_S": "ten", "W": str(tmp_path / "never")},
+    )
+    assert r.returncode == 2 and "CALL_S='ten': want the call's limit in whole seconds" in r.stdout
+    assert not (tmp_path / "never").exists()
 
 
 LEVER_FILES = sorted(f for f in os.listdir(os.path.join(ROOT, "bench")) if f.startswith("levers_"))

@@ -251,3 +251,8 @@ def test_set_reaches_every_training_run_and_a_bad_one_is_refused_before_work(tmp
         _, mcfg, _ = T.configs_from_args(T.parse_args(argv[2:]))
         assert mcfg.policy.stem_film is False
     assert T.configs_from_args(T.parse_args(P.train_argv(CFG, "o", P.plan(CFG)[0][0])[2:]))[1].policy.stem_film
+
+
+def test_fig3_ticks_leave_out_rates_whose_labels_would_overlap():
+    assert P.spaced_ticks([2.54, 2.61, 5.1, 10.1, 15.2, 20.3, 51.6]) == [2.5, 5.1, 10.1, 15.2, 20.3, 51.6]
+    assert P.spaced_ticks([20.3, 2.5, 2.5]) == [2.5, 20.3] and P.spaced_ticks([]) == []

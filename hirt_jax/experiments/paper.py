@@ -673,7 +673,7 @@ def plot_fig3(rows: list[dict], path: str) -> None:
     ax.set_xscale("log")
     # Plain labels at the measured rates: a log axis's default minor labels (3x10^0, ...)
     # overlap when the rates span less than two decades.
-    rates = sorted({round(r["cell"]["hz"], 1) for r in rows if r["cell"]})
+    rates = spaced_ticks(r["cell"]["hz"] for r in rows if r["cell"])
     if rates:
         ax.set_xticks(rates, [f"{v:g}" for v in rates], fontsize=7)
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
@@ -684,6 +684,17 @@ def plot_fig3(rows: list[dict], path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def spaced_ticks(rates, min_ratio: float = 1.15) -> list[float]:
+    """The measured rates (rounded to 0.1 Hz) as log-axis ticks, each at least `min_ratio`
+    times the one before it: labels of rates closer than that (HiRT's 2.5 Hz beside
+    Vanilla-VLA's 2.6) would print over each other."""
+    kept: list[float] = []
+    for v in sorted({round(float(x), 1) for x in rates}):
+        if v > 0 and (not kept or v >= kept[-1] * min_ratio):
+            kept.append(v)
+    return kept
 
 
 # ----------------------------------------------------------------------------- CLI

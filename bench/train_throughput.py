@@ -40,6 +40,7 @@ from hirt_jax import data as D  # noqa: E402
 from hirt_jax import models as M  # noqa: E402
 from hirt_jax import train_config as TC  # noqa: E402
 from hirt_jax import train_lib as TL  # noqa: E402
+from hirt_jax.cli import add_set_argument  # noqa: E402
 from hirt_jax.models.summary import program_flops  # noqa: E402
 
 # Dense bfloat16 tensor-core peaks (TFLOP/s) by device kind, from the vendors' data sheets.
@@ -241,14 +242,7 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--length", type=int, default=50)
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override as in train.py (repeatable)",
-    )
+    add_set_argument(p, help="config override as in train.py (repeatable)")
     p.add_argument("--paths", nargs="+", choices=("device", "host"), default=["device", "host"])
     p.add_argument(
         "--peak-tflops", type=float, default=None, help="the device's peak TFLOP/s for MFU (default: known GPUs)"

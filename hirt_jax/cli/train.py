@@ -30,6 +30,7 @@ from envs_mjx import runtime
 
 runtime.setup()  # before jax: XLA flags, third-party noise filters
 from hirt_jax import recipes as RC
+from hirt_jax.cli import add_set_argument
 
 T_START = time.perf_counter()
 
@@ -76,14 +77,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="pretrained VLM: a HF InstructBLIP checkpoint dir or one converted with "
         "`python -m hirt_jax.weights`; its config sets the VLM dimensions, LoRA on top",
     )
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field (repeatable)",
-    )
+    add_set_argument(p)
     p.add_argument(
         "--eval-episodes",
         type=int,

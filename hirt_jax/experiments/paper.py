@@ -699,6 +699,8 @@ def spaced_ticks(rates, min_ratio: float = 1.15) -> list[float]:
 
 # ----------------------------------------------------------------------------- CLI
 def parse_args(argv=None):
+    from hirt_jax.cli import add_set_argument
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output directory (rerun the same command to continue)")
     p.add_argument("--recipe", default=None, help="training recipe of every run (default gpu; --quick: cpu)")
@@ -707,12 +709,8 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="a tiny toy-model version of the whole pipeline (CPU, minutes)")
     p.add_argument("--jobs", type=int, default=1, help="trainings / evaluations run at once (default 1)")
     p.add_argument("--tables-only", action="store_true", help="rebuild the tables from the evaluations that exist")
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
+    add_set_argument(
+        p,
         help="override a config field of every training run (repeatable; train.py's --set), "
         "e.g. to reproduce tables of an earlier recipe setting",
     )
